@@ -1,0 +1,133 @@
+"""Discrete impact model of Wang & Kheddar (RSS 2019), Sec. III-A and IV-B/D.
+
+A rigid impact of duration δt at a point contact with surface normal n (unit, outward from the
+surface towards the robot) and restitution c maps the pre-impact joint velocity q̇⁻ linearly to a
+joint-velocity jump δq̇ and an impulsive torque δτ. Every equation sits in one function named by
+its number. δt (impact duration) is kept apart from the control period Δt: the paper silently
+takes them equal.
+
+Three jump models are offered, all linear in the contact-point velocity ṗ⁻ = J q̇⁻:
+
+- ``'paper'`` (22): the normal velocity is reversed and scaled by c, the tangential one kept,
+  δṗ = -(1+c) P_n ṗ⁻, impulse M_eq δṗ (a 3-D impulse).
+- ``'frictionless'``: the impulse acts along n only; exact for a frictionless simulator.
+- ``'sticking'``: the normal velocity as above and the tangential velocity brought to zero;
+  exact for a simulator whose friction holds the tip during the impact.
+
+All three coincide for a pre-impact contact velocity along n.
+"""
+
+from __future__ import annotations
+
+from typing import Tuple
+
+import numpy as np
+
+from impact_qp.errors import ConfigurationError
+
+JUMP_MODELS = ('paper', 'frictionless', 'sticking')
+
+
+def normal_projector(n: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """P_n = n nᵀ and N_n = I − P_n (Sec. III-A, after (3)) for a unit normal."""
+    n = unit_normal(n)
+    P = np.outer(n, n)
+    return P, np.eye(3) - P
+
+
+def unit_normal(n) -> np.ndarray:
+    """Return n normalised; raise if it is not a finite nonzero 3-vector."""
+    n = np.asarray(n, dtype=float).reshape(-1)
+    if n.shape != (3,) or not np.all(np.isfinite(n)) or np.linalg.norm(n) < 1e-9:
+        raise ConfigurationError(f'surface normal must be a finite nonzero 3-vector, got {n}')
+    return n / np.linalg.norm(n)
+
+
+def joint_velocity_jump_eq3(M_inv: np.ndarray, J: np.ndarray, f_avg: np.ndarray,
+                            delta_t: float) -> np.ndarray:
+    """(3): δq̇ = M⁻¹ Jᵀ f̄ δt for an average impulsive force f̄ over δt."""
+    return M_inv @ J.T @ (np.asarray(f_avg) * delta_t)
+
+
+def contact_velocity_jump_eq4(n: np.ndarray, c: float, p_dot_minus: np.ndarray) -> np.ndarray:
+    """(4): δṗ = −(1 + c) P_n ṗ⁻ (rebound assumed, the conservative sign)."""
+    P, _ = normal_projector(n)
+    return -(1.0 + c) * P @ np.asarray(p_dot_minus, dtype=float)
+
+
+def average_impulsive_force_eq5(M_eq: np.ndarray, dp_dot: np.ndarray,
+                                delta_t: float) -> np.ndarray:
+    """(5): f̄ = (J M⁻¹ Jᵀ)⁻¹ δṗ / δt = M_eq δṗ / δt."""
+    return M_eq @ np.asarray(dp_dot, dtype=float) / delta_t
+
+
+def equivalent_mass_eq6(J: np.ndarray, M_inv: np.ndarray) -> np.ndarray:
+    """(6): M_eq = (J M⁻¹ Jᵀ)⁻¹, the operational-space inertia at the contact point [kg]."""
+    return np.linalg.inv(J @ M_inv @ J.T)
+
+
+def weighted_pseudo_inverse_eq19(J: np.ndarray, M_inv: np.ndarray) -> np.ndarray:
+    """J_M† = Jᵀ (J M⁻¹ Jᵀ)⁻¹, the weighted pseudo-inverse defined with (19) (n×3)."""
+    return J.T @ equivalent_mass_eq6(J, M_inv)
+
+
+def impulse_map(J: np.ndarray, M_inv: np.ndarray, n: np.ndarray, c: float,
+                model: str = 'paper') -> np.ndarray:
+    """G (3×3) with contact impulse Π = G ṗ⁻ [N s], for the chosen jump model."""
+    if model not in JUMP_MODELS:
+        raise ConfigurationError(f'jump model {model!r} unknown; choose one of {JUMP_MODELS}')
+    n = unit_normal(n)
+    P, N_n = normal_projector(n)
+    if model == 'frictionless':
+        inv_lambda_nn = float(n @ J @ M_inv @ J.T @ n)
+        return -(1.0 + c) * np.outer(n, n) / inv_lambda_nn
+    M_eq = equivalent_mass_eq6(J, M_inv)
+    if model == 'paper':
+        return -(1.0 + c) * M_eq @ P
+    return -M_eq @ ((1.0 + c) * P + N_n)
+
+
+def jump_matrix_eq22(J: np.ndarray, M_inv: np.ndarray, n: np.ndarray, c_max: float,
+                     model: str = 'paper') -> np.ndarray:
+    """(22): B with δq̇(t_{k+1}) = B q̇⁻(t_{k+1}), q̇⁻(t_{k+1}) = q̇(t_k) + q̈(t_k) Δt.
+
+    For the paper's model B = −(1 + c̄) M⁻¹ J_M† P_n J, with c̄ the upper bound of the restitution
+    interval. ``model`` selects one of :data:`JUMP_MODELS`.
+    """
+    return M_inv @ J.T @ impulse_map(J, M_inv, n, c_max, model) @ J
+
+
+def joint_velocity_jump_eq22(J: np.ndarray, M_inv: np.ndarray, n: np.ndarray, c_max: float,
+                             dq_minus: np.ndarray, model: str = 'paper') -> np.ndarray:
+    """(22) evaluated at a given pre-impact joint velocity q̇⁻ [rad/s]."""
+    return jump_matrix_eq22(J, M_inv, n, c_max, model) @ np.asarray(dq_minus, dtype=float)
+
+
+def impulsive_torque_matrix_eq19(J: np.ndarray, M_inv: np.ndarray, n: np.ndarray, c: float,
+                                 delta_t: float, model: str = 'paper') -> np.ndarray:
+    """(19): T with δτ = T q̇⁻; for the paper's model T = −(1 + c)/δt · J_M† P_n J."""
+    if delta_t <= 0:
+        raise ConfigurationError(f'impact duration delta_t must be > 0 s, got {delta_t}')
+    return J.T @ impulse_map(J, M_inv, n, c, model) @ J / delta_t
+
+
+def impulsive_torque_eq19(J: np.ndarray, M_inv: np.ndarray, n: np.ndarray, c: float,
+                          delta_t: float, dq_minus: np.ndarray,
+                          model: str = 'paper') -> np.ndarray:
+    """(19) evaluated at q̇⁻: the predicted impulsive joint torque δτ [Nm]."""
+    return impulsive_torque_matrix_eq19(J, M_inv, n, c, delta_t, model) @ np.asarray(dq_minus)
+
+
+def max_normal_velocity_closed_form(J: np.ndarray, M_inv: np.ndarray, n: np.ndarray, c: float,
+                                    delta_t: float, dtau_max: np.ndarray) -> float:
+    """Largest normal contact speed |nᵀṗ⁻| whose predicted impulse keeps |δτ| ≤ δτ_max.
+
+    Derivation (paper model, from (19)): with ṗ⁻ = J q̇⁻ only its normal part v = nᵀṗ⁻ enters,
+    δτ = −(1 + c)/δt · v · J_M† n, so each joint i caps |v| at
+    δτ_max,i δt / ((1 + c) |(J_M† n)_i|). The answer is the smallest cap [m/s].
+    """
+    n = unit_normal(n)
+    lever = np.abs(weighted_pseudo_inverse_eq19(J, M_inv) @ n)
+    caps = np.where(lever > 1e-12, np.asarray(dtau_max) * delta_t / ((1.0 + c) *
+                    np.maximum(lever, 1e-12)), np.inf)
+    return float(np.min(caps))

@@ -1,0 +1,191 @@
+"""Rigid-body terms of the arm from Pinocchio, one update per control step.
+
+Frames: every Jacobian here is ``pin.LOCAL_WORLD_ALIGNED`` (origin at the contact point, axes of
+the world frame), named at each call. Units: SI (m, rad, s, N, Nm).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional, Sequence
+
+import numpy as np
+import pinocchio as pin
+
+from impact_qp.errors import ConfigurationError, InputError, UnknownFrameError
+from impact_qp.robots import RobotSpec, prepared_urdf_text, resolve_robot
+
+CONTACT_FRAME_NAME = 'impact_qp_contact'
+
+
+@dataclasses.dataclass
+class JointLimits:
+    """Joint limits of the actuated joints (arrays of length n)."""
+
+    q_min: np.ndarray
+    q_max: np.ndarray
+    dq_max: np.ndarray
+    tau_max: np.ndarray
+
+    @property
+    def dq_min(self) -> np.ndarray:
+        return -self.dq_max
+
+    @property
+    def tau_min(self) -> np.ndarray:
+        return -self.tau_max
+
+
+@dataclasses.dataclass
+class DynamicsState:
+    """Terms evaluated at one (q, q̇); read-only for everything downstream.
+
+    Attributes:
+        q, dq: joint position [rad] and velocity [rad/s].
+        M: joint-space inertia (symmetric, n×n) [kg m²].
+        M_inv: its inverse.
+        N: Coriolis, centrifugal and gravity torques N(q, q̇) of (1) [Nm].
+        g: gravity torques alone [Nm].
+        p: contact point position in the world [m].
+        R: orientation of the contact frame in the world.
+        J: contact-point translation Jacobian, 3×n, LOCAL_WORLD_ALIGNED [m/rad].
+        J_ang: contact-frame angular Jacobian, 3×n, LOCAL_WORLD_ALIGNED.
+        dJ_dq: J̇ q̇ of the contact point (classical acceleration with q̈ = 0) [m/s²].
+        dJ_ang_dq: J̇_ang q̇ [rad/s²].
+        v: contact-point linear velocity J q̇ [m/s].
+        omega: contact-frame angular velocity [rad/s].
+
+    """
+
+    q: np.ndarray
+    dq: np.ndarray
+    M: np.ndarray
+    M_inv: np.ndarray
+    N: np.ndarray
+    g: np.ndarray
+    p: np.ndarray
+    R: np.ndarray
+    J: np.ndarray
+    J_ang: np.ndarray
+    dJ_dq: np.ndarray
+    dJ_ang_dq: np.ndarray
+    v: np.ndarray
+    omega: np.ndarray
+
+    @property
+    def M_eq(self) -> np.ndarray:
+        """Equivalent mass at the contact point, eq. (6)."""
+        from impact_qp.impact_model import equivalent_mass_eq6
+        return equivalent_mass_eq6(self.J, self.M_inv)
+
+
+class RobotModel:
+    """Pinocchio model of one arm with a contact point (frame + offset).
+
+    ``model`` is immutable after construction; ``data`` is the workspace of :meth:`update`.
+    """
+
+    def __init__(self, spec: RobotSpec, *, q_min: Optional[Sequence[float]] = None,
+                 q_max: Optional[Sequence[float]] = None,
+                 dq_max: Optional[Sequence[float]] = None,
+                 tau_max: Optional[Sequence[float]] = None) -> None:
+        self.spec = spec
+        try:
+            self.model = pin.buildModelFromXML(prepared_urdf_text(spec))
+        except (RuntimeError, ValueError) as exc:
+            raise ConfigurationError(f'cannot build a model from {spec.urdf_path}: {exc}') from exc
+        if self.model.nq != self.model.nv:
+            raise ConfigurationError(f'{spec.urdf_path}: only revolute/prismatic arms are '
+                                     f'supported (nq={self.model.nq}, nv={self.model.nv})')
+        if not self.model.existFrame(spec.contact_frame):
+            frames = sorted({f.name for f in self.model.frames})
+            raise UnknownFrameError(
+                f'contact frame {spec.contact_frame!r} does not exist in {spec.urdf_path.name}; '
+                f'frames: {", ".join(frames)}')
+        parent = self.model.frames[self.model.getFrameId(spec.contact_frame)]
+        placement = parent.placement * pin.SE3(np.eye(3), np.array(spec.contact_offset))
+        self.contact_frame_id = self.model.addFrame(
+            pin.Frame(CONTACT_FRAME_NAME, parent.parentJoint, self.model.getFrameId(
+                spec.contact_frame), placement, pin.FrameType.OP_FRAME))
+        self.data = self.model.createData()
+        self.n = self.model.nv
+        self.joint_names = [self.model.names[i] for i in range(1, self.model.njoints)]
+        self.limits = JointLimits(
+            q_min=self._override('q_min', q_min, self.model.lowerPositionLimit),
+            q_max=self._override('q_max', q_max, self.model.upperPositionLimit),
+            dq_max=self._override('dq_max', dq_max, self.model.velocityLimit),
+            tau_max=self._override('tau_max', tau_max, self.model.effortLimit))
+        if np.any(self.limits.q_min >= self.limits.q_max):
+            raise ConfigurationError('q_min must be below q_max for every joint')
+        if np.any(self.limits.dq_max <= 0) or np.any(self.limits.tau_max <= 0):
+            raise ConfigurationError('velocity and torque limits must be positive')
+
+    @classmethod
+    def from_name(cls, robot: str = 'ur5', contact_frame: Optional[str] = None,
+                  contact_offset: Optional[Sequence[float]] = None, **limits) -> 'RobotModel':
+        """Build from an example-robot-data name or a URDF path."""
+        return cls(resolve_robot(robot, contact_frame, contact_offset), **limits)
+
+    def _override(self, name: str, value, default: np.ndarray) -> np.ndarray:
+        if value is None or len(value) == 0:
+            return np.array(default, dtype=float).copy()
+        arr = np.asarray(value, dtype=float)
+        if arr.shape != (self.n,):
+            raise ConfigurationError(f'{name} override needs {self.n} values '
+                                     f'({", ".join(self.joint_names)}), got {arr.size}')
+        if not np.all(np.isfinite(arr)):
+            raise ConfigurationError(f'{name} override must be finite, got {arr.tolist()}')
+        return arr
+
+    def set_limits(self, **values) -> None:
+        """Override limits at run time (validated like the constructor)."""
+        for key, value in values.items():
+            default = getattr(self.limits, key)
+            setattr(self.limits, key, self._override(key, value, default))
+
+    def neutral(self) -> np.ndarray:
+        q0 = self.spec.q0
+        return np.array(q0, dtype=float) if q0 is not None else pin.neutral(self.model)
+
+    def check_state(self, q: np.ndarray, dq: np.ndarray) -> None:
+        """Raise :class:`InputError` unless q and q̇ are finite vectors of length n."""
+        for name, arr in (('q', q), ('dq', dq)):
+            if arr.shape != (self.n,):
+                raise InputError(f'{name} must have {self.n} values, got shape {arr.shape}')
+            if not np.all(np.isfinite(arr)):
+                raise InputError(f'{name} is not finite: {arr.tolist()}')
+
+    def update(self, q: Sequence[float], dq: Sequence[float]) -> DynamicsState:
+        """Evaluate every term the QP needs at (q, q̇)."""
+        q = np.asarray(q, dtype=float)
+        dq = np.asarray(dq, dtype=float)
+        self.check_state(q, dq)
+        model, data, fid = self.model, self.data, self.contact_frame_id
+        # computeAllTerms: kinematics with q̈ = 0 (so frame accelerations are the bias J̇q̇),
+        # the upper triangle of M, nle = N(q, q̇) and the joint Jacobians.
+        pin.computeAllTerms(model, data, q, dq)
+        pin.updateFramePlacements(model, data)
+        M = data.M.copy()
+        M = np.triu(M) + np.triu(M, 1).T
+        M_inv = np.linalg.inv(M)
+        N = data.nle.copy()
+        g = pin.computeGeneralizedGravity(model, data, q).copy()
+        J6 = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
+        acc = pin.getFrameClassicalAcceleration(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
+        vel = pin.getFrameVelocity(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
+        oMf = data.oMf[fid]
+        return DynamicsState(
+            q=q, dq=dq, M=M, M_inv=M_inv, N=N, g=g, p=oMf.translation.copy(),
+            R=oMf.rotation.copy(), J=J6[:3].copy(), J_ang=J6[3:].copy(),
+            dJ_dq=acc.linear.copy(), dJ_ang_dq=acc.angular.copy(), v=vel.linear.copy(),
+            omega=vel.angular.copy())
+
+    def contact_position(self, q: Sequence[float]) -> np.ndarray:
+        """Contact point in the world [m] (forward kinematics only)."""
+        pin.framesForwardKinematics(self.model, self.data, np.asarray(q, dtype=float))
+        return self.data.oMf[self.contact_frame_id].translation.copy()
+
+    def inverse_dynamics(self, q, dq, ddq) -> np.ndarray:
+        """RNEA torques for (q, q̇, q̈) with no contact force [Nm]."""
+        return pin.rnea(self.model, self.data, np.asarray(q, float), np.asarray(dq, float),
+                        np.asarray(ddq, float)).copy()
