@@ -19,7 +19,8 @@ All three coincide for a pre-impact contact velocity along n.
 
 from __future__ import annotations
 
-from typing import Tuple
+import math
+from typing import Optional, Tuple
 
 import numpy as np
 
@@ -38,9 +39,10 @@ def normal_projector(n: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
 def unit_normal(n) -> np.ndarray:
     """Return n normalised; raise if it is not a finite nonzero 3-vector."""
     n = np.asarray(n, dtype=float).reshape(-1)
-    if n.shape != (3,) or not np.all(np.isfinite(n)) or np.linalg.norm(n) < 1e-9:
+    norm = math.sqrt(float(n @ n)) if n.shape == (3,) else 0.0
+    if not (1e-9 < norm < math.inf):
         raise ConfigurationError(f'surface normal must be a finite nonzero 3-vector, got {n}')
-    return n / np.linalg.norm(n)
+    return n / norm
 
 
 def joint_velocity_jump_eq3(M_inv: np.ndarray, J: np.ndarray, f_avg: np.ndarray,
@@ -88,13 +90,16 @@ def impulse_map(J: np.ndarray, M_inv: np.ndarray, n: np.ndarray, c: float,
 
 
 def jump_matrix_eq22(J: np.ndarray, M_inv: np.ndarray, n: np.ndarray, c_max: float,
-                     model: str = 'paper') -> np.ndarray:
+                     model: str = 'paper', G: Optional[np.ndarray] = None) -> np.ndarray:
     """(22): B with δq̇(t_{k+1}) = B q̇⁻(t_{k+1}), q̇⁻(t_{k+1}) = q̇(t_k) + q̈(t_k) Δt.
 
     For the paper's model B = −(1 + c̄) M⁻¹ J_M† P_n J, with c̄ the upper bound of the restitution
-    interval. ``model`` selects one of :data:`JUMP_MODELS`.
+    interval. ``model`` selects one of :data:`JUMP_MODELS`; ``G`` may pass a precomputed
+    :func:`impulse_map` for the same arguments.
     """
-    return M_inv @ J.T @ impulse_map(J, M_inv, n, c_max, model) @ J
+    if G is None:
+        G = impulse_map(J, M_inv, n, c_max, model)
+    return M_inv @ (J.T @ G @ J)
 
 
 def joint_velocity_jump_eq22(J: np.ndarray, M_inv: np.ndarray, n: np.ndarray, c_max: float,
@@ -104,11 +109,17 @@ def joint_velocity_jump_eq22(J: np.ndarray, M_inv: np.ndarray, n: np.ndarray, c_
 
 
 def impulsive_torque_matrix_eq19(J: np.ndarray, M_inv: np.ndarray, n: np.ndarray, c: float,
-                                 delta_t: float, model: str = 'paper') -> np.ndarray:
-    """(19): T with δτ = T q̇⁻; for the paper's model T = −(1 + c)/δt · J_M† P_n J."""
+                                 delta_t: float, model: str = 'paper',
+                                 G: Optional[np.ndarray] = None) -> np.ndarray:
+    """(19): T with δτ = T q̇⁻; for the paper's model T = −(1 + c)/δt · J_M† P_n J.
+
+    ``G`` may pass a precomputed :func:`impulse_map` for the same arguments.
+    """
     if delta_t <= 0:
         raise ConfigurationError(f'impact duration delta_t must be > 0 s, got {delta_t}')
-    return J.T @ impulse_map(J, M_inv, n, c, model) @ J / delta_t
+    if G is None:
+        G = impulse_map(J, M_inv, n, c, model)
+    return J.T @ G @ J / delta_t
 
 
 def impulsive_torque_eq19(J: np.ndarray, M_inv: np.ndarray, n: np.ndarray, c: float,

@@ -1,0 +1,308 @@
+"""Every tunable of the controller, declared once: type, default, range, live or not, meaning.
+
+The ROS node declares its parameters from :data:`CONTROLLER_PARAMS`; the README's parameter table
+is generated from it; the core reads a :class:`ControllerConfig` built from the same list, so the
+three can never disagree. Validation lives here too and names the valid range in its message.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
+
+import yaml
+
+from impact_qp.errors import ConfigurationError
+
+TASK_NAMES = ('orientation', 'plane', 'max_normal_velocity', 'normal_velocity', 'impulse',
+              'force', 'admittance', 'posture')
+
+
+@dataclasses.dataclass(frozen=True)
+class ParamSpec:
+    """One parameter: ``kind`` is double, int, bool, string, double_array or string_array."""
+
+    name: str
+    kind: str
+    default: Any
+    description: str
+    live: bool = True
+    low: Optional[float] = None
+    high: Optional[float] = None
+    choices: Optional[Tuple[str, ...]] = None
+    length: Optional[int] = None        # fixed array length (None: free, 0 allowed = unset)
+
+
+def _p(*args, **kwargs) -> ParamSpec:
+    return ParamSpec(*args, **kwargs)
+
+
+CONTROLLER_PARAMS: Tuple[ParamSpec, ...] = (
+    # --- model (read-only) ---
+    _p('robot', 'string', 'ur5', 'example-robot-data name (ur5, ur3, ur10, panda) or URDF path',
+       live=False),
+    _p('contact_frame', 'string', '', 'frame carrying the contact point; empty = the robot '
+       "registry's default", live=False),
+    _p('contact_offset', 'double_array', [], 'contact point in contact_frame [m] (3 values; '
+       'empty = registry default)', live=False),
+    _p('joints', 'string_array', [], 'joint order of published commands; empty = model order',
+       live=False),
+    _p('control_rate_hz', 'double', 200.0, 'control rate; Δt = 1/rate [Hz]', live=False,
+       low=10.0, high=5000.0),
+    _p('friction_generators', 'int', 4, 'N_c, generators of the friction cone (fixes the QP '
+       'size)', live=False, low=3, high=16),
+    # --- formulation and task set (live) ---
+    _p('formulation', 'string', 'impact-aware', 'generic QP (10) or impact-aware QP (23)',
+       choices=('generic', 'impact-aware')),
+    _p('task_set', 'string', 'feasibility', 'scenario label reported in the status',
+       choices=('feasibility', 'stabilization', 'max-impulse', 'custom')),
+    _p('approach_tasks', 'string_array', ['orientation', 'plane', 'max_normal_velocity',
+                                          'posture'],
+       f'tasks before impact detection; any of {", ".join(TASK_NAMES)}'),
+    _p('contact_tasks', 'string_array', [], 'tasks after impact detection (empty = keep the '
+       'approach tasks, the controller stays unaware of the impact)'),
+    # --- impact model (live) ---
+    _p('wall_normal', 'double_array', [-1.0, 0.0, 0.0], 'outward unit normal of the surface, '
+       'towards the robot (world axes); the wall position is unknown', length=3),
+    _p('restitution_min', 'double', 0.0, 'lower bound of the restitution interval', low=0.0,
+       high=1.0),
+    _p('restitution_max', 'double', 0.8, 'upper bound c̄ of the restitution interval, used by '
+       '(22) and (19)', low=0.0, high=1.0),
+    _p('impact_duration_s', 'double', 0.005, 'impact duration δt of (19)-(20) [s]', low=1e-5,
+       high=0.1),
+    _p('friction_mu', 'double', 0.7, 'friction coefficient μ of the cone', low=0.0, high=5.0),
+    _p('jump_model', 'string', 'paper', 'joint-velocity jump model: paper (22), frictionless or '
+       'sticking', choices=('paper', 'frictionless', 'sticking')),
+    _p('literal_eq16_17', 'bool', False, "use the paper's printed (16)-(17) instead of the "
+       'corrected coupled form'),
+    _p('impulsive_torque_max', 'double_array', [200.0], 'bounds |δτ_i| ≤ value [Nm]: one value '
+       'for all joints or one per joint'),
+    _p('impact_band', 'double_array', [], 'optional [s_min, s_max] [m]: impact constraints only '
+       'while the approach coordinate s = -nᵀp lies inside; empty = always'),
+    # --- limit overrides (live) ---
+    _p('torque_limit', 'double_array', [], 'override |τ| limits per joint [Nm]; empty = URDF'),
+    _p('velocity_limit', 'double_array', [], 'override |q̇| limits per joint [rad/s]; empty = '
+       'URDF'),
+    _p('position_limit_lower', 'double_array', [], 'override lower q limits [rad]; empty = URDF'),
+    _p('position_limit_upper', 'double_array', [], 'override upper q limits [rad]; empty = URDF'),
+    # --- task weights and gains (live) ---
+    _p('w_orientation', 'double', 10.0, 'weight of the orientation task', low=0.0, high=1e6),
+    _p('kp_orientation', 'double', 100.0, 'orientation stiffness [1/s²]', low=0.0, high=1e5),
+    _p('kd_orientation', 'double', 20.0, 'orientation damping [1/s]', low=0.0, high=1e4),
+    _p('w_plane', 'double', 10.0, 'weight of the 2-DoF slide-on-the-plane task', low=0.0,
+       high=1e6),
+    _p('kp_plane', 'double', 100.0, 'plane-task stiffness [1/s²]', low=0.0, high=1e5),
+    _p('kd_plane', 'double', 20.0, 'plane-task damping [1/s]', low=0.0, high=1e4),
+    _p('w_normal_velocity', 'double', 100.0, 'weight of the maximise (Sec. V) or track normal '
+       'velocity task', low=0.0, high=1e6),
+    _p('normal_velocity_desired', 'double', 2.0, 'desired approach velocity of the tracking '
+       'task [m/s]', low=-5.0, high=5.0),
+    _p('kv_normal', 'double', 20.0, 'normal-velocity tracking gain [1/s]', low=0.0, high=1e4),
+    _p('w_impulse', 'double', 1.0, 'weight of the impulsive-momentum task (24)', low=0.0,
+       high=1e6),
+    _p('impulse_v_floor', 'double', 0.05, 'velocity floor of (24) so the gradient exists at '
+       'rest [m/s]', low=0.0, high=1.0),
+    _p('desired_force', 'double', 57.0, 'desired normal contact force f* [N]', low=0.0,
+       high=1e4),
+    _p('w_force', 'double', 1.0, 'weight of ‖Kλ − f*‖² (f_QP inference)', low=0.0, high=1e6),
+    _p('w_admittance', 'double', 100.0, 'weight of the admittance task', low=0.0, high=1e6),
+    _p('admittance_kf', 'double', 0.0005, 'admittance gain: velocity per force error [m/(N s)]',
+       low=0.0, high=1.0),
+    _p('admittance_ki', 'double', 0.01, 'integral admittance gain [m/(N s²)]', low=0.0,
+       high=10.0),
+    _p('admittance_kv', 'double', 50.0, 'velocity gain of the admittance task [1/s]', low=0.0,
+       high=1e4),
+    _p('admittance_v_max', 'double', 0.05, 'clamp of the admittance velocity set point [m/s]',
+       low=0.0, high=1.0),
+    _p('w_posture', 'double', 0.01, 'weight of the joint posture/damping task', low=0.0,
+       high=1e6),
+    _p('kp_posture', 'double', 0.0, 'posture stiffness (0 = pure damping) [1/s²]', low=0.0,
+       high=1e4),
+    _p('kd_posture', 'double', 2.0, 'joint damping of the posture task [1/s]', low=0.0,
+       high=1e4),
+    _p('reg_ddq', 'double', 1e-4, 'regularisation of q̈ in xᵀQx', low=0.0, high=1e3),
+    _p('reg_dq_jump', 'double', 1e-6, 'regularisation of δq̇', low=0.0, high=1e3),
+    _p('reg_lambda', 'double', 1e-6, 'regularisation of λ', low=0.0, high=1e3),
+    # --- impact detection (live) ---
+    _p('impact_force_threshold', 'double', 10.0, 'impact detected when the measured normal '
+       'force exceeds this [N]', low=0.0, high=1e5),
+    _p('impact_velocity_jump_threshold', 'double', 0.05, 'or when the approach velocity departs '
+       'from its one-step prediction by more than this [m/s]', low=0.0, high=10.0),
+    _p('contact_force_threshold', 'double', 1.0, 'normal force above which the tip counts as '
+       'touching [N]', low=0.0, high=1e4),
+    _p('contact_gate_s', 'double', 0.02, 'unbroken contact needed before the force loop '
+       'integrates [s]', low=0.0, high=5.0),
+    # --- solver and safety (live) ---
+    _p('solver_max_iter', 'int', 200, 'bound on proxsuite iterations per solve (time budget)',
+       low=5, high=100000),
+    _p('solver_eps_abs', 'double', 1e-9, 'proxsuite absolute tolerance', low=1e-14, high=1e-2),
+    _p('fallback_damping', 'double', 5.0, 'joint damping of the fallback torque '
+       'τ = g(q) − D q̇ [Nm s/rad]', low=0.0, high=1e4),
+    _p('stale_state_periods', 'int', 10, 'state older than this many periods is stale: the '
+       'controller commands the fallback and reports it', low=1, high=100000),
+    _p('max_force_magnitude', 'double', 1e5, 'wrenches with a larger force are rejected as '
+       'absurd [N]', low=1.0, high=1e9),
+    _p('report_path', 'string', '', 'write a JSON run report here at shutdown (empty: none)'),
+)
+
+PARAMS_BY_NAME: Dict[str, ParamSpec] = {p.name: p for p in CONTROLLER_PARAMS}
+
+
+def validate(spec: ParamSpec, value: Any) -> Any:
+    """Return the value normalised to the spec's type, or raise ConfigurationError.
+
+    Integers given for doubles are accepted on purpose (``100`` for ``100.0`` is the classic
+    YAML slip) and converted; booleans are never numbers.
+    """
+    kind = spec.kind
+    if kind == 'double':
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigurationError(f'{spec.name} must be a number, got {value!r}')
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigurationError(f'{spec.name} must be finite, got {value}')
+        _check_range(spec, value)
+    elif kind == 'int':
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigurationError(f'{spec.name} must be an integer, got {value!r}')
+        _check_range(spec, value)
+    elif kind == 'bool':
+        if not isinstance(value, bool):
+            raise ConfigurationError(f'{spec.name} must be true or false, got {value!r}')
+    elif kind == 'string':
+        if not isinstance(value, str):
+            raise ConfigurationError(f'{spec.name} must be a string, got {value!r}')
+        if spec.choices and value not in spec.choices:
+            raise ConfigurationError(f'{spec.name} must be one of {", ".join(spec.choices)}; '
+                                     f'got {value!r}')
+    elif kind == 'double_array':
+        if isinstance(value, (str, bytes)) or not isinstance(value, Iterable):
+            raise ConfigurationError(f'{spec.name} must be a list of numbers, got {value!r}')
+        out = []
+        for item in value:
+            if isinstance(item, bool) or not isinstance(item, (int, float)):
+                raise ConfigurationError(f'{spec.name} must hold numbers, got {item!r}')
+            if not math.isfinite(float(item)):
+                raise ConfigurationError(f'{spec.name} must be finite, got {item}')
+            out.append(float(item))
+        if spec.length is not None and len(out) != spec.length:
+            raise ConfigurationError(f'{spec.name} needs exactly {spec.length} values, got '
+                                     f'{len(out)}')
+        value = out
+    elif kind == 'string_array':
+        if isinstance(value, (str, bytes)) or not isinstance(value, Iterable):
+            raise ConfigurationError(f'{spec.name} must be a list of strings, got {value!r}')
+        value = [str(v) for v in value]
+        if spec.name.endswith('_tasks'):
+            unknown = [v for v in value if v not in TASK_NAMES]
+            if unknown:
+                raise ConfigurationError(f'{spec.name}: unknown task(s) {unknown}; known: '
+                                         f'{", ".join(TASK_NAMES)}')
+    else:  # pragma: no cover - a programming error in the table
+        raise ConfigurationError(f'{spec.name}: unknown kind {kind}')
+    return value
+
+
+def _check_range(spec: ParamSpec, value: float) -> None:
+    if (spec.low is not None and value < spec.low) or (spec.high is not None and
+                                                        value > spec.high):
+        raise ConfigurationError(f'{spec.name} = {value} is out of range '
+                                 f'[{spec.low}, {spec.high}]')
+
+
+class ControllerConfig:
+    """Attribute view of the parameters, with cross-parameter checks in :meth:`check`."""
+
+    def __init__(self, **overrides: Any) -> None:
+        for spec in CONTROLLER_PARAMS:
+            value = spec.default
+            setattr(self, spec.name, list(value) if isinstance(value, list) else value)
+        self.update(overrides)
+
+    def update(self, values: Mapping[str, Any]) -> None:
+        """Validate and apply several values at once; nothing changes if one is invalid."""
+        staged = {}
+        for name, value in values.items():
+            if name not in PARAMS_BY_NAME:
+                raise ConfigurationError(f'unknown controller parameter {name!r}')
+            staged[name] = validate(PARAMS_BY_NAME[name], value)
+        trial = dict(self.as_dict(), **staged)
+        check_consistency(trial)
+        for name, value in staged.items():
+            setattr(self, name, value)
+
+    def as_dict(self) -> Dict[str, Any]:
+        return {spec.name: getattr(self, spec.name) for spec in CONTROLLER_PARAMS}
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.control_rate_hz
+
+
+def check_consistency(values: Mapping[str, Any]) -> None:
+    """Checks across parameters (raise ConfigurationError naming the pair)."""
+    if values['restitution_min'] > values['restitution_max']:
+        raise ConfigurationError(
+            f'restitution_min ({values["restitution_min"]}) must not exceed restitution_max '
+            f'({values["restitution_max"]})')
+    band = values['impact_band']
+    if band and (len(band) != 2 or band[0] >= band[1]):
+        raise ConfigurationError(f'impact_band must be empty or [s_min, s_max] with '
+                                 f's_min < s_max, got {band}')
+    if any(v <= 0 for v in values['impulsive_torque_max']):
+        raise ConfigurationError('impulsive_torque_max values must be > 0 Nm')
+    normal = values['wall_normal']
+    if math.sqrt(sum(v * v for v in normal)) < 1e-6:
+        raise ConfigurationError('wall_normal must be a nonzero vector')
+    for name in ('torque_limit', 'velocity_limit'):
+        if any(v <= 0 for v in values[name]):
+            raise ConfigurationError(f'{name} values must be > 0')
+
+
+def load_param_file(path: str, node_name: str) -> Dict[str, Any]:
+    """Read a ROS 2 parameter YAML (keyed by node name or ``/**``) into a plain dict.
+
+    Raises ConfigurationError on a missing or malformed file, naming the file and the problem.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigurationError(f'parameter file not found: {p}')
+    try:
+        data = yaml.safe_load(p.read_text())
+    except yaml.YAMLError as exc:
+        raise ConfigurationError(f'parameter file {p} is not valid YAML: {exc}') from exc
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigurationError(f'parameter file {p}: top level must be a mapping of node '
+                                 'names')
+    out: Dict[str, Any] = {}
+    for key in ('/**', '**', node_name, '/' + node_name):
+        section = data.get(key)
+        if section is None:
+            continue
+        if not isinstance(section, dict) or not isinstance(section.get('ros__parameters', {}),
+                                                          dict):
+            raise ConfigurationError(f'parameter file {p}: section {key!r} needs a '
+                                     'ros__parameters mapping')
+        out.update(section.get('ros__parameters') or {})
+    return out
+
+
+def markdown_table(params: Sequence[ParamSpec], node: str) -> List[str]:
+    """Rows of the README parameter table."""
+    rows = []
+    for p in params:
+        rng = ''
+        if p.choices:
+            rng = ' \\| '.join(p.choices)
+        elif p.low is not None or p.high is not None:
+            rng = f'[{p.low}, {p.high}]'
+        elif p.length:
+            rng = f'{p.length} values'
+        default = p.default if p.default != [] else '[]'
+        rows.append(f'| `{p.name}` | {node} | {p.kind} | `{default}` | {rng} | '
+                    f'{"yes" if p.live else "no (read-only)"} | {p.description} |')
+    return rows

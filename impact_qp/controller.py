@@ -1,0 +1,326 @@
+"""The impact-aware task-space controller: one call per control step, no ROS.
+
+Each step: Pinocchio terms at the measured (q, q̇), impact detection from the controller's own
+measurements (wrench and approach-velocity jump, never the simulator's ground truth), the task
+set of the current phase, assembly of (10) or (23), a proxsuite solve, and the torque
+τ* = M q̈* + N − Jᵀ f. A failed solve yields the bounded fallback τ = g(q) − D q̇ (clipped to the
+torque limits) and an explicit status; nothing here raises on a bad measurement or returns NaN.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+
+from impact_qp import tasks as T
+from impact_qp.config import ControllerConfig
+from impact_qp.constraints import friction_cone_generators
+from impact_qp.errors import ConfigurationError, InputError
+from impact_qp.impact_model import unit_normal
+from impact_qp.layout import Layout
+from impact_qp.qp import ImpactParameters, ProxQPSolver, assemble_problem
+from impact_qp.robot_model import DynamicsState, RobotModel
+
+
+@dataclasses.dataclass
+class StepOutput:
+    """Everything one control step produces (SI units, joint order of the model)."""
+
+    t: float
+    ddq: np.ndarray
+    tau: np.ndarray
+    status: str                  # 'ok', 'fallback:<reason>'
+    qp_status: str
+    phase: str                   # 'approach' or 'contact'
+    formulation: str
+    task_set: str
+    predicted_dq_jump: np.ndarray
+    predicted_dtau: np.ndarray
+    f_qp: np.ndarray
+    f_measured: np.ndarray
+    normal_velocity: float
+    margins: Dict[str, float]
+    solve_time_s: float
+    step_time_s: float
+    iterations: int
+    tau_clipped: bool
+    impact_detected: bool
+
+    @property
+    def ok(self) -> bool:
+        return self.status == 'ok'
+
+
+class ImpactController:
+    """Stateful controller for one arm; reconfigure live with :meth:`configure`."""
+
+    def __init__(self, config: Optional[ControllerConfig] = None,
+                 model: Optional[RobotModel] = None) -> None:
+        self.config = config or ControllerConfig()
+        cfg = self.config
+        self.model = model or RobotModel.from_name(
+            cfg.robot, cfg.contact_frame or None, cfg.contact_offset or None)
+        self.n = self.model.n
+        self.layout = Layout(self.n, cfg.friction_generators)
+        # Rows: (7), (8), torque, (16), (17), (20) (n each) and λ ≥ 0 (N_c); equality (22) (n).
+        self.solver = ProxQPSolver(self.layout.size, self.n,
+                                   6 * self.n + self.layout.n_generators,
+                                   eps_abs=cfg.solver_eps_abs, max_iter=cfg.solver_max_iter)
+        self._apply_limits()
+        self._refresh_geometry()
+        self.reset()
+
+    # ----------------------------------------------------------------- configuration
+    def configure(self, **values) -> None:
+        """Change parameters live (validated; nothing changes if any value is invalid)."""
+        read_only = {'robot', 'contact_frame', 'contact_offset', 'joints', 'control_rate_hz',
+                     'friction_generators'}
+        bad = read_only.intersection(values)
+        if bad:
+            raise ConfigurationError(f'{", ".join(sorted(bad))} cannot change while running')
+        old_limits = {k: getattr(self.config, k) for k in self._limit_names}
+        self.config.update(values)
+        try:
+            self._apply_limits()
+        except ConfigurationError:
+            self.config.update(old_limits)
+            self._apply_limits()
+            raise
+        self.solver.max_iter = self.config.solver_max_iter
+        self.solver.eps_abs = self.config.solver_eps_abs
+        self._refresh_geometry()
+        if 'wall_normal' in values or 'formulation' in values:
+            self.solver.reset()
+
+    _limit_names = ('torque_limit', 'velocity_limit', 'position_limit_lower',
+                    'position_limit_upper', 'impulsive_torque_max')
+
+    def _apply_limits(self) -> None:
+        cfg, model = self.config, self.model
+        urdf = model.model
+        model.set_limits(tau_max=cfg.torque_limit or urdf.effortLimit,
+                         dq_max=cfg.velocity_limit or urdf.velocityLimit,
+                         q_min=cfg.position_limit_lower or urdf.lowerPositionLimit,
+                         q_max=cfg.position_limit_upper or urdf.upperPositionLimit)
+        if np.any(model.limits.q_min >= model.limits.q_max):
+            raise ConfigurationError('position_limit_lower must be below position_limit_upper')
+        dtau = np.asarray(cfg.impulsive_torque_max, dtype=float)
+        if dtau.size == 1:
+            dtau = np.full(self.n, float(dtau[0]))
+        if dtau.shape != (self.n,):
+            raise ConfigurationError(f'impulsive_torque_max needs 1 or {self.n} values, got '
+                                     f'{dtau.size}')
+        self.dtau_max = dtau
+
+    def reset(self) -> None:
+        """Back to the approach phase; the next state sets the held orientation and plane."""
+        self.phase = 'approach'
+        self.t_impact: Optional[float] = None
+        self.impacts_detected = 0
+        self.reference: Optional[DynamicsState] = None
+        self._prev: Optional[dict] = None
+        self._f_qp = np.zeros(3)
+        self._contact_since: Optional[float] = None
+        self._admittance: Optional[T.AdmittanceTask] = None
+        self._task_cache = {}
+        self.solver.reset()
+        self.counters = {'steps': 0, 'qp_failures': 0, 'fallback_steps': 0,
+                         'tau_clipped_steps': 0, 'bad_input': 0}
+
+    # ----------------------------------------------------------------- helpers
+    @property
+    def normal(self) -> np.ndarray:
+        return self._n
+
+    def impact_parameters(self) -> ImpactParameters:
+        return self._imp
+
+    def _refresh_geometry(self) -> None:
+        """Cache what depends only on parameters: n, K, the tangent axes."""
+        cfg = self.config
+        self._n = unit_normal(cfg.wall_normal)
+        self._K = friction_cone_generators(self._n, cfg.friction_mu, cfg.friction_generators)
+        self._tangents = T.tangent_axes(self._n)
+        self._imp = ImpactParameters(normal=self._n, restitution_max=cfg.restitution_max,
+                                     impact_duration=cfg.impact_duration_s,
+                                     dtau_max=self.dtau_max, mu=cfg.friction_mu,
+                                     n_generators=cfg.friction_generators,
+                                     jump_model=cfg.jump_model,
+                                     literal_eq16_17=cfg.literal_eq16_17)
+        self._reg = T.Regularization(cfg.reg_ddq, cfg.reg_dq_jump, cfg.reg_lambda)
+        self._task_cache = {}
+
+    def _tasks_for(self, phase: str) -> List[T.Task]:
+        """Task objects of a phase, built once per configuration and phase references."""
+        cached = self._task_cache.get(phase)
+        if cached is not None:
+            return cached
+        cfg, n, ref = self.config, self._n, self.reference
+        names = cfg.contact_tasks if phase == 'contact' else cfg.approach_tasks
+        out: List[T.Task] = []
+        for name in names:
+            if name == 'orientation':
+                out.append(T.OrientationTask(cfg.w_orientation, cfg.kp_orientation,
+                                             cfg.kd_orientation, ref.R))
+            elif name == 'plane':
+                out.append(T.PlaneTranslationTask(cfg.w_plane, cfg.kp_plane, cfg.kd_plane,
+                                                  self._tangents, self._plane_point))
+            elif name == 'max_normal_velocity':
+                out.append(T.MaximizeNormalVelocityTask(cfg.w_normal_velocity, n))
+            elif name == 'normal_velocity':
+                out.append(T.NormalVelocityTask(cfg.w_normal_velocity, n,
+                                                cfg.normal_velocity_desired, cfg.kv_normal))
+            elif name == 'impulse':
+                out.append(T.ImpulseMaximizationTask(cfg.w_impulse, n, cfg.impulse_v_floor))
+            elif name == 'force':
+                out.append(T.ContactForceTask(cfg.w_force, self._K, cfg.desired_force * n))
+            elif name == 'admittance':
+                adm = T.AdmittanceTask(cfg.w_admittance, n, cfg.admittance_kv,
+                                       cfg.admittance_kf, cfg.admittance_ki,
+                                       cfg.admittance_v_max)
+                if self._admittance is not None:
+                    adm.integral = self._admittance.integral
+                self._admittance = adm
+                out.append(adm)
+            elif name == 'posture':
+                out.append(T.PostureTask(cfg.w_posture, cfg.kp_posture, cfg.kd_posture,
+                                         ref.q if cfg.kp_posture > 0 else None))
+        self._task_cache[phase] = out
+        return out
+
+    def _feed_admittance(self, t: float, f_meas: np.ndarray) -> None:
+        adm, cfg = self._admittance, self.config
+        if adm is None or self.phase != 'contact':
+            return
+        gate = (self._contact_since is not None and
+                t - self._contact_since >= cfg.contact_gate_s)
+        target = self._f_qp if 'force' in cfg.contact_tasks else cfg.desired_force * self._n
+        adm.update_force(f_meas, target, cfg.dt, gate)
+
+    def _detect_impact(self, st: DynamicsState, f_meas: np.ndarray) -> bool:
+        cfg = self.config
+        f_n = float(self.normal @ f_meas)
+        if f_n > cfg.impact_force_threshold:
+            return True
+        prev = self._prev
+        if prev is None:
+            return False
+        v_pred = prev['v_n'] + cfg.dt * prev['a_n']
+        return abs(T.approach_velocity(st, self.normal) - v_pred) > \
+            cfg.impact_velocity_jump_threshold
+
+    # ----------------------------------------------------------------- main step
+    def step(self, t: float, q: Sequence[float], dq: Sequence[float],
+             f_measured: Optional[Sequence[float]] = None) -> StepOutput:
+        """One control step at time t [s] from the measured state and contact force.
+
+        f_measured is the force the environment exerts on the robot at the contact point, in
+        world axes [N]. A malformed measurement is reported (status 'fallback:bad_input') with
+        a zero-acceleration, gravity-compensating command when the state itself is unusable.
+        """
+        t_start = time.perf_counter()
+        cfg = self.config
+        self.counters['steps'] += 1
+        q = np.asarray(q, dtype=float).reshape(-1)
+        dq = np.asarray(dq, dtype=float).reshape(-1)
+        f_meas = np.zeros(3) if f_measured is None else np.asarray(f_measured, float).reshape(-1)
+        try:
+            self.model.check_state(q, dq)
+        except InputError as exc:
+            self.counters['bad_input'] += 1
+            return self._fallback(t, None, f'bad_input: {exc}', t_start)
+        if f_meas.shape != (3,) or not np.all(np.isfinite(f_meas)) or \
+                np.linalg.norm(f_meas) > cfg.max_force_magnitude:
+            self.counters['bad_input'] += 1
+            f_meas = np.zeros(3)
+        st = self.model.update(q, dq)
+        if self.reference is None:
+            self.reference = st
+            self._plane_point = st.p.copy()
+            self._task_cache = {}
+
+        f_n = float(self.normal @ f_meas)
+        touching = f_n > cfg.contact_force_threshold
+        if touching:
+            if self._contact_since is None:
+                self._contact_since = t
+        else:
+            self._contact_since = None
+        impact = self.phase == 'approach' and self._detect_impact(st, f_meas)
+        if impact:
+            self.impacts_detected += 1
+            self.t_impact = t
+            if cfg.contact_tasks:
+                self.phase = 'contact'
+                self._plane_point = st.p.copy()
+                self._task_cache.pop('contact', None)
+        contact = self.phase == 'contact'
+        tasks = self._tasks_for(self.phase)
+        self._feed_admittance(t, f_meas)
+        band_ok = True
+        if cfg.impact_band:
+            s = float(-self._n @ st.p)
+            band_ok = cfg.impact_band[0] <= s <= cfg.impact_band[1]
+        prob = assemble_problem(self.layout, st, self.model.limits, cfg.dt, tasks, self._reg,
+                                self._imp, cfg.formulation, contact, f_meas, band_ok, self._K)
+        res = self.solver.solve(prob)
+        if not res.ok:
+            self.counters['qp_failures'] += 1
+            out = self._fallback(t, st, f'qp:{res.status}', t_start, res.status)
+            out.margins = {}
+            out.solve_time_s = res.solve_time_s
+            out.iterations = res.iterations
+            return out
+
+        ddq, dq_jump, lam = self.layout.split(res.x)
+        f_qp = self._K @ lam
+        if cfg.formulation == 'generic':
+            f_cmd = f_meas if contact else np.zeros(3)
+        else:
+            f_cmd = f_qp
+        tau = st.M @ ddq + st.N - st.J.T @ f_cmd
+        tau, clipped = self._clip(tau)
+        self._f_qp = f_qp
+        v_n = T.approach_velocity(st, self.normal)
+        self._prev = {'v_n': v_n, 'a_n': float(-self.normal @ (st.J @ ddq + st.dJ_dq))}
+        return StepOutput(
+            t=t, ddq=ddq.copy(), tau=tau, status='ok', qp_status=res.status, phase=self.phase,
+            formulation=cfg.formulation, task_set=cfg.task_set,
+            predicted_dq_jump=dq_jump.copy(),
+            predicted_dtau=st.M @ dq_jump / cfg.impact_duration_s, f_qp=f_qp,
+            f_measured=f_meas, normal_velocity=v_n, margins=prob.margins(res.x),
+            solve_time_s=res.solve_time_s, step_time_s=time.perf_counter() - t_start,
+            iterations=res.iterations, tau_clipped=clipped, impact_detected=impact)
+
+    def _clip(self, tau: np.ndarray):
+        lim = self.model.limits.tau_max
+        clipped = bool(np.any(np.abs(tau) > lim * (1 + 1e-9)))
+        if clipped:
+            self.counters['tau_clipped_steps'] += 1
+        return np.clip(tau, -lim, lim), clipped
+
+    def fallback_torque(self, st: Optional[DynamicsState]) -> np.ndarray:
+        """τ = g(q) − D q̇ clipped to the limits; zero when no usable state exists."""
+        if st is None:
+            return np.zeros(self.n)
+        tau = st.g - self.config.fallback_damping * st.dq
+        return np.clip(tau, -self.model.limits.tau_max, self.model.limits.tau_max)
+
+    def _fallback(self, t: float, st: Optional[DynamicsState], reason: str, t_start: float,
+                  qp_status: str = 'not_run') -> StepOutput:
+        self.counters['fallback_steps'] += 1
+        tau = self.fallback_torque(st)
+        ddq = np.zeros(self.n) if st is None else st.M_inv @ (tau - st.N)
+        v_n = 0.0 if st is None else T.approach_velocity(st, self.normal)
+        self._prev = None
+        zeros = np.zeros(self.n)
+        return StepOutput(
+            t=t, ddq=ddq, tau=tau, status='fallback:' + reason, qp_status=qp_status,
+            phase=self.phase, formulation=self.config.formulation,
+            task_set=self.config.task_set, predicted_dq_jump=zeros, predicted_dtau=zeros,
+            f_qp=np.zeros(3), f_measured=np.zeros(3), normal_velocity=v_n, margins={},
+            solve_time_s=0.0, step_time_s=time.perf_counter() - t_start, iterations=0,
+            tau_clipped=False, impact_detected=False)

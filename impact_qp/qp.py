@@ -1,0 +1,200 @@
+"""Assembly of the generic QP (10) and the impact-aware QP (23), and their proxsuite solver.
+
+Both formulations share one decision vector and one row layout (see :mod:`impact_qp.layout`):
+rows a formulation does not use get infinite bounds, so proxsuite is initialised once, then only
+updated and warm-started (explicitly: its default initial guess is not a warm start).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import List, Optional, Sequence
+
+import numpy as np
+import proxsuite
+
+from impact_qp import constraints as cons
+from impact_qp.errors import ConfigurationError
+from impact_qp.impact_model import impulse_map, jump_matrix_eq22
+from impact_qp.layout import INF, Layout
+from impact_qp.robot_model import DynamicsState, JointLimits
+from impact_qp.tasks import Regularization, Task
+
+FORMULATIONS = ('generic', 'impact-aware')
+
+
+@dataclasses.dataclass
+class ImpactParameters:
+    """Parameters of the impact model and of the constraints built on it."""
+
+    normal: np.ndarray                  # outward surface normal n (unit)
+    restitution_max: float = 0.8        # c̄, upper bound of the restitution interval
+    impact_duration: float = 0.005      # δt [s]
+    dtau_max: Optional[np.ndarray] = None   # impulsive torque bounds |δτ| ≤ δτ_max [Nm]
+    mu: float = 0.7                     # friction coefficient of the cone
+    n_generators: int = 4               # N_c
+    jump_model: str = 'paper'           # see impact_model.JUMP_MODELS
+    literal_eq16_17: bool = False       # the paper's printed (16)-(17)
+
+
+@dataclasses.dataclass
+class QPProblem:
+    """One QP in proxsuite's form, with the named rows it came from (for margins)."""
+
+    H: np.ndarray
+    g: np.ndarray
+    A: np.ndarray
+    b: np.ndarray
+    C: np.ndarray
+    l: np.ndarray
+    u: np.ndarray
+    inequalities: List[cons.Rows]
+    equalities: List[cons.Equality]
+
+    def margins(self, x: np.ndarray) -> dict:
+        """Smallest slack per constraint group (inf when inactive) and equality residuals."""
+        y = self.C @ x
+        slack = np.minimum(np.where(self.l > -INF, y - self.l, np.inf),
+                           np.where(self.u < INF, self.u - y, np.inf))
+        out, start = {}, 0
+        for rows in self.inequalities:
+            stop = start + rows.C.shape[0]
+            out[rows.name] = float(np.min(slack[start:stop])) if stop > start else np.inf
+            start = stop
+        for eq in self.equalities:
+            out[eq.name + '_residual'] = eq.residual(x)
+        return out
+
+
+def assemble_problem(layout: Layout, st: DynamicsState, lim: JointLimits, dt: float,
+                     tasks: Sequence[Task], reg: Regularization, imp: ImpactParameters,
+                     formulation: str, contact_active: bool, f_measured: np.ndarray,
+                     impact_constraints_active: bool = True,
+                     K: Optional[np.ndarray] = None) -> QPProblem:
+    """Build H, g, A, b, C, l, u for the generic (10) or the impact-aware (23) QP.
+
+    Row order is fixed: (7), (8), torque ((9) or (21)), (16), (17), (20), λ ≥ 0; equality (22).
+    Generic: (9) with the measured force, (16)/(17)/(20) inactive; (22) still predicts δq̇.
+    Impact-aware: (21) with K λ; (16)/(17)/(20) active unless ``impact_constraints_active`` is
+    false (the paper's "remove these constraints when far from contact").
+    """
+    if formulation not in FORMULATIONS:
+        raise ConfigurationError(f'formulation {formulation!r} unknown; choose {FORMULATIONS}')
+    if K is None:
+        K = cons.friction_cone_generators(imp.normal, imp.mu, imp.n_generators)
+    G = impulse_map(st.J, st.M_inv, imp.normal, imp.restitution_max, imp.jump_model)
+    B = jump_matrix_eq22(st.J, st.M_inv, imp.normal, imp.restitution_max, imp.jump_model, G)
+    dtau_max = np.asarray(imp.dtau_max, dtype=float)
+    generic = formulation == 'generic'
+    eq16 = cons.position_limits_under_jump_eq16(layout, st, lim, dt, imp.literal_eq16_17)
+    eq17 = cons.velocity_limits_under_jump_eq17(layout, st, lim, dt, imp.literal_eq16_17)
+    eq20 = cons.impulsive_torque_limits_eq20(layout, st, imp.normal, imp.restitution_max,
+                                             imp.impact_duration, dt, -dtau_max, dtau_max,
+                                             imp.jump_model, G)
+    if generic or not impact_constraints_active:
+        eq16, eq17, eq20 = eq16.deactivated(), eq17.deactivated(), eq20.deactivated()
+    torque = (cons.torque_limits_eq9(layout, st, lim, f_measured if contact_active
+                                     else np.zeros(3)) if generic
+              else cons.torque_limits_eq21(layout, st, lim, K))
+    ineq = [cons.joint_position_limits_eq7(layout, st, lim, dt),
+            cons.joint_velocity_limits_eq8(layout, st, lim, dt),
+            torque, eq16, eq17, eq20,
+            cons.friction_cone_weights(layout, contact_active)]
+    eqs = [cons.jump_prediction_eq22(layout, st, B, dt)]
+
+    # Objective: sum_i w_i ||A_i x - b_i||^2 + x'Qx + sum_j w_j g_j'x, as 1/2 x'Hx + g'x.
+    H = np.diag(2.0 * reg.diagonal(layout))
+    g = np.zeros(layout.size)
+    for task in tasks:
+        if task.weight == 0.0:
+            continue
+        ls = task.least_squares(layout, st)
+        if ls is not None:
+            A_t, b_t = ls
+            H += 2.0 * task.weight * A_t.T @ A_t
+            g -= 2.0 * task.weight * A_t.T @ b_t
+        lin = task.linear(layout, st)
+        if lin is not None:
+            g += task.weight * lin
+    return QPProblem(H=H, g=g, A=np.vstack([e.A for e in eqs]),
+                     b=np.concatenate([e.b for e in eqs]),
+                     C=np.vstack([r.C for r in ineq]), l=np.concatenate([r.lb for r in ineq]),
+                     u=np.concatenate([r.ub for r in ineq]), inequalities=ineq, equalities=eqs)
+
+
+@dataclasses.dataclass
+class SolveResult:
+    """Outcome of one solve: ``ok`` only if proxsuite says solved and the rows hold."""
+
+    ok: bool
+    status: str
+    x: Optional[np.ndarray]
+    iterations: int
+    solve_time_s: float
+    max_violation: float
+
+
+class ProxQPSolver:
+    """proxsuite dense QP of fixed size: ``init`` once, then ``update`` + warm start."""
+
+    def __init__(self, n_x: int, n_eq: int, n_in: int, eps_abs: float = 1e-9,
+                 max_iter: int = 200, check_tolerance: float = 1e-6) -> None:
+        self.dims = (n_x, n_eq, n_in)
+        self.eps_abs = eps_abs
+        self.max_iter = max_iter
+        self.check_tolerance = check_tolerance
+        self._qp = None
+        self.solves = 0
+
+    def _new_qp(self):
+        qp = proxsuite.proxqp.dense.QP(*self.dims)
+        qp.settings.eps_abs = self.eps_abs
+        qp.settings.eps_rel = 0.0
+        qp.settings.max_iter = self.max_iter
+        qp.settings.max_iter_in = self.max_iter
+        qp.settings.verbose = False
+        return qp
+
+    def reset(self) -> None:
+        """Forget the warm start (after a failure, the next solve starts cold)."""
+        self._qp = None
+
+    def solve(self, prob: QPProblem) -> SolveResult:
+        t0 = time.perf_counter()
+        if prob.H.shape[0] != self.dims[0] or prob.C.shape[0] != self.dims[2]:
+            raise ConfigurationError(f'QP dimensions changed: expected {self.dims}, got '
+                                     f'{(prob.H.shape[0], prob.A.shape[0], prob.C.shape[0])}')
+        if self._qp is None:
+            self._qp = self._new_qp()
+            self._qp.init(prob.H, prob.g, prob.A, prob.b, prob.C, prob.l, prob.u)
+            self._qp.settings.initial_guess = (
+                proxsuite.proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS)
+        else:
+            self._qp.settings.initial_guess = (
+                proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT)
+            self._qp.update(prob.H, prob.g, prob.A, prob.b, prob.C, prob.l, prob.u)
+        self._qp.solve()
+        res = self._qp.results
+        status = res.info.status
+        x = np.array(res.x, dtype=float)
+        elapsed = time.perf_counter() - t0
+        self.solves += 1
+        solved = status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+        violation = _max_violation(prob, x) if np.all(np.isfinite(x)) else np.inf
+        ok = bool(solved and violation <= self.check_tolerance)
+        name = str(status).split('.')[-1]
+        if solved and not ok:
+            name = 'PROXQP_SOLVED_BUT_VIOLATED'
+        if not ok:
+            self.reset()
+        return SolveResult(ok=ok, status=name, x=x if ok else None,
+                           iterations=int(res.info.iter), solve_time_s=elapsed,
+                           max_violation=float(violation))
+
+
+def _max_violation(prob: QPProblem, x: np.ndarray) -> float:
+    y = prob.C @ x
+    v_in = np.max(np.concatenate([prob.l - y, y - prob.u, [0.0]]))
+    v_eq = np.max(np.abs(prob.A @ x - prob.b)) if prob.b.size else 0.0
+    return float(max(v_in, v_eq))

@@ -1,0 +1,258 @@
+"""Tasks of the QP objective, each a weighted least-squares or linear term on x.
+
+A least-squares task yields (A, b): its cost is w ‖A x − b‖² (the ‖e_f‖² of (10)). A linear task
+yields g: its cost is w gᵀ x (the "add −v̇_n" of Sec. V). Accelerations follow the usual
+PD form; all quantities are in world axes (the Jacobians are LOCAL_WORLD_ALIGNED).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional, Sequence
+
+import numpy as np
+import pinocchio as pin
+
+from impact_qp.constraints import tangent_basis
+from impact_qp.errors import ConfigurationError
+from impact_qp.impact_model import unit_normal
+from impact_qp.layout import Layout
+from impact_qp.robot_model import DynamicsState
+
+
+class Task:
+    """Base class: ``weight`` and either :meth:`least_squares` or :meth:`linear`."""
+
+    name = 'task'
+
+    def __init__(self, weight: float) -> None:
+        if not np.isfinite(weight) or weight < 0:
+            raise ConfigurationError(f'{self.name}: weight must be finite and >= 0, got {weight}')
+        self.weight = float(weight)
+
+    def least_squares(self, layout: Layout, st: DynamicsState):
+        """(A, b) of the cost w ‖A x − b‖², or None."""
+        return None
+
+    def linear(self, layout: Layout, st: DynamicsState) -> Optional[np.ndarray]:
+        """g of the cost w gᵀ x, or None."""
+        return None
+
+    def error(self, st: DynamicsState) -> np.ndarray:
+        """Task-space error for reporting (empty when not meaningful)."""
+        return np.zeros(0)
+
+
+class OrientationTask(Task):
+    """3-DoF orientation of the contact frame: ω̇ = kp log(R* Rᵀ) − kd ω."""
+
+    name = 'orientation'
+
+    def __init__(self, weight: float, kp: float, kd: float,
+                 R_desired: Optional[np.ndarray] = None) -> None:
+        super().__init__(weight)
+        self.kp, self.kd = float(kp), float(kd)
+        self.R_desired = None if R_desired is None else np.asarray(R_desired, dtype=float)
+
+    def error(self, st: DynamicsState) -> np.ndarray:
+        R_des = st.R if self.R_desired is None else self.R_desired
+        return pin.log3(R_des @ st.R.T)
+
+    def least_squares(self, layout, st):
+        A = layout.zeros(3)
+        A[:, layout.ddq] = st.J_ang
+        b = self.kp * self.error(st) - self.kd * st.omega - st.dJ_ang_dq
+        return A, b
+
+
+class PlaneTranslationTask(Task):
+    """Translation of the contact point along chosen world axes (e.g. the 2 tangent axes).
+
+    S (k×3) selects the axes: S (J q̈ + J̇ q̇) = S (kp (p* − p) − kd ṗ).
+    """
+
+    name = 'plane'
+
+    def __init__(self, weight: float, kp: float, kd: float, axes: np.ndarray,
+                 p_desired: Optional[np.ndarray] = None) -> None:
+        super().__init__(weight)
+        self.kp, self.kd = float(kp), float(kd)
+        self.S = np.atleast_2d(np.asarray(axes, dtype=float))
+        if self.S.shape[1] != 3:
+            raise ConfigurationError(f'plane task axes must be k×3, got {self.S.shape}')
+        self.p_desired = None if p_desired is None else np.asarray(p_desired, dtype=float)
+
+    def error(self, st):
+        p_des = st.p if self.p_desired is None else self.p_desired
+        return self.S @ (p_des - st.p)
+
+    def least_squares(self, layout, st):
+        A = layout.zeros(self.S.shape[0])
+        A[:, layout.ddq] = self.S @ st.J
+        b = self.kp * self.error(st) - self.S @ (self.kd * st.v + st.dJ_dq)
+        return A, b
+
+
+def tangent_axes(n) -> np.ndarray:
+    """Two unit world axes spanning the plane orthogonal to n (2×3)."""
+    return np.vstack(tangent_basis(n))
+
+
+def approach_velocity(st: DynamicsState, n) -> float:
+    """v_n = −nᵀ ṗ: contact-point speed towards the surface (positive approaching) [m/s]."""
+    return float(-unit_normal(n) @ st.v)
+
+
+class NormalVelocityTask(Task):
+    """Track a desired approach velocity v* along −n: v̇_n = kv (v* − v_n)."""
+
+    name = 'normal_velocity'
+
+    def __init__(self, weight: float, n, v_desired: float, kv: float) -> None:
+        super().__init__(weight)
+        self.n = unit_normal(n)
+        self.v_desired, self.kv = float(v_desired), float(kv)
+
+    def least_squares(self, layout, st):
+        d = -self.n
+        A = layout.zeros(1)
+        A[0, layout.ddq] = d @ st.J
+        b = np.array([self.kv * (self.v_desired - approach_velocity(st, self.n))
+                      - d @ st.dJ_dq])
+        return A, b
+
+
+class MaximizeNormalVelocityTask(Task):
+    """Sec. V: maximise the approach velocity by adding −w v̇_n to the objective (linear)."""
+
+    name = 'max_normal_velocity'
+
+    def __init__(self, weight: float, n) -> None:
+        super().__init__(weight)
+        self.n = unit_normal(n)
+
+    def linear(self, layout, st):
+        g = np.zeros(layout.size)
+        g[layout.ddq] = -(-self.n @ st.J)
+        return g
+
+
+class ImpulseMaximizationTask(Task):
+    """(24): maximise the normal momentum P = M_eq v_n by adding −ḟ_P to the objective.
+
+    Only the q̈ part P_P = v_n M_eq² J_vn enters (C_P does not depend on x), with
+    J_vn = −nᵀ J and M_eq = (J_vn M⁻¹ J_vnᵀ)⁻¹ the scalar equivalent mass along n. Departure
+    from the paper: P_P vanishes at rest, so v_n is floored at ``v_floor`` (m/s) to start the
+    motion; set it to 0 for the literal gradient.
+    """
+
+    name = 'impulse'
+
+    def __init__(self, weight: float, n, v_floor: float = 0.05) -> None:
+        super().__init__(weight)
+        self.n = unit_normal(n)
+        self.v_floor = float(v_floor)
+
+    def linear(self, layout, st):
+        J_vn = -self.n @ st.J
+        m_eq = 1.0 / float(J_vn @ st.M_inv @ J_vn)
+        v_n = max(approach_velocity(st, self.n), self.v_floor)
+        g = np.zeros(layout.size)
+        g[layout.ddq] = -(v_n * m_eq ** 2) * J_vn
+        return g
+
+
+class ContactForceTask(Task):
+    """Sec. IV-C: ‖K λ − f*‖², letting the QP infer f_QP = K λ compatible with the rest."""
+
+    name = 'force'
+
+    def __init__(self, weight: float, K: np.ndarray, f_desired: np.ndarray) -> None:
+        super().__init__(weight)
+        self.K = np.asarray(K, dtype=float)
+        self.f_desired = np.asarray(f_desired, dtype=float)
+
+    def least_squares(self, layout, st):
+        A = layout.zeros(3)
+        A[:, layout.lam] = self.K
+        return A, self.f_desired.copy()
+
+
+class AdmittanceTask(Task):
+    """Sec. IV-C admittance: e_f = f − f_QP along n sets the approach velocity set point.
+
+    v* = k_f (f_QP,n − f_n) + k_i ∫(f_QP,n − f_n) dt, clamped to ±v_max, then v̇_n = kv (v* − v_n).
+    f_n = nᵀ f is the measured normal force on the robot (positive when pushed). The integral
+    runs only while ``contact_gate`` is true and is clamped (anti-windup).
+    """
+
+    name = 'admittance'
+
+    def __init__(self, weight: float, n, kv: float, k_f: float, k_i: float,
+                 v_max: float = 0.05) -> None:
+        super().__init__(weight)
+        self.n = unit_normal(n)
+        self.kv, self.k_f, self.k_i, self.v_max = float(kv), float(k_f), float(k_i), float(v_max)
+        self.f_measured = np.zeros(3)
+        self.f_target = np.zeros(3)
+        self.integral = 0.0
+        self.contact_gate = False
+
+    def update_force(self, f_measured: np.ndarray, f_target: np.ndarray, dt: float,
+                     contact_gate: bool) -> None:
+        """Feed the measured force and the set point f_QP inferred at the previous step."""
+        self.f_measured = np.asarray(f_measured, dtype=float)
+        self.f_target = np.asarray(f_target, dtype=float)
+        self.contact_gate = bool(contact_gate)
+        if self.contact_gate and self.k_i > 0:
+            err = float(self.n @ (self.f_target - self.f_measured))
+            self.integral += err * dt
+            lim = self.v_max / self.k_i
+            self.integral = float(np.clip(self.integral, -lim, lim))
+
+    def velocity_setpoint(self) -> float:
+        err = float(self.n @ (self.f_target - self.f_measured))
+        v = self.k_f * err + self.k_i * self.integral
+        return float(np.clip(v, -self.v_max, self.v_max))
+
+    def least_squares(self, layout, st):
+        d = -self.n
+        A = layout.zeros(1)
+        A[0, layout.ddq] = d @ st.J
+        b = np.array([self.kv * (self.velocity_setpoint() - approach_velocity(st, self.n))
+                      - d @ st.dJ_dq])
+        return A, b
+
+
+class PostureTask(Task):
+    """Joint posture / damping regularisation: q̈ = kp (q* − q) − kd q̇ (kp = 0: damping)."""
+
+    name = 'posture'
+
+    def __init__(self, weight: float, kp: float, kd: float,
+                 q_desired: Optional[Sequence[float]] = None) -> None:
+        super().__init__(weight)
+        self.kp, self.kd = float(kp), float(kd)
+        self.q_desired = None if q_desired is None else np.asarray(q_desired, dtype=float)
+
+    def least_squares(self, layout, st):
+        q_des = st.q if self.q_desired is None else self.q_desired
+        A = layout.zeros(layout.n)
+        A[:, layout.ddq] = np.eye(layout.n)
+        return A, self.kp * (q_des - st.q) - self.kd * st.dq
+
+
+@dataclasses.dataclass
+class Regularization:
+    """Diagonal x ᵀ Q x of (10)/(23): small weights on q̈, δq̇ and λ."""
+
+    ddq: float = 1e-4
+    dq_jump: float = 1e-6
+    lam: float = 1e-6
+
+    def diagonal(self, layout: Layout) -> np.ndarray:
+        q = np.zeros(layout.size)
+        q[layout.ddq] = self.ddq
+        q[layout.dq_jump] = self.dq_jump
+        q[layout.lam] = self.lam
+        return q
