@@ -1,0 +1,181 @@
+"""QP solutions checked against the physics they encode, evaluated independently of assembly.
+
+Nothing here reuses the constraint rows: each limit is recomputed from its meaning (next-step
+position and velocity, torque of (1), the impulse of a rigid point impact).
+"""
+
+import numpy as np
+import pytest
+
+from impact_qp.config import ControllerConfig
+from impact_qp.constraints import friction_cone_generators
+from impact_qp.controller import ImpactController
+from impact_qp.impact_model import max_normal_velocity_closed_form
+
+TOL = 1e-6
+DT = 0.005
+DELTA_T = 0.005
+C_MAX = 0.8
+
+
+def make(robot, formulation, contact=False, **kw):
+    cfg = ControllerConfig(robot=robot, formulation=formulation,
+                           contact_tasks=(['orientation', 'plane', 'admittance', 'force']
+                                          if contact else []), **kw)
+    return ImpactController(cfg)
+
+
+def independent_violations(ctl, q, dq, out, f_meas, contact):
+    """Largest violation of every constraint of the formulation, from first principles."""
+    m, cfg = ctl.model, ctl.config
+    lim = m.limits
+    st = m.update(q, dq)
+    ddq, jump = out.ddq, out.predicted_dq_jump
+    viol = {}
+
+    def box(name, value, lo, hi):
+        viol[name] = max(0.0, float(np.max(lo - value)), float(np.max(value - hi)))
+
+    box('(7) position', q + dq * DT + ddq * DT ** 2, lim.q_min, lim.q_max)
+    box('(8) velocity', dq + ddq * DT, -lim.dq_max, lim.dq_max)
+    n = np.asarray(cfg.wall_normal) / np.linalg.norm(cfg.wall_normal)
+    K = friction_cone_generators(n, cfg.friction_mu, cfg.friction_generators)
+    if cfg.formulation == 'generic':
+        tau = st.M @ ddq + st.N - st.J.T @ (f_meas if contact else np.zeros(3))
+        box('(9) torque', tau, -lim.tau_max, lim.tau_max)
+    else:
+        # f_QP must lie in the friction cone: n·f ≥ 0 and |f_t| ≤ μ n·f (inscribed cone).
+        f = out.f_qp
+        f_n = n @ f
+        viol['cone'] = max(0.0, -f_n, np.linalg.norm(f - f_n * n) - cfg.friction_mu * f_n)
+        if not contact:
+            viol['lambda=0 in free motion'] = float(np.linalg.norm(f))
+        tau = st.M @ ddq + st.N - st.J.T @ f
+        box('(21) torque', tau, -lim.tau_max, lim.tau_max)
+        box('(20) impulsive torque', st.M @ jump / DELTA_T, -ctl.dtau_max, ctl.dtau_max)
+        dq_post = dq + ddq * DT + jump
+        box('(17) velocity after jump', dq_post, -lim.dq_max, lim.dq_max)
+        box('(16) position after jump', q + dq * DT + dq_post * DT, lim.q_min, lim.q_max)
+    # (22) rigid point impact: M δq̇ = Jᵀ Π for some impulse Π, and J δq̇ = −(1+c) P_n J q̇⁻.
+    dq_minus = dq + ddq * DT
+    impulse = np.linalg.lstsq(st.J.T, st.M @ jump, rcond=None)[0]
+    viol['(22) impulse in range of Jᵀ'] = float(np.max(np.abs(st.M @ jump - st.J.T @ impulse)))
+    viol['(22) contact velocity jump'] = float(np.max(np.abs(
+        st.J @ jump + (1 + C_MAX) * np.outer(n, n) @ st.J @ dq_minus)))
+    return viol
+
+
+@pytest.mark.parametrize('robot', ['ur5', 'panda'])
+def test_every_solution_satisfies_every_constraint(robot):
+    rng = np.random.default_rng(11)
+    solved, worst, worst_name = 0, 0.0, ''
+    ctls = {(f, c): make(robot, f, c) for f in ('generic', 'impact-aware') for c in (False, True)}
+    trials = 0
+    while solved < 1000 and trials < 3000:
+        trials += 1
+        key = list(ctls)[trials % 4]
+        ctl = ctls[key]
+        m = ctl.model
+        lo, hi = np.maximum(m.limits.q_min, -np.pi), np.minimum(m.limits.q_max, np.pi)
+        q = lo + (hi - lo) * rng.uniform(0.1, 0.9, m.n)
+        dq = rng.uniform(-0.2, 0.2, m.n) * m.limits.dq_max
+        normal = rng.normal(size=3)
+        ctl.configure(wall_normal=list(normal / np.linalg.norm(normal)))
+        ctl.reset()
+        contact = key[1]
+        f_meas = normal / np.linalg.norm(normal) * rng.uniform(20, 80) if contact else np.zeros(3)
+        out = ctl.step(0.0, q, dq, f_meas)
+        if not out.ok:
+            continue
+        solved += 1
+        for name, v in independent_violations(ctl, q, dq, out, f_meas, contact).items():
+            if v > worst:
+                worst, worst_name = v, name
+    assert solved >= 1000, f'only {solved} feasible states out of {trials}'
+    assert worst <= TOL, f'worst violation {worst:.3g} in {worst_name}'
+
+
+def approaching_state(ctl, v):
+    """UR5 at its start configuration moving towards the wall (−n) at v m/s."""
+    q = ctl.model.neutral()
+    st = ctl.model.update(q, np.zeros(ctl.n))
+    return q, np.linalg.pinv(st.J) @ (-ctl.normal * v)
+
+
+def test_generic_breaks_impulsive_bounds_where_impact_aware_keeps_them():
+    results = {}
+    for form in ('generic', 'impact-aware'):
+        ctl = make('ur5', form)
+        q, dq = approaching_state(ctl, 0.18)
+        out = ctl.step(0.0, q, dq)
+        assert out.ok
+        results[form] = np.max(np.abs(out.predicted_dtau) / ctl.dtau_max)
+    assert results['generic'] > 1.2, results
+    assert results['impact-aware'] <= 1.0 + 1e-6, results
+
+
+def admitted_normal_velocity(bound):
+    """Largest next-step approach velocity the QP picks under |δτ| ≤ bound, and the closed form.
+
+    The arm starts just below the closed-form limit v* (evaluated at its configuration), so one
+    step of "maximise v_n" is enough to reach whatever the QP admits.
+    """
+    ctl = make('ur5', 'impact-aware', impulsive_torque_max=[bound])
+    q = ctl.model.neutral()
+    st = ctl.model.update(q, np.zeros(ctl.n))
+    v_star = max_normal_velocity_closed_form(st.J, st.M_inv, ctl.normal, C_MAX, DELTA_T,
+                                             ctl.dtau_max)
+    q, dq = approaching_state(ctl, 0.97 * v_star)
+    out = ctl.step(0.0, q, dq)
+    assert out.ok, out.status
+    st = ctl.model.update(q, dq)
+    return float(-ctl.normal @ st.J @ (dq + out.ddq * DT)), v_star
+
+
+def test_largest_admitted_normal_velocity_matches_closed_form_and_scales_linearly():
+    bounds = [50.0, 100.0, 200.0]
+    admitted = []
+    for bound in bounds:
+        v_qp, v_star = admitted_normal_velocity(bound)
+        assert abs(v_qp - v_star) / v_star <= 0.02, (bound, v_qp, v_star)
+        admitted.append(v_qp)
+    per_newton_metre = np.array(admitted) / np.array(bounds)
+    assert np.ptp(per_newton_metre) / per_newton_metre.mean() <= 0.02, per_newton_metre
+
+
+def test_infeasible_state_gives_bounded_fallback_then_recovers():
+    ctl = make('ur5', 'impact-aware', solver_max_iter=50)
+    q = ctl.model.neutral()
+    dq = 1.5 * ctl.model.limits.dq_max          # beyond the velocity limits: (8) infeasible
+    out = ctl.step(0.0, q, dq)
+    assert not out.ok and out.status.startswith('fallback:qp')
+    assert np.all(np.isfinite(out.tau)) and np.all(np.abs(out.tau) <= ctl.model.limits.tau_max)
+    assert out.iterations <= 50
+    assert ctl.counters['qp_failures'] == 1
+    out = ctl.step(0.005, q, np.zeros(ctl.n))
+    assert out.ok
+
+
+@pytest.mark.parametrize('bad', [np.nan, np.inf])
+def test_non_finite_state_is_reported_not_raised(bad):
+    ctl = make('ur5', 'impact-aware')
+    q = ctl.model.neutral()
+    q[2] = bad
+    out = ctl.step(0.0, q, np.zeros(ctl.n))
+    assert out.status.startswith('fallback:bad_input')
+    assert np.all(np.isfinite(out.tau)) and np.all(np.isfinite(out.ddq))
+    out = ctl.step(0.0, ctl.model.neutral()[:5], np.zeros(ctl.n))
+    assert 'must have 6 values' in out.status
+
+
+def test_live_reconfiguration_is_validated_and_atomic():
+    ctl = make('ur5', 'impact-aware')
+    with pytest.raises(ValueError, match=r'\[0.0, 1.0\]'):
+        ctl.configure(restitution_max=1.5)
+    with pytest.raises(ValueError, match='cannot change'):
+        ctl.configure(robot='panda')
+    with pytest.raises(ValueError, match='1 or 6 values'):
+        ctl.configure(impulsive_torque_max=[1.0, 2.0])
+    assert ctl.config.impulsive_torque_max == [200.0]
+    ctl.configure(desired_force=80, formulation='generic')   # int for a double: accepted
+    assert ctl.config.desired_force == 80.0 and ctl.config.formulation == 'generic'
