@@ -1,0 +1,284 @@
+"""ROS 2 node ``impact_qp_controller``: joint states + wrench in, effort and q̈ commands out.
+
+It runs one :class:`impact_qp.controller.ImpactController` step per received joint state
+(lockstep with the simulation bridge), translating messages only. Joints are matched by name.
+Bad input never crashes the node nor reaches the command: it is counted, logged (rate-limited)
+and answered with the bounded fallback torque. A wall-clock watchdog commands the fallback while
+the state is stale (e.g. the bridge died) and the node resumes when states return.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from typing import Dict, List, Optional
+
+import numpy as np
+import rclpy
+from geometry_msgs.msg import WrenchStamped
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
+
+from impact_qp.config import CONTROLLER_PARAMS, ControllerConfig
+from impact_qp.controller import ImpactController, StepOutput
+from impact_qp.errors import ConfigurationError, ImpactQPError
+from impact_qp.nodes.params import declare_all, install_callbacks
+
+NODE_NAME = 'impact_qp_controller'
+EFFORT_TOPIC = '/effort_controller/commands'
+ACCEL_TOPIC = '/acceleration_controller/commands'
+STATUS_TOPIC = '~/status'
+WRENCH_TOPIC = '/force_torque_sensor_broadcaster/wrench'
+ACCEPTED_WRENCH_FRAMES = ('world', 'base_link', 'base', '')
+
+
+def _stamp_s(stamp) -> float:
+    return float(stamp.sec) + 1e-9 * float(stamp.nanosec)
+
+
+class ControllerNode(Node):
+    """Thin ROS wrapper of the impact-aware controller."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        values = declare_all(self, CONTROLLER_PARAMS)
+        self.core = ImpactController(ControllerConfig(**values))
+        names = values['joints'] or self.core.model.joint_names
+        if sorted(names) != sorted(self.core.model.joint_names):
+            raise ConfigurationError(
+                f'joints {names} must be a permutation of the model joints '
+                f'{self.core.model.joint_names}')
+        self.joint_names: List[str] = list(names)
+        self._model_index = [self.core.model.joint_names.index(j) for j in self.joint_names]
+        install_callbacks(self, CONTROLLER_PARAMS, lambda changes: self.core.configure(**changes))
+
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self.effort_pub = self.create_publisher(Float64MultiArray, EFFORT_TOPIC, qos)
+        self.accel_pub = self.create_publisher(Float64MultiArray, ACCEL_TOPIC, qos)
+        self.status_pub = self.create_publisher(String, STATUS_TOPIC, qos)
+        self.create_subscription(JointState, '/joint_states', self.on_joint_state, qos)
+        self.create_subscription(WrenchStamped, WRENCH_TOPIC, self.on_wrench, qos)
+        self.watchdog = self.create_timer(0.05, self.on_watchdog)
+
+        self.force = np.zeros(3)
+        self.force_stamp = -math.inf
+        self.last_state_stamp = -math.inf
+        self.last_state_wall = time.monotonic()
+        self.last_q: Optional[np.ndarray] = None
+        self.stale = False
+        self.counters: Dict[str, int] = {
+            'states': 0, 'bad_state': 0, 'bad_wrench': 0, 'stamp_backwards': 0,
+            'stale_commands': 0, 'unknown_joint_names': 0}
+        self.step_times: List[float] = []
+        self.max_torque_ratio = 0.0
+        self._last_log: Dict[str, float] = {}
+        self.get_logger().info(
+            f'{NODE_NAME}: {self.core.model.spec.name}, {self.core.config.formulation} QP, '
+            f'task set {self.core.config.task_set}, joints {self.joint_names}')
+
+    # --------------------------------------------------------------- helpers
+    def warn_limited(self, key: str, message: str, period_s: float = 2.0) -> None:
+        """One log line per key and period, whatever the message rate."""
+        now = time.monotonic()
+        if now - self._last_log.get(key, -math.inf) >= period_s:
+            self._last_log[key] = now
+            self.get_logger().warning(message)
+
+    def _array(self, values: np.ndarray, label: str) -> Float64MultiArray:
+        msg = Float64MultiArray()
+        msg.layout.dim = [MultiArrayDimension(label=label, size=len(values), stride=len(values))]
+        msg.data = [float(v) for v in values]
+        return msg
+
+    def publish_command(self, tau_model: np.ndarray, ddq_model: np.ndarray) -> None:
+        """Publish in the `joints` order; never a non-finite value."""
+        tau = np.asarray(tau_model, dtype=float)[self._model_index]
+        ddq = np.asarray(ddq_model, dtype=float)[self._model_index]
+        if not (np.all(np.isfinite(tau)) and np.all(np.isfinite(ddq))):
+            tau = np.zeros_like(tau)
+            ddq = np.zeros_like(ddq)
+            self.warn_limited('nan_out', 'non-finite command replaced by zero torque')
+        lim = self.core.model.limits.tau_max[self._model_index]
+        self.max_torque_ratio = max(self.max_torque_ratio, float(np.max(np.abs(tau) / lim)))
+        self.effort_pub.publish(self._array(tau, 'joints'))
+        self.accel_pub.publish(self._array(ddq, 'joints'))
+
+    def publish_fallback(self, reason: str) -> None:
+        st = None
+        if self.last_q is not None:
+            st = self.core.model.update(self.last_q, np.zeros(self.core.n))
+        tau = self.core.fallback_torque(st)
+        ddq = np.zeros(self.core.n) if st is None else st.M_inv @ (tau - st.N)
+        self.publish_command(tau, ddq)
+        self.status_pub.publish(String(data=json.dumps({
+            'status': 'fallback:' + reason, 'counters': self._all_counters()})))
+
+    def _all_counters(self) -> Dict[str, int]:
+        out = dict(self.counters)
+        out.update(self.core.counters)
+        return out
+
+    # --------------------------------------------------------------- callbacks
+    def on_wrench(self, msg: WrenchStamped) -> None:
+        f = np.array([msg.wrench.force.x, msg.wrench.force.y, msg.wrench.force.z])
+        reason = None
+        if not np.all(np.isfinite(f)):
+            reason = 'non-finite force'
+        elif np.linalg.norm(f) > self.core.config.max_force_magnitude:
+            reason = f'absurd force magnitude {np.linalg.norm(f):.3g} N'
+        elif msg.header.frame_id not in ACCEPTED_WRENCH_FRAMES:
+            reason = (f'frame {msg.header.frame_id!r} is not world-aligned (accepted: '
+                      f'{", ".join(repr(f) for f in ACCEPTED_WRENCH_FRAMES if f)})')
+        if reason:
+            self.counters['bad_wrench'] += 1
+            self.warn_limited('wrench', f'wrench rejected: {reason}; using zero force')
+            self.force = np.zeros(3)
+            return
+        self.force = f
+        self.force_stamp = _stamp_s(msg.header.stamp)
+
+    def _parse_state(self, msg: JointState):
+        """(q, q̇) in model order, or raise ImpactQPError naming the problem."""
+        model_names = self.core.model.joint_names
+        if len(msg.name) != len(msg.position) or len(msg.name) != len(msg.velocity):
+            raise ImpactQPError(f'joint state arrays differ in length: {len(msg.name)} names, '
+                                f'{len(msg.position)} positions, {len(msg.velocity)} velocities')
+        index = {name: i for i, name in enumerate(msg.name)}
+        missing = [j for j in model_names if j not in index]
+        if missing:
+            self.counters['unknown_joint_names'] += 1
+            unknown = [j for j in msg.name if j not in model_names]
+            raise ImpactQPError(f'joint state lacks {missing}' +
+                                (f' (unknown names: {unknown})' if unknown else ''))
+        order = [index[j] for j in model_names]
+        q = np.array([msg.position[i] for i in order], dtype=float)
+        dq = np.array([msg.velocity[i] for i in order], dtype=float)
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(dq))):
+            raise ImpactQPError('joint state is not finite')
+        return q, dq
+
+    def on_joint_state(self, msg: JointState) -> None:
+        self.counters['states'] += 1
+        try:
+            q, dq = self._parse_state(msg)
+        except (ImpactQPError, TypeError, ValueError) as exc:
+            self.counters['bad_state'] += 1
+            self.warn_limited('state', f'joint state rejected: {exc}; commanding fallback')
+            self.publish_fallback('bad_state')
+            return
+        t = _stamp_s(msg.header.stamp)
+        if t < self.last_state_stamp:
+            self.counters['stamp_backwards'] += 1
+            self.warn_limited('stamp', f'joint state stamp went backwards ({t:.6f} s < '
+                              f'{self.last_state_stamp:.6f} s); controller reset')
+            self.core.reset()
+        self.last_state_stamp = t
+        self.last_state_wall = time.monotonic()
+        if self.stale:
+            self.get_logger().info('joint states are back; resuming control')
+            self.stale = False
+        self.last_q = q
+        try:
+            out = self.core.step(t, q, dq, self.force)
+        except Exception as exc:  # the core must not raise; never let the node die on it
+            self.warn_limited('core', f'controller step raised {exc!r}; commanding fallback')
+            self.publish_fallback('exception')
+            return
+        if not out.ok:
+            self.warn_limited('qp', f'step at t={t:.3f} s: {out.status}')
+        self.step_times.append(out.step_time_s)
+        self.publish_command(out.tau, out.ddq)
+        self.status_pub.publish(String(data=json.dumps(self.status_dict(out))))
+
+    def status_dict(self, out: StepOutput) -> dict:
+        """The per-step status message (layout documented in the README)."""
+        idx = self._model_index
+        cfg = self.core.config
+        return {
+            't': out.t, 'status': out.status, 'qp_status': out.qp_status, 'phase': out.phase,
+            'formulation': out.formulation, 'task_set': out.task_set,
+            'joints': self.joint_names,
+            'tau': [float(v) for v in out.tau[idx]],
+            'ddq': [float(v) for v in out.ddq[idx]],
+            'predicted_dq_jump': [float(v) for v in out.predicted_dq_jump[idx]],
+            'predicted_dtau': [float(v) for v in out.predicted_dtau[idx]],
+            'dtau_bound': [float(v) for v in self.core.dtau_max[idx]],
+            'tau_limit': [float(v) for v in self.core.model.limits.tau_max[idx]],
+            'f_qp': [float(v) for v in out.f_qp],
+            'f_measured': [float(v) for v in out.f_measured],
+            'f_desired': float(cfg.desired_force),
+            'normal_velocity': out.normal_velocity,
+            'impact_detected': out.impact_detected,
+            'impacts_detected': self.core.impacts_detected,
+            'margins': {k: (v if math.isfinite(v) else None) for k, v in out.margins.items()},
+            'solve_time_ms': out.solve_time_s * 1e3, 'step_time_ms': out.step_time_s * 1e3,
+            'iterations': out.iterations, 'tau_clipped': out.tau_clipped,
+            'counters': self._all_counters(),
+        }
+
+    def on_watchdog(self) -> None:
+        if self.counters['states'] == 0:
+            return
+        cfg = self.core.config
+        # Wall-clock watchdog: the state is stale after stale_state_periods control periods
+        # (at least 0.25 s of wall time, so a loaded machine in lockstep is not "stale").
+        limit = max(cfg.stale_state_periods * cfg.dt, 0.25)
+        if time.monotonic() - self.last_state_wall > limit:
+            if not self.stale:
+                self.get_logger().warning(
+                    f'no joint state for {limit:.2f} s: commanding the fallback torque')
+                self.stale = True
+            self.counters['stale_commands'] += 1
+            self.publish_fallback('stale_state')
+
+    def report(self) -> dict:
+        times = np.array(self.step_times) * 1e3 if self.step_times else np.zeros(1)
+        return {
+            'node': NODE_NAME, 'formulation': self.core.config.formulation,
+            'task_set': self.core.config.task_set, 'counters': self._all_counters(),
+            'impacts_detected': self.core.impacts_detected,
+            'controller_step_ms': {'p50': float(np.percentile(times, 50)),
+                                   'p99': float(np.percentile(times, 99)),
+                                   'max': float(np.max(times))},
+            'max_torque_ratio': self.max_torque_ratio,
+        }
+
+    def write_report(self) -> None:
+        path = self.core.config.report_path
+        if path:
+            with open(path, 'w') as fh:
+                json.dump(self.report(), fh, indent=1)
+
+
+def main(argv=None) -> int:
+    """Entry point of ``ros2 run impact_qp controller`` and ``impact_qp controller``."""
+    rclpy.init(args=argv)
+    node = None
+    code = 0
+    try:
+        node = ControllerNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ImpactQPError as exc:
+        print(f'{NODE_NAME}: configuration error: {exc}', file=sys.stderr)
+        code = 2
+    finally:
+        if node is not None:
+            try:
+                node.write_report()
+            except OSError as exc:
+                print(f'{NODE_NAME}: cannot write report: {exc}', file=sys.stderr)
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return code
+
+
+if __name__ == '__main__':
+    sys.exit(main())
