@@ -196,6 +196,8 @@ def validate(spec: ParamSpec, value: Any) -> Any:
             raise ConfigurationError(f'{spec.name} must be a list of strings, got {value!r}')
         value = [str(v) for v in value]
         if spec.name.endswith('_tasks'):
+            # [''] is how an empty list is written where the type must be explicit (YAML, -p).
+            value = [v for v in value if v]
             unknown = [v for v in value if v not in TASK_NAMES]
             if unknown:
                 raise ConfigurationError(f'{spec.name}: unknown task(s) {unknown}; known: '

@@ -1,0 +1,29 @@
+# Sec. V and VI-C, Fig. 8: maximise the impulsive momentum (24) under the impact-aware bounds,
+# to deliver an impulse larger than statics allows at the contact configuration. After the
+# impact the arm holds still (normal velocity tracked to zero).
+impact_qp_controller:
+  ros__parameters:
+    robot: ur5
+    control_rate_hz: 200.0
+    task_set: max-impulse
+    formulation: impact-aware
+    approach_tasks: [orientation, plane, impulse, posture]
+    contact_tasks: [orientation, plane, normal_velocity, posture]
+    normal_velocity_desired: 0.0
+    wall_normal: [-1.0, 0.0, 0.0]
+    restitution_max: 0.8
+    impact_duration_s: 0.005
+    friction_mu: 0.7
+    impulsive_torque_max: [200.0]
+    w_impulse: 1.0
+sim_bridge:
+  ros__parameters:
+    robot: ur5
+    control_rate_hz: 200.0
+    physics_rate_hz: 1000.0
+    wall_normal: [-1.0, 0.0, 0.0]
+    wall_distance_min: 0.08
+    wall_distance_max: 0.25
+    restitution: 0.8
+    friction: 0.7
+    impact_duration: 0.005

@@ -1,0 +1,29 @@
+# Sec. VI-B, Fig. 7: the same approach as `feasibility`; on impact detection (measured wrench
+# or velocity jump, never the simulator's ground truth) the admittance task regulates the
+# contact force to f* while orientation and the plane position are held.
+impact_qp_controller:
+  ros__parameters:
+    robot: ur5
+    control_rate_hz: 200.0
+    task_set: stabilization
+    formulation: impact-aware
+    approach_tasks: [orientation, plane, max_normal_velocity, posture]
+    contact_tasks: [orientation, plane, admittance, force, posture]
+    wall_normal: [-1.0, 0.0, 0.0]
+    restitution_max: 0.8
+    impact_duration_s: 0.005
+    friction_mu: 0.7
+    impulsive_torque_max: [200.0]
+    w_normal_velocity: 100.0
+    desired_force: 57.0
+sim_bridge:
+  ros__parameters:
+    robot: ur5
+    control_rate_hz: 200.0
+    physics_rate_hz: 1000.0
+    wall_normal: [-1.0, 0.0, 0.0]
+    wall_distance_min: 0.08
+    wall_distance_max: 0.25
+    restitution: 0.8
+    friction: 0.7
+    impact_duration: 0.005

@@ -1,0 +1,158 @@
+"""The ``impact_qp`` command: experiments, sweeps, plots, bag recovery and the nodes themselves.
+
+Nodes can be started without the ``ros2`` command (a pip install):
+``impact_qp controller --ros-args -p formulation:=generic`` is ``ros2 run impact_qp controller``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import List, Optional
+
+from impact_qp.errors import ImpactQPError
+
+NODE_COMMANDS = {
+    'controller': 'impact_qp.nodes.controller',
+    'sim-bridge': 'sim_bridge.node',
+    'sim_bridge': 'sim_bridge.node',
+    'recorder': 'impact_qp.nodes.recorder',
+}
+
+
+def _add_run_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--scenario', required=True,
+                   choices=['feasibility', 'stabilization', 'max-impulse'])
+    p.add_argument('--mode', default='impact-aware', choices=['generic', 'impact-aware'])
+    p.add_argument('--out', required=True, help='output directory')
+    p.add_argument('--duration', type=float, default=3.0, help='simulated time [s]')
+    p.add_argument('--robot', help='example-robot-data name or URDF path (default: ur5)')
+    p.add_argument('--control-rate', type=float, help='control rate [Hz] (default 200)')
+    p.add_argument('--physics-rate', type=float, help='physics rate [Hz] (default 1000)')
+    p.add_argument('--params-file', help='ROS 2 parameter YAML keyed by node name '
+                   '(impact_qp_controller, sim_bridge)')
+    p.add_argument('-p', '--param', action='append', default=[], metavar='NAME:=VALUE',
+                   help='controller parameter override (repeatable)')
+    p.add_argument('-b', '--bridge-param', action='append', default=[], metavar='NAME:=VALUE',
+                   help='sim_bridge parameter override (repeatable)')
+    p.add_argument('--no-record', action='store_true', help='do not record a bag')
+    p.add_argument('--no-plots', action='store_true', help='do not write plots')
+    p.add_argument('--timeout', type=float, help='wall-clock limit [s]')
+    p.add_argument('--quiet', action='store_true', help='no progress lines')
+
+
+def _param_options(args) -> dict:
+    from impact_qp.experiment import parse_overrides
+    return dict(params_file=args.params_file, controller=parse_overrides(args.param),
+                bridge=parse_overrides(args.bridge_param), duration=args.duration,
+                robot=args.robot, control_rate=args.control_rate,
+                physics_rate=args.physics_rate)
+
+
+def cmd_experiment(args) -> int:
+    from impact_qp.experiment import run_experiment
+    from impact_qp.report import format_summary
+    opts = _param_options(args)
+    summary = run_experiment(args.scenario, args.mode, args.out, record=not args.no_record,
+                             timeout_s=args.timeout, quiet=args.quiet, seed=args.seed,
+                             wall_distance=args.wall_distance, domain_id=args.domain_id,
+                             **opts)
+    if not args.no_record and not args.no_plots:
+        from impact_qp.plot import plot_bag
+        plot_bag(f'{args.out}/bag', f'{args.out}/plots')
+    print(format_summary(summary))
+    print(f'summary: {args.out}/summary.json')
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    from impact_qp.sweep import run_sweep
+    modes = ['generic', 'impact-aware'] if args.mode == 'both' else [args.mode]
+    run_sweep(args.scenario, modes, args.seeds, args.out, jobs=args.jobs,
+              first_seed=args.first_seed, record=args.record, **_param_options(args))
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from impact_qp.plot import plot_bag
+    for path in plot_bag(args.bag, args.out):
+        print(path)
+    return 0
+
+
+def cmd_bag_recover(argv: List[str]) -> int:
+    from impact_qp.bag import main as bag_main
+    return int(bag_main(argv) or 0)
+
+
+def cmd_params_table(args) -> int:
+    from impact_qp.config import CONTROLLER_PARAMS, markdown_table
+    print('| name | node | type | default | range | live | meaning |')
+    print('|---|---|---|---|---|---|---|')
+    for row in markdown_table(CONTROLLER_PARAMS, 'impact_qp_controller'):
+        print(row)
+    try:
+        from sim_bridge.node import bridge_param_specs
+    except ImportError:
+        return 0
+    for row in markdown_table(bridge_param_specs(), 'sim_bridge'):
+        print(row)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog='impact_qp', description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest='command', required=True)
+    p = sub.add_parser('experiment', help='run one scenario end to end')
+    _add_run_options(p)
+    p.add_argument('--seed', type=int, help='seed of the random wall position')
+    p.add_argument('--wall-distance', type=float, help='fixed wall distance [m]')
+    p.add_argument('--domain-id', type=int, help='ROS_DOMAIN_ID (default: random 1-100)')
+    p.set_defaults(func=cmd_experiment)
+    p = sub.add_parser('sweep', help='run a scenario over N wall positions (Monte Carlo)')
+    _add_run_options(p)
+    p.set_defaults(mode='both')
+    for action in p._actions:
+        if action.dest == 'mode':
+            action.choices = ['generic', 'impact-aware', 'both']
+    p.add_argument('--seeds', type=int, default=20)
+    p.add_argument('--first-seed', type=int, default=0)
+    p.add_argument('--jobs', type=int, help='runs at once (default: number of cores)')
+    p.add_argument('--record', action='store_true', help='record a bag per run')
+    p.set_defaults(func=cmd_sweep)
+    p = sub.add_parser('plot', help="plot the paper's figures from a bag")
+    p.add_argument('bag')
+    p.add_argument('--out', required=True)
+    p.set_defaults(func=cmd_plot)
+    p = sub.add_parser('params-table', help='print the parameter table (Markdown)')
+    p.set_defaults(func=cmd_params_table)
+    sub.add_parser('bag-recover', help='recover a bag whose recorder was killed '
+                   '(impact_qp bag-recover BAG)', add_help=False)
+    for name in NODE_COMMANDS:
+        sub.add_parser(name, help=f'run the {name} node (args go to the node, e.g. --ros-args)',
+                       add_help=False)
+    return parser
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in NODE_COMMANDS:
+        import importlib
+        module = importlib.import_module(NODE_COMMANDS[argv[0]])
+        return int(module.main([sys.argv[0]] + argv[1:]) or 0)
+    if argv and argv[0] == 'bag-recover':
+        return cmd_bag_recover(argv[1:])
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ImpactQPError as exc:
+        print(f'impact_qp {args.command}: error: {exc}', file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f'impact_qp {args.command}: interrupted', file=sys.stderr)
+        return 130
+
+
+if __name__ == '__main__':
+    sys.exit(main())
+

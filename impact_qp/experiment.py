@@ -1,0 +1,314 @@
+"""``impact_qp experiment``: bridge, controller and recorder as separate processes over DDS.
+
+The runner writes one merged parameter file, starts the recorder (explicit topic list, so
+nothing published is missed), then the simulation bridge and the controller, each in its own
+process group with its own log. It shows progress from /clock and /sim_bridge/impacts, waits
+for the bridge to finish its ``duration_s``, stops the others with SIGINT (SIGKILL after a grace
+period), and writes ``summary.json`` from the bridge's and the controller's reports and the bag.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence
+
+import yaml
+
+from impact_qp.config import load_param_file
+from impact_qp.errors import ConfigurationError, ImpactQPError
+from impact_qp.paths import config_file
+
+SCENARIOS = {'feasibility': 'feasibility.yaml', 'stabilization': 'stabilization.yaml',
+             'max-impulse': 'max_impulse.yaml'}
+MODES = ('generic', 'impact-aware')
+CONTROLLER = 'impact_qp_controller'
+BRIDGE = 'sim_bridge'
+RECORDER = 'impact_qp_recorder'
+
+RECORDED_TOPICS = (
+    ('/clock', 'rosgraph_msgs/msg/Clock'),
+    ('/joint_states', 'sensor_msgs/msg/JointState'),
+    ('/force_torque_sensor_broadcaster/wrench', 'geometry_msgs/msg/WrenchStamped'),
+    ('/effort_controller/commands', 'std_msgs/msg/Float64MultiArray'),
+    ('/acceleration_controller/commands', 'std_msgs/msg/Float64MultiArray'),
+    ('/impact_qp_controller/status', 'std_msgs/msg/String'),
+    ('/sim_bridge/impacts', 'std_msgs/msg/String'),
+    ('/sim_bridge/status', 'std_msgs/msg/String'),
+)
+
+
+class ExperimentError(ImpactQPError):
+    """A node died, timed out or produced no report; the message says which and why."""
+
+
+def parse_overrides(items: Sequence[str]) -> Dict[str, Any]:
+    """``name:=value`` (ROS style) or ``name=value``; values parsed as YAML."""
+    out = {}
+    for item in items or ():
+        sep = ':=' if ':=' in item else '='
+        if sep not in item:
+            raise ConfigurationError(f'override {item!r} must look like name:=value')
+        name, text = item.split(sep, 1)
+        try:
+            out[name.strip()] = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            raise ConfigurationError(f'override {item!r}: value is not valid YAML: {exc}')
+    return out
+
+
+def build_parameters(scenario: str, mode: str, *, params_file: Optional[str] = None,
+                     controller: Optional[Dict[str, Any]] = None,
+                     bridge: Optional[Dict[str, Any]] = None, seed: Optional[int] = None,
+                     wall_distance: Optional[float] = None, duration: float = 3.0,
+                     robot: Optional[str] = None, control_rate: Optional[float] = None,
+                     physics_rate: Optional[float] = None) -> Dict[str, Dict[str, Any]]:
+    """Merged parameters per node: scenario file < user file < options < overrides."""
+    if scenario not in SCENARIOS:
+        raise ConfigurationError(f'unknown scenario {scenario!r}; choose one of '
+                                 f'{", ".join(SCENARIOS)}')
+    if mode not in MODES:
+        raise ConfigurationError(f'unknown mode {mode!r}; choose one of {", ".join(MODES)}')
+    base = str(config_file(SCENARIOS[scenario]))
+    ctl = load_param_file(base, CONTROLLER)
+    brg = load_param_file(base, BRIDGE)
+    if params_file:
+        ctl.update(load_param_file(params_file, CONTROLLER))
+        brg.update(load_param_file(params_file, BRIDGE))
+    ctl['formulation'] = mode
+    if robot:
+        ctl['robot'] = brg['robot'] = robot
+    if control_rate:
+        ctl['control_rate_hz'] = brg['control_rate_hz'] = float(control_rate)
+    if physics_rate:
+        brg['physics_rate_hz'] = float(physics_rate)
+    if seed is not None:
+        brg['seed'] = int(seed)
+    if wall_distance is not None:
+        brg['wall_distance'] = float(wall_distance)
+    brg['duration_s'] = float(duration)
+    ctl.update(controller or {})
+    brg.update(bridge or {})
+    ctl['use_sim_time'] = True
+    # The bridge publishes /clock and must not wait on sim time itself.
+    brg['use_sim_time'] = False
+    if brg.get('wall_normal') != ctl.get('wall_normal'):
+        brg['wall_normal'] = ctl.get('wall_normal', [-1.0, 0.0, 0.0])
+    return {CONTROLLER: ctl, BRIDGE: brg}
+
+
+class Processes:
+    """Child processes in their own process groups, with logs, stopped on every exit path."""
+
+    def __init__(self, log_dir: Path, env: Dict[str, str]) -> None:
+        self.log_dir = log_dir
+        self.env = env
+        self.procs: Dict[str, subprocess.Popen] = {}
+        self.logs: Dict[str, Path] = {}
+
+    def start(self, name: str, argv: List[str]) -> None:
+        log = self.log_dir / f'{name}.log'
+        self.logs[name] = log
+        fh = open(log, 'w')
+        self.procs[name] = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT,
+                                            stdin=subprocess.DEVNULL, env=self.env,
+                                            start_new_session=True)
+        fh.close()
+
+    def tail(self, name: str, lines: int = 12) -> str:
+        try:
+            text = self.logs[name].read_text(errors='replace').splitlines()
+        except OSError:
+            return ''
+        return '\n'.join('    ' + line for line in text[-lines:])
+
+    def stop(self, name: str, grace_s: float = 10.0) -> Optional[int]:
+        proc = self.procs.get(name)
+        if proc is None:
+            return None
+        if proc.poll() is None:
+            try:
+                os.killpg(proc.pid, signal.SIGINT)
+            except ProcessLookupError:
+                pass
+            try:
+                proc.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(5)
+        return proc.returncode
+
+    def kill_all(self) -> None:
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                try:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                proc.wait(5)
+
+
+def _ros_args(params_yaml: Path, extra: Dict[str, Any]) -> List[str]:
+    args = ['--ros-args', '--params-file', str(params_yaml)]
+    for key, value in extra.items():
+        args += ['-p', f'{key}:={json.dumps(value) if not isinstance(value, str) else value}']
+    return args
+
+
+class _Monitor:
+    """A small rclpy node in the runner: progress from /clock and impacts, recorder readiness."""
+
+    def __init__(self) -> None:
+        import rclpy
+        from rclpy.node import Node
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from rosgraph_msgs.msg import Clock
+        from std_msgs.msg import String
+        self.rclpy = rclpy
+        rclpy.init(args=[])
+        self.node = Node('impact_qp_experiment_monitor')
+        self.sim_time = 0.0
+        self.impacts = 0
+        self.node.create_subscription(Clock, '/clock', self._on_clock, QoSProfile(
+            depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
+        self.node.create_subscription(String, '/sim_bridge/impacts', self._on_impact, QoSProfile(
+            depth=100, reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL))
+
+    def _on_clock(self, msg) -> None:
+        self.sim_time = msg.clock.sec + 1e-9 * msg.clock.nanosec
+
+    def _on_impact(self, msg) -> None:
+        self.impacts += 1
+
+    def spin(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.rclpy.spin_once(self.node, timeout_sec=max(0.0, end - time.monotonic()))
+
+    def recorder_ready(self, topics: Sequence[str]) -> bool:
+        for topic in topics:
+            infos = self.node.get_subscriptions_info_by_topic(topic)
+            if not any(i.node_name == RECORDER for i in infos):
+                return False
+        return True
+
+    def close(self) -> None:
+        self.node.destroy_node()
+        if self.rclpy.ok():
+            self.rclpy.shutdown()
+
+
+def run_experiment(scenario: str, mode: str, out: str, *, record: bool = True,
+                   domain_id: Optional[int] = None, timeout_s: Optional[float] = None,
+                   quiet: bool = False, **param_options) -> Dict[str, Any]:
+    """Run one experiment end to end; return the summary (also written to out/summary.json).
+
+    Raises ExperimentError naming the node that died or timed out, with its log tail.
+    """
+    out_dir = Path(out).resolve()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    log_dir = out_dir / 'logs'
+    log_dir.mkdir(exist_ok=True)
+    params = build_parameters(scenario, mode, **param_options)
+    duration = params[BRIDGE]['duration_s']
+    params[CONTROLLER]['report_path'] = str(out_dir / 'controller_report.json')
+    params[BRIDGE]['report_path'] = str(out_dir / 'bridge_report.json')
+    for stale in ('controller_report.json', 'bridge_report.json', 'summary.json'):
+        (out_dir / stale).unlink(missing_ok=True)
+    params_yaml = out_dir / 'params.yaml'
+    params_yaml.write_text(yaml.safe_dump(
+        {name: {'ros__parameters': values} for name, values in params.items()},
+        sort_keys=False))
+    bag_dir = out_dir / 'bag'
+    if record and bag_dir.exists():
+        import shutil
+        shutil.rmtree(bag_dir)
+
+    env = dict(os.environ)
+    env['ROS_DOMAIN_ID'] = str(domain_id if domain_id is not None else
+                               random.Random(os.getpid() ^ time.time_ns()).randint(1, 100))
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env.setdefault('PYTHONUNBUFFERED', '1')
+    os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')})
+    py = sys.executable
+    procs = Processes(log_dir, env)
+    timeout_s = timeout_s if timeout_s is not None else 120.0 + 30.0 * duration
+    t_wall0 = time.monotonic()
+    monitor = _Monitor()
+    try:
+        if record:
+            topics = [f'{name}:{typ}' for name, typ in RECORDED_TOPICS]
+            procs.start('recorder', [py, '-m', 'impact_qp.nodes.recorder', '--ros-args',
+                                     '-p', f'output:={bag_dir}', '-p', 'use_sim_time:=true',
+                                     '-p', f'topics:={json.dumps(topics)}'])
+            deadline = time.monotonic() + 60.0
+            while not monitor.recorder_ready([t for t, _ in RECORDED_TOPICS]):
+                _check_alive(procs, ['recorder'])
+                if time.monotonic() > deadline:
+                    raise ExperimentError('recorder did not subscribe to the experiment topics '
+                                          'within 60 s:\n' + procs.tail('recorder'))
+                monitor.spin(0.1)
+        procs.start('sim_bridge', [py, '-m', 'sim_bridge.node'] + _ros_args(params_yaml, {}))
+        procs.start('controller', [py, '-m', 'impact_qp.nodes.controller'] +
+                    _ros_args(params_yaml, {}))
+        last_print = 0.0
+        while True:
+            monitor.spin(0.05)
+            bridge = procs.procs['sim_bridge']
+            if bridge.poll() is not None:
+                if bridge.returncode != 0:
+                    raise ExperimentError(
+                        f'sim_bridge exited with code {bridge.returncode} before the end:\n' +
+                        procs.tail('sim_bridge'))
+                break
+            _check_alive(procs, [n for n in procs.procs if n != 'sim_bridge'])
+            elapsed = time.monotonic() - t_wall0
+            if elapsed > timeout_s:
+                raise ExperimentError(
+                    f'timed out after {timeout_s:.0f} s of wall time at sim time '
+                    f'{monitor.sim_time:.2f}/{duration:.2f} s; sim_bridge log:\n' +
+                    procs.tail('sim_bridge') + '\ncontroller log:\n' + procs.tail('controller'))
+            if not quiet and elapsed - last_print >= 0.5:
+                last_print = elapsed
+                _progress(f'[{scenario}/{mode}] sim t = {monitor.sim_time:6.2f} / '
+                          f'{duration:.2f} s, impacts so far: {monitor.impacts}')
+        if not quiet:
+            _progress(f'[{scenario}/{mode}] sim t = {duration:6.2f} / {duration:.2f} s, '
+                      f'impacts: {monitor.impacts}', end=True)
+        for name in ('controller', 'recorder'):
+            code = procs.stop(name)
+            if code not in (None, 0, -signal.SIGINT):
+                raise ExperimentError(f'{name} exited with code {code} at shutdown:\n' +
+                                      procs.tail(name))
+    finally:
+        procs.kill_all()
+        monitor.close()
+    wall_time = time.monotonic() - t_wall0
+    from impact_qp.summary import summarize
+    summary = summarize(out_dir, params, scenario, mode, wall_time,
+                        bag_dir if record else None)
+    (out_dir / 'summary.json').write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def _check_alive(procs: Processes, names: Sequence[str]) -> None:
+    for name in names:
+        proc = procs.procs.get(name)
+        if proc is not None and proc.poll() is not None:
+            raise ExperimentError(f'{name} died with exit code {proc.returncode}:\n' +
+                                  procs.tail(name))
+
+
+def _progress(text: str, end: bool = False) -> None:
+    if sys.stderr.isatty():
+        sys.stderr.write('\r' + text + ('\n' if end else ''))
+    else:
+        sys.stderr.write(text + '\n')
+    sys.stderr.flush()

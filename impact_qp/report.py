@@ -1,0 +1,58 @@
+"""Human-readable table of a summary (the last thing ``impact_qp experiment`` prints)."""
+
+from __future__ import annotations
+
+from typing import Any, Dict, List
+
+
+def _fmt(value: Any, unit: str = '', digits: int = 3) -> str:
+    if value is None:
+        return '-'
+    if isinstance(value, bool):
+        return 'yes' if value else 'no'
+    if isinstance(value, float):
+        return f'{value:.{digits}g}{unit}'
+    return f'{value}{unit}'
+
+
+def format_summary(s: Dict[str, Any]) -> str:
+    """A two-column table of the figures that matter for the scenario."""
+    rows: List[tuple] = [
+        ('scenario / mode', f"{s['scenario']} / {s['mode']}"),
+        ('robot, wall distance', f"{s['robot']}, {_fmt(s.get('wall_distance_m'), ' m')}"),
+        ('first contact velocity', _fmt(s.get('first_contact_velocity_mps'), ' m/s')),
+        ('closed-form max velocity', _fmt(s.get('closed_form_max_normal_velocity_mps'),
+                                          ' m/s')),
+        ('impacts (bridge / detected)', f"{s['impact_count']} / "
+                                        f"{s.get('impacts_detected_by_controller')}"),
+        ('max |impulsive torque| / bound', _fmt(s.get('max_impulsive_torque_ratio'))),
+        ('max |torque| / limit', _fmt(s.get('max_torque_ratio'))),
+        ('QP failures / fallback steps', f"{s.get('qp_failures')} / {s.get('fallback_steps')}"),
+        ('joint vel / pos limit violations', f"{s.get('joint_velocity_limit_violations')} / "
+                                             f"{s.get('joint_position_limit_violations')}"),
+        ('jump prediction error (median)', _fmt(s.get('jump_prediction_error_median'))),
+    ]
+    if s['scenario'] == 'stabilization':
+        rows += [
+            ('desired force f*', _fmt(s.get('desired_force_N'), ' N')),
+            ('force mean / std (last 0.5 s)', f"{_fmt(s.get('post_impact_force_mean_N'), ' N')}"
+                                              f" / {_fmt(s.get('post_impact_force_std_N'), ' N')}"),
+            ('contact kept (last 1 s)', _fmt(s.get('contact_maintained'))),
+        ]
+    if s['scenario'] == 'max-impulse':
+        rows += [
+            ('average impulsive force', _fmt(s.get('average_impulsive_force_N'), ' N')),
+            ('max static normal force', _fmt(s.get('max_static_normal_force_N'), ' N')),
+            ('impulsive / static', _fmt(s.get('impulsive_to_static_force_ratio'))),
+        ]
+    step = s.get('controller_step_ms') or {}
+    rows += [
+        ('controller step p50 / p99 / max', f"{_fmt(step.get('p50'), ' ms')} / "
+                                            f"{_fmt(step.get('p99'), ' ms')} / "
+                                            f"{_fmt(step.get('max'), ' ms')}"),
+        ('sim time / wall time', f"{_fmt(s.get('sim_duration_s'), ' s')} / "
+                                 f"{_fmt(s.get('wall_time_s'), ' s')}"),
+        ('real-time factor', _fmt(s.get('real_time_factor'))),
+    ]
+    width = max(len(r[0]) for r in rows)
+    return '\n'.join(f'  {name:<{width}}  {value}' for name, value in rows)

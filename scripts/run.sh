@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# Set up .venv in the checkout (once, and again whenever requirements.txt or setup.py change),
+# then run `impact_qp <args>`, or the test suite with `scripts/run.sh test [pytest args]`.
+set -euo pipefail
+root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+venv="$root/.venv"
+
+pick_python() {
+  for cand in "${PYTHON:-}" python3.11 python3.12 python3; do
+    [ -n "$cand" ] || continue
+    if command -v "$cand" >/dev/null 2>&1 &&
+       "$cand" -c 'import sys; sys.exit(0 if sys.version_info[:2] in ((3, 11), (3, 12)) else 1)'
+    then
+      echo "$cand"; return 0
+    fi
+  done
+  echo 'impact_qp needs Python 3.11 or 3.12 (set PYTHON=/path/to/python3.x)' >&2
+  return 1
+}
+
+stamp="$venv/.impact_qp-installed"
+want=$(cat "$root/requirements.txt" "$root/setup.py" "$root/setup.cfg" | sha256sum | cut -d' ' -f1)
+if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
+  py=$(pick_python)
+  echo "impact_qp: setting up $venv with $py (first run takes a few minutes)" >&2
+  [ -x "$venv/bin/python" ] || "$py" -m venv "$venv"
+  "$venv/bin/python" -m pip install --quiet --disable-pip-version-check -r "$root/requirements.txt"
+  "$venv/bin/python" -m pip install --quiet --disable-pip-version-check --no-deps \
+    --no-build-isolation -e "$root"
+  echo "$want" > "$stamp"
+fi
+
+if [ "${1:-}" = test ]; then
+  shift
+  cd "$root"
+  exec "$venv/bin/python" -m pytest -q "$@"
+fi
+exec "$venv/bin/python" -m impact_qp.cli "$@"
