@@ -1,0 +1,71 @@
+"""Closed loop of the core controller and the pybullet world in one process, without ROS.
+
+For tuning, tests and benchmarks: the same controller step and the same world as the ROS
+experiment, with the same lockstep timing (one control step, then physics_rate/control_rate
+physics steps), but no DDS in between.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Dict, List, Optional
+
+import numpy as np
+
+from impact_qp.config import ControllerConfig
+from impact_qp.controller import ImpactController, StepOutput
+
+
+@dataclasses.dataclass
+class DirectRun:
+    """Time series of a direct closed-loop run (one row per control step)."""
+
+    t: np.ndarray
+    normal_velocity: np.ndarray
+    normal_force: np.ndarray
+    f_qp_normal: np.ndarray
+    tau: np.ndarray
+    predicted_dtau: np.ndarray
+    status: List[str]
+    phase: List[str]
+    impacts: List[dict]
+    wall_distance: float
+    controller: ImpactController
+
+
+def run_direct(config: ControllerConfig, duration: float = 3.0, physics_rate: float = 1000.0,
+               world_options: Optional[Dict] = None) -> DirectRun:
+    """Run the controller against a :class:`sim_bridge.world.SimWorld` for ``duration`` s."""
+    from sim_bridge.world import SimWorld, WorldConfig
+    opts = dict(robot=config.robot, wall_normal=tuple(config.wall_normal),
+                physics_rate_hz=physics_rate)
+    opts.update(world_options or {})
+    world = SimWorld(WorldConfig(**opts))
+    try:
+        ctl = ImpactController(config)
+        ratio = int(round(physics_rate / config.control_rate_hz))
+        n = ctl.normal
+        steps = int(round(duration * config.control_rate_hz))
+        rows: Dict[str, list] = {k: [] for k in ('t', 'v', 'f', 'fqp', 'tau', 'pdtau')}
+        status, phase, impacts = [], [], []
+        for _ in range(steps):
+            q, dq = world.state()
+            force, _torque = world.contact_wrench()
+            out: StepOutput = ctl.step(world.time, q, dq, force)
+            rows['t'].append(world.time)
+            rows['v'].append(out.normal_velocity)
+            rows['f'].append(float(n @ force))
+            rows['fqp'].append(float(n @ out.f_qp))
+            rows['tau'].append(out.tau)
+            rows['pdtau'].append(out.predicted_dtau)
+            status.append(out.status)
+            phase.append(out.phase)
+            res = world.step(out.tau, ratio)
+            impacts.extend(ev.to_dict() for ev in res.new_impacts)
+        return DirectRun(t=np.array(rows['t']), normal_velocity=np.array(rows['v']),
+                         normal_force=np.array(rows['f']), f_qp_normal=np.array(rows['fqp']),
+                         tau=np.array(rows['tau']), predicted_dtau=np.array(rows['pdtau']),
+                         status=status, phase=phase, impacts=impacts,
+                         wall_distance=world.wall_distance, controller=ctl)
+    finally:
+        world.close()
