@@ -61,7 +61,7 @@ def joint_position_limits_eq7(layout: Layout, st: DynamicsState, lim: JointLimit
     measured at t_k the same one-step prediction reads as above.
     """
     C = layout.zeros(layout.n)
-    C[:, layout.ddq] = np.eye(layout.n) * dt ** 2
+    C[:, layout.ddq] = layout.eye * dt ** 2
     base = st.q + st.dq * dt
     return Rows('eq7_joint_position', C, lim.q_min - base, lim.q_max - base)
 
@@ -70,7 +70,7 @@ def joint_velocity_limits_eq8(layout: Layout, st: DynamicsState, lim: JointLimit
                               dt: float) -> Rows:
     """(8): q̇_min ≤ q̇ + q̈ Δt ≤ q̇_max, on q̈."""
     C = layout.zeros(layout.n)
-    C[:, layout.ddq] = np.eye(layout.n) * dt
+    C[:, layout.ddq] = layout.eye * dt
     return Rows('eq8_joint_velocity', C, lim.dq_min - st.dq, lim.dq_max - st.dq)
 
 
@@ -137,7 +137,7 @@ def friction_cone_weights(layout: Layout, contact_active: bool) -> Rows:
 def jump_prediction_eq22(layout: Layout, st: DynamicsState, B: np.ndarray, dt: float) -> Equality:
     """(22) as an equality on x: δq̇ − B Δt q̈ = B q̇, with B from jump_matrix_eq22."""
     A = layout.zeros(layout.n)
-    A[:, layout.dq_jump] = np.eye(layout.n)
+    A[:, layout.dq_jump] = layout.eye
     A[:, layout.ddq] = -B * dt
     return Equality('eq22_jump_prediction', A, B @ st.dq)
 
@@ -154,7 +154,7 @@ def position_limits_under_jump_eq16(layout: Layout, st: DynamicsState, lim: Join
     −δq̇ ≤ (q_max − q)/Δt and δq̇ ≤ −(q_min − q)/Δt.
     """
     C = layout.zeros(layout.n)
-    eye = np.eye(layout.n)
+    eye = layout.eye
     if literal:
         C[:, layout.dq_jump] = eye
         return Rows('eq16_position_under_jump_literal', C, -(lim.q_max - st.q) / dt,
@@ -173,9 +173,9 @@ def velocity_limits_under_jump_eq17(layout: Layout, st: DynamicsState, lim: Join
     printed q̇_min − q̇ ≤ δq̇ ≤ q̇_max − q̇, independent of q̈.
     """
     C = layout.zeros(layout.n)
-    C[:, layout.dq_jump] = np.eye(layout.n)
+    C[:, layout.dq_jump] = layout.eye
     if not literal:
-        C[:, layout.ddq] = np.eye(layout.n) * dt
+        C[:, layout.ddq] = layout.eye * dt
     name = 'eq17_velocity_under_jump' + ('_literal' if literal else '')
     return Rows(name, C, lim.dq_min - st.dq, lim.dq_max - st.dq)
 

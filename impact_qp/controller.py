@@ -48,6 +48,8 @@ class StepOutput:
     iterations: int
     tau_clipped: bool
     impact_detected: bool
+    update_time_s: float = 0.0      # Pinocchio terms
+    assemble_time_s: float = 0.0    # tasks + constraints + objective
 
     @property
     def ok(self) -> bool:
@@ -237,6 +239,7 @@ class ImpactController:
             self.counters['bad_input'] += 1
             f_meas = np.zeros(3)
         st = self.model.update(q, dq)
+        t_update = time.perf_counter()
         if self.reference is None:
             self.reference = st
             self._plane_point = st.p.copy()
@@ -266,6 +269,7 @@ class ImpactController:
             band_ok = cfg.impact_band[0] <= s <= cfg.impact_band[1]
         prob = assemble_problem(self.layout, st, self.model.limits, cfg.dt, tasks, self._reg,
                                 self._imp, cfg.formulation, contact, f_meas, band_ok, self._K)
+        t_assemble = time.perf_counter()
         res = self.solver.solve(prob)
         if not res.ok:
             self.counters['qp_failures'] += 1
@@ -293,7 +297,8 @@ class ImpactController:
             predicted_dtau=st.M @ dq_jump / cfg.impact_duration_s, f_qp=f_qp,
             f_measured=f_meas, normal_velocity=v_n, margins=prob.margins(res.x),
             solve_time_s=res.solve_time_s, step_time_s=time.perf_counter() - t_start,
-            iterations=res.iterations, tau_clipped=clipped, impact_detected=impact)
+            iterations=res.iterations, tau_clipped=clipped, impact_detected=impact,
+            update_time_s=t_update - t_start, assemble_time_s=t_assemble - t_update)
 
     def _clip(self, tau: np.ndarray):
         lim = self.model.limits.tau_max

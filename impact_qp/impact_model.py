@@ -79,14 +79,14 @@ def impulse_map(J: np.ndarray, M_inv: np.ndarray, n: np.ndarray, c: float,
     if model not in JUMP_MODELS:
         raise ConfigurationError(f'jump model {model!r} unknown; choose one of {JUMP_MODELS}')
     n = unit_normal(n)
-    P, N_n = normal_projector(n)
+    P = np.outer(n, n)
     if model == 'frictionless':
         inv_lambda_nn = float(n @ J @ M_inv @ J.T @ n)
-        return -(1.0 + c) * np.outer(n, n) / inv_lambda_nn
+        return -(1.0 + c) * P / inv_lambda_nn
     M_eq = equivalent_mass_eq6(J, M_inv)
     if model == 'paper':
         return -(1.0 + c) * M_eq @ P
-    return -M_eq @ ((1.0 + c) * P + N_n)
+    return -M_eq @ (c * P + np.eye(3))      # (1 + c) P + (I − P)
 
 
 def jump_matrix_eq22(J: np.ndarray, M_inv: np.ndarray, n: np.ndarray, c_max: float,

@@ -20,26 +20,29 @@ INF = 1e20
 
 @dataclasses.dataclass(frozen=True)
 class Layout:
-    """Named column blocks of x for an arm with n joints and N_c friction-cone generators."""
+    """Named column blocks of x for an arm with n joints and N_c friction-cone generators.
+
+    Attributes (derived): ``size`` = 2n + N_c; slices ``ddq``, ``dq_jump``, ``lam``; ``eye`` the
+    n×n identity (shared, never to be written to).
+    """
 
     n: int
     n_generators: int
+    size: int = dataclasses.field(init=False)
+    ddq: slice = dataclasses.field(init=False)
+    dq_jump: slice = dataclasses.field(init=False)
+    lam: slice = dataclasses.field(init=False)
+    eye: np.ndarray = dataclasses.field(init=False, repr=False, compare=False)
 
-    @property
-    def size(self) -> int:
-        return 2 * self.n + self.n_generators
-
-    @property
-    def ddq(self) -> slice:
-        return slice(0, self.n)
-
-    @property
-    def dq_jump(self) -> slice:
-        return slice(self.n, 2 * self.n)
-
-    @property
-    def lam(self) -> slice:
-        return slice(2 * self.n, 2 * self.n + self.n_generators)
+    def __post_init__(self) -> None:
+        n, nc = self.n, self.n_generators
+        object.__setattr__(self, 'size', 2 * n + nc)
+        object.__setattr__(self, 'ddq', slice(0, n))
+        object.__setattr__(self, 'dq_jump', slice(n, 2 * n))
+        object.__setattr__(self, 'lam', slice(2 * n, 2 * n + nc))
+        eye = np.eye(n)
+        eye.setflags(write=False)
+        object.__setattr__(self, 'eye', eye)
 
     def zeros(self, rows: int) -> np.ndarray:
         """A rows × size zero block to fill column slices into."""

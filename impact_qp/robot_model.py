@@ -109,6 +109,7 @@ class RobotModel:
                 spec.contact_frame), placement, pin.FrameType.OP_FRAME))
         self.data = self.model.createData()
         self.n = self.model.nv
+        self._lower = np.tril_indices(self.n, -1)
         self.joint_names = [self.model.names[i] for i in range(1, self.model.njoints)]
         self.limits = JointLimits(
             q_min=self._override('q_min', q_min, self.model.lowerPositionLimit),
@@ -166,10 +167,10 @@ class RobotModel:
         pin.computeAllTerms(model, data, q, dq)
         pin.updateFramePlacements(model, data)
         M = data.M.copy()
-        M = np.triu(M) + np.triu(M, 1).T
+        M[self._lower] = M.T[self._lower]      # Pinocchio fills the upper triangle only
         M_inv = np.linalg.inv(M)
         N = data.nle.copy()
-        g = pin.computeGeneralizedGravity(model, data, q).copy()
+        g = data.g.copy()                      # computeAllTerms also fills g(q)
         J6 = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
         acc = pin.getFrameClassicalAcceleration(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
         vel = pin.getFrameVelocity(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
