@@ -1,0 +1,83 @@
+"""The paper's three experiments in the direct closed loop (controller + pybullet, no DDS).
+
+The same runs go through ROS processes in test_experiment.py; here many wall positions are cheap.
+"""
+
+import numpy as np
+import pytest
+
+from impact_qp.config import ControllerConfig, load_param_file
+from impact_qp.direct import run_direct
+from impact_qp.impact_model import max_normal_velocity_closed_form
+from impact_qp.paths import config_file
+from impact_qp.summary import max_static_normal_force
+
+
+def scenario_config(name, **overrides):
+    params = load_param_file(str(config_file(name)), 'impact_qp_controller')
+    params.update(overrides)
+    return ControllerConfig(**params)
+
+
+def worst_ratio(run, bound=200.0):
+    return max((float(np.max(np.abs(ev['measured_impulsive_torque_Nm']))) / bound
+                for ev in run.impacts), default=0.0)
+
+
+def test_generic_hits_fast_and_breaks_the_impulsive_bounds():
+    run = run_direct(scenario_config('feasibility.yaml', formulation='generic'), 1.0,
+                     world_options=dict(seed=3))
+    assert run.impacts, 'no impact'
+    assert run.impacts[0]['normal_velocity_pre_mps'] >= 0.5
+    assert worst_ratio(run) > 1.0
+
+
+def test_impact_aware_keeps_bounds_over_20_wall_positions_at_near_maximal_speed():
+    cfg = scenario_config('feasibility.yaml', formulation='impact-aware')
+    worst, speed_errors = 0.0, []
+    for seed in range(20):
+        run = run_direct(cfg, 1.6, world_options=dict(seed=seed))
+        assert run.impacts, f'seed {seed}: no impact'
+        assert run.controller.counters['qp_failures'] == 0, f'seed {seed}'
+        worst = max(worst, worst_ratio(run))
+        ev = run.impacts[0]
+        m = run.controller.model
+        st = m.update(np.asarray(ev['q']), np.zeros(m.n))
+        v_max = max_normal_velocity_closed_form(st.J, st.M_inv, run.controller.normal, 0.8,
+                                                0.005, run.controller.dtau_max)
+        speed_errors.append(abs(ev['normal_velocity_pre_mps'] - v_max) / v_max)
+    print(f'worst impulsive-torque ratio over 20 seeds: {worst:.3f}; first-contact speed vs '
+          f'closed form: max error {max(speed_errors):.3f}')
+    assert worst <= 1.05
+    assert max(speed_errors) <= 0.20
+
+
+def test_stabilization_regulates_the_force_and_keeps_contact():
+    cfg = scenario_config('stabilization.yaml')
+    run = run_direct(cfg, 3.0, world_options=dict(seed=1))
+    last = run.t > run.t[-1] - 0.5
+    mean, std = run.normal_force[last].mean(), run.normal_force[last].std()
+    print(f'force over the last 0.5 s: mean {mean:.3f} N, std {std:.4f} N (f* = 57 N)')
+    assert abs(mean - 57.0) <= 0.05 * 57.0
+    assert std <= 0.1 * 57.0
+    assert np.all(run.normal_force[run.t > run.t[-1] - 1.0] > 1.0)
+    assert worst_ratio(run) <= 1.05
+
+
+@pytest.mark.parametrize('f_star', [30.0, 80.0])
+def test_stabilization_follows_another_desired_force(f_star):
+    run = run_direct(scenario_config('stabilization.yaml', desired_force=f_star), 2.5,
+                     world_options=dict(seed=2))
+    last = run.t > run.t[-1] - 0.5
+    assert abs(run.normal_force[last].mean() - f_star) <= 0.05 * f_star
+
+
+def test_max_impulse_exceeds_what_statics_allows():
+    run = run_direct(scenario_config('max_impulse.yaml'), 1.5, world_options=dict(seed=0))
+    assert run.impacts
+    ev = run.impacts[0]
+    f_static = max_static_normal_force(run.controller.model, np.asarray(ev['q']),
+                                       run.controller.normal)
+    print(f'average impulsive force {ev["average_force_N"]:.1f} N vs static {f_static:.1f} N')
+    assert ev['average_force_N'] > f_static
+    assert worst_ratio(run) <= 1.05
