@@ -1,0 +1,304 @@
+"""Record ROS 2 topics to a rosbag2-compatible MCAP bag (node ``impact_qp_recorder``).
+
+Messages are taken serialized (``raw=True``) and written unchanged, with
+
+- log time: the node clock when the message is taken (``/clock`` under ``use_sim_time``),
+  as rosbag2 does for ``recv_timestamp``;
+- publish time: the DDS source timestamp of the sample (``message_info['source_timestamp']``,
+  the sender's system clock, as rosbag2 Jazzy does for ``send_timestamp``), or the log time
+  when the middleware gives none.
+
+Run: ``python -m impact_qp.nodes.recorder --ros-args -p output:=my_bag -p topics:=[/a,/b]``.
+SIGINT and SIGTERM finish the bag (MCAP summary and ``metadata.yaml``) and exit 0. After a
+SIGKILL, ``impact_qp bag-recover my_bag`` repairs it.
+"""
+
+import importlib
+import signal
+import sys
+import time
+from typing import Any, Callable, Dict, List, Optional, Sequence, Set
+
+import rclpy
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import (
+    DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
+from rclpy.signals import SignalHandlerOptions
+from rcl_interfaces.msg import (
+    FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult)
+
+from impact_qp.bag import BagError, BagWriter, format_qos_profiles
+
+NODE_NAME = 'impact_qp_recorder'
+DEFAULT_EXCLUDE = ['/rosout', '/parameter_events']
+BATCH_SLEEP = 0.002  # s; see main()
+
+
+def _descriptor(description: str, read_only: bool = True, **kwargs: Any) -> ParameterDescriptor:
+    return ParameterDescriptor(description=description, read_only=read_only, **kwargs)
+
+
+def resolve_message_type(type_name: str) -> Any:
+    """Return the Python class of ``pkg/msg/Type``."""
+    try:
+        from rosidl_runtime_py.utilities import get_message
+    except ImportError:
+        get_message = None
+    if get_message is not None:
+        return get_message(type_name)
+    parts = type_name.split('/')
+    if len(parts) != 3 or parts[1] != 'msg' or not all(parts):
+        raise ValueError(f'{type_name!r} is not a message type name pkg/msg/Type')
+    module = importlib.import_module(f'{parts[0]}.msg')
+    return getattr(module, parts[2])
+
+
+def _qos_dict(profile: QoSProfile) -> Dict[str, Any]:
+    return {
+        'history': profile.history,
+        'depth': profile.depth,
+        'reliability': profile.reliability,
+        'durability': profile.durability,
+        'deadline': profile.deadline.nanoseconds,
+        'lifespan': profile.lifespan.nanoseconds,
+        'liveliness': profile.liveliness,
+        'liveliness_lease_duration': profile.liveliness_lease_duration.nanoseconds,
+        'avoid_ros_namespace_conventions': profile.avoid_ros_namespace_conventions,
+    }
+
+
+class RecorderNode(Node):
+    """Subscribe to topics as they appear in the graph and write them to a bag."""
+
+    def __init__(self, **kwargs: Any):
+        super().__init__(NODE_NAME, **kwargs)
+        self.declare_parameter('topics', Parameter.Type.STRING_ARRAY, _descriptor(
+            'Topics to record; empty: every topic discovered (graph re-checked every '
+            'discovery_period s), minus exclude_topics.', read_only=False))
+        self.declare_parameter('exclude_topics', Parameter.Type.STRING_ARRAY, _descriptor(
+            "Topics never recorded (default ['/rosout', '/parameter_events']; pass [''] to "
+            'exclude nothing).', read_only=False))
+        self.declare_parameter('output', '', _descriptor(
+            'Bag directory to create (must not exist or be empty); default '
+            'bag_<YYYYmmdd-HHMMSS> in the working directory.'))
+        self.declare_parameter('chunk_size', 1024 * 1024, _descriptor(
+            'Uncompressed MCAP chunk size in bytes.',
+            integer_range=[IntegerRange(from_value=1024, to_value=1 << 30, step=1)]))
+        self.declare_parameter('compression', 'zstd', _descriptor(
+            'Chunk compression: zstd, lz4 or none.'))
+        self.declare_parameter('flush_period', 1.0, _descriptor(
+            'Seconds (wall clock) between forced chunk flushes, bounding what a SIGKILL can '
+            'lose; 0 flushes only when a chunk is full.',
+            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=3600.0)]))
+        self.declare_parameter('discovery_period', 0.25, _descriptor(
+            'Seconds (wall clock) between checks of the ROS graph for new topics.',
+            floating_point_range=[FloatingPointRange(from_value=0.01, to_value=60.0)]))
+        self.declare_parameter('queue_depth', 1000, _descriptor(
+            'Subscription history depth (keep last), large enough for 1 kHz topics.',
+            integer_range=[IntegerRange(from_value=1, to_value=100000, step=1)]))
+
+        self._topics = self._string_array('topics', [])
+        self._wanted_topics = {self.resolve_topic_name(t) for t in self._topics if t}
+        self._exclude = set(self._string_array('exclude_topics', DEFAULT_EXCLUDE)) - {''}
+        output = self.get_parameter('output').value or time.strftime('bag_%Y%m%d-%H%M%S')
+        compression = self.get_parameter('compression').value
+        if compression not in ('zstd', 'lz4', 'none'):
+            raise BagError(f'compression must be zstd, lz4 or none, not {compression!r}')
+        self._depth = self.get_parameter('queue_depth').value
+        self.writer = BagWriter(output, chunk_size=self.get_parameter('chunk_size').value,
+                                compression=compression)
+        self.add_on_set_parameters_callback(self._reject_changes)
+        self._recorded: Dict[str, Any] = {}
+        self._skipped: Set[str] = set()
+        self._write_failed: Set[str] = set()
+        self.received = 0
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(
+            self.get_parameter('discovery_period').value, self.discover, clock=steady)
+        flush_period = self.get_parameter('flush_period').value
+        if flush_period > 0.0:
+            self.create_timer(flush_period, self.writer.flush, clock=steady)
+        wanted = ', '.join(self._topics) if self._topics else 'all topics'
+        self.get_logger().info(f'recording {wanted} to {self.writer.path}')
+        self.discover()
+
+    def _string_array(self, name: str, default: List[str]) -> List[str]:
+        value = self.get_parameter_or(name, None).value
+        if value is None:
+            value = list(default)
+            self.set_parameters([Parameter(name, Parameter.Type.STRING_ARRAY, value)])
+        return list(value)
+
+    def _reject_changes(self, parameters: Sequence[Parameter]) -> SetParametersResult:
+        fixed = [p.name for p in parameters if p.name in ('topics', 'exclude_topics')]
+        if fixed:
+            return SetParametersResult(
+                successful=False, reason=f'{", ".join(fixed)} can only be set at start-up')
+        return SetParametersResult(successful=True)
+
+    def _wanted(self, topic: str) -> bool:
+        if topic in self._exclude:
+            return False
+        return not self._wanted_topics or topic in self._wanted_topics
+
+    def discover(self) -> None:
+        """Subscribe to every wanted topic that now has a publisher."""
+        if self.writer.closed:
+            return
+        for topic, types in self.get_topic_names_and_types():
+            if topic in self._recorded or topic in self._skipped or not self._wanted(topic):
+                continue
+            publishers = self.get_publishers_info_by_topic(topic)
+            if not publishers:
+                continue  # no offered QoS to match yet
+            self._subscribe(topic, types, publishers)
+
+    def _skip(self, topic: str, reason: str) -> None:
+        self._skipped.add(topic)
+        self.get_logger().error(f'not recording {topic}: {reason}')
+
+    def _subscribe(self, topic: str, types: Sequence[str], publishers: Sequence[Any]) -> None:
+        if len(types) != 1:
+            self._skip(topic, f'it has several types {list(types)}')
+            return
+        type_name = types[0]
+        try:
+            msg_type = resolve_message_type(type_name)
+        except Exception as err:  # noqa: B902 - any import failure means: skip the topic
+            self._skip(topic, f'cannot load message type {type_name}: {err}')
+            return
+        reliable = all(p.qos_profile.reliability == ReliabilityPolicy.RELIABLE
+                       for p in publishers)
+        transient = all(p.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                        for p in publishers)
+        qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST, depth=self._depth,
+            reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+            durability=(DurabilityPolicy.TRANSIENT_LOCAL if transient
+                        else DurabilityPolicy.VOLATILE))
+        type_hash = str(publishers[0].topic_type_hash)
+        try:
+            subscription = self.create_subscription(
+                msg_type, topic, self._make_callback(topic), qos, raw=True)
+        except Exception as err:  # noqa: B902 - never crash on one topic
+            self._skip(topic, f'cannot subscribe: {type(err).__name__}: {err}')
+            return
+        try:
+            self.writer.add_topic(
+                topic, type_name, format_qos_profiles(_qos_dict(p.qos_profile)
+                                                      for p in publishers),
+                type_description_hash='' if type_hash == 'INVALID' else type_hash)
+        except Exception as err:  # noqa: B902 - never crash on one topic
+            self.destroy_subscription(subscription)
+            self._skip(topic, f'{type(err).__name__}: {err}')
+            return
+        self._recorded[topic] = subscription
+        self.get_logger().info(
+            f'recording {topic} [{type_name}] ({"reliable" if reliable else "best effort"}, '
+            f'{"transient local" if transient else "volatile"}, depth {self._depth})')
+
+    def _make_callback(self, topic: str) -> Callable[[bytes, Dict[str, Any]], None]:
+        clock = self.get_clock()
+        write = self.writer.write
+        recorded = self._recorded
+        batch = self._depth
+
+        def record(data: bytes, info: Dict[str, Any]) -> bool:
+            log_time = clock.now().nanoseconds
+            publish_time = info.get('source_timestamp') or log_time
+            try:
+                write(topic, data, log_time, publish_time)
+            except BagError as err:
+                if topic not in self._write_failed:
+                    self._write_failed.add(topic)
+                    self.get_logger().error(f'cannot write {topic}: {err}')
+                return False
+            self.received += 1
+            return True
+
+        def callback(data: bytes, info: Dict[str, Any]) -> None:
+            if not record(data, info):
+                return
+            # Take what else is queued on this subscription now: one executor wake-up costs
+            # far more than a take, so a backlog is cleared in one go instead of one by one.
+            subscription = recorded.get(topic)
+            if subscription is None:
+                return
+            for _ in range(batch):
+                try:
+                    with subscription.handle:
+                        taken = subscription.handle.take_message(subscription.msg_type, True)
+                except Exception:  # noqa: B902 - destroyed or unsupported: executor takes over
+                    return
+                if taken is None or not record(taken[0], taken[1]):
+                    return
+
+        return callback
+
+    def close(self) -> None:
+        """Finish the bag; idempotent."""
+        if self.writer.closed:
+            return
+        self.writer.close()
+        counts = self.writer.message_counts
+        summary = ', '.join(f'{t}: {c}' for t, c in counts.items()) or 'no topic'
+        self.get_logger().info(
+            f'bag {self.writer.path} closed, {sum(counts.values())} messages ({summary})')
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """Run the recorder until SIGINT or SIGTERM; return the exit code."""
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    stop = {'requested': False, 'signals': 0}
+
+    def on_signal(signum: int, frame: Any) -> None:
+        stop['requested'] = True
+        stop['signals'] += 1
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    node = None
+    code = 0
+    try:
+        node = RecorderNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        last = node.received
+        while rclpy.ok() and not stop['requested']:
+            executor.spin_once(timeout_sec=0.1)
+            if node.received != last:
+                # Messages are flowing: let a few queue up, the callbacks take them in one go.
+                # This divides the executor's per-wake-up cost (~0.25 ms) among them.
+                last = node.received
+                time.sleep(BATCH_SLEEP)
+        # Drain what is already queued, until the subscriptions are quiet for 0.1 s.
+        deadline = time.monotonic() + 2.0
+        quiet_since = time.monotonic()
+        last = node.received
+        while rclpy.ok() and stop['signals'] < 2 and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.02)
+            if node.received != last:
+                last = node.received
+                quiet_since = time.monotonic()
+            elif time.monotonic() - quiet_since > 0.1:
+                break
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (BagError, ValueError) as err:
+        print(f'{NODE_NAME}: error: {err}', file=sys.stderr)
+        code = 1
+    finally:
+        if node is not None:
+            node.close()
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return code
+
+
+if __name__ == '__main__':
+    sys.exit(main())
