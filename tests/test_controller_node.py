@@ -1,0 +1,225 @@
+"""The controller node as a separate process: bad input, stale state, parameter services.
+
+Every case is published from this (other) process over DDS. For each: the node keeps running,
+publishes no NaN, keeps the torque within the limits and counts the event in its status.
+"""
+
+import json
+import math
+
+import numpy as np
+import pytest
+from ros_helpers import isolate_domain, node_process, spin_until
+
+isolate_domain()
+
+import rclpy  # noqa: E402
+from geometry_msgs.msg import WrenchStamped  # noqa: E402
+from rcl_interfaces.msg import ParameterType  # noqa: E402
+from rcl_interfaces.srv import (DescribeParameters, GetParameters, ListParameters,  # noqa: E402
+                                SetParameters)
+from rclpy.parameter import Parameter  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+from std_msgs.msg import Float64MultiArray, String  # noqa: E402
+
+NAMES = ['shoulder_pan_joint', 'shoulder_lift_joint', 'elbow_joint', 'wrist_1_joint',
+         'wrist_2_joint', 'wrist_3_joint']
+Q0 = [0.0, -1.9, 2.0, -0.1, 1.5707963, 0.0]
+TAU_MAX = np.array([150, 150, 150, 28, 28, 28], dtype=float)
+
+
+class Probe:
+    """The test's side of the graph: publishes states and wrenches, collects the answers."""
+
+    def __init__(self):
+        rclpy.init()
+        self.node = rclpy.create_node('controller_probe')
+        self.commands, self.status = [], []
+        self.node.create_subscription(Float64MultiArray, '/effort_controller/commands',
+                                      lambda m: self.commands.append(list(m.data)), 100)
+        self.node.create_subscription(String, '/impact_qp_controller/status',
+                                      lambda m: self.status.append(json.loads(m.data)), 100)
+        self.state_pub = self.node.create_publisher(JointState, '/joint_states', 10)
+        self.wrench_pub = self.node.create_publisher(
+            WrenchStamped, '/force_torque_sensor_broadcaster/wrench', 10)
+        self.stamp = 0
+
+    def close(self):
+        self.node.destroy_node()
+        rclpy.shutdown()
+
+    def spin_until(self, predicate, timeout_s=10.0, proc=None):
+        return spin_until(rclpy, self.node, predicate, timeout_s, proc)
+
+    def send_state(self, names=NAMES, position=Q0, velocity=None, stamp_ns=None):
+        msg = JointState()
+        self.stamp = self.stamp + 5_000_000 if stamp_ns is None else stamp_ns
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(self.stamp, 1_000_000_000)
+        msg.name = list(names)
+        msg.position = [float(v) for v in position]
+        msg.velocity = [0.0] * len(position) if velocity is None else [float(v) for v in velocity]
+        n, m = len(self.commands), len(self.status)
+        self.state_pub.publish(msg)
+        assert self.spin_until(lambda: len(self.commands) > n and len(self.status) > m, 5.0), \
+            'no command and status answered'
+        return np.array(self.commands[-1])
+
+    def send_wrench(self, force, frame='world'):
+        msg = WrenchStamped()
+        msg.header.frame_id = frame
+        msg.wrench.force.x, msg.wrench.force.y, msg.wrench.force.z = [float(v) for v in force]
+        self.wrench_pub.publish(msg)
+        self.spin_until(lambda: False, 0.1)
+
+    def call(self, srv_type, name, request):
+        client = self.node.create_client(srv_type, f'/impact_qp_controller/{name}')
+        assert client.wait_for_service(10.0)
+        future = client.call_async(request)
+        rclpy.spin_until_future_complete(self.node, future, timeout_sec=10.0)
+        self.node.destroy_client(client)
+        return future.result()
+
+    def set(self, name, value):
+        req = SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()])
+        return self.call(SetParameters, 'set_parameters', req).results[0]
+
+    def get(self, name):
+        value = self.call(GetParameters, 'get_parameters',
+                          GetParameters.Request(names=[name])).values[0]
+        return Parameter.from_parameter_msg(
+            type('P', (), {'name': name, 'value': value})()).value
+
+
+@pytest.fixture(scope='module')
+def controller(tmp_path_factory):
+    log = tmp_path_factory.mktemp('ctl') / 'controller.log'
+    with node_process('impact_qp.nodes.controller',
+                      ['--ros-args', '-p', 'stale_state_periods:=10'], log) as proc:
+        probe = Probe()
+        try:
+            assert probe.spin_until(lambda: probe.state_pub.get_subscription_count() > 0, 30,
+                                    proc), log.read_text()
+            probe.send_state()
+            yield probe, proc, log
+        finally:
+            probe.close()
+
+
+def finite_and_bounded(cmd):
+    return np.all(np.isfinite(cmd)) and np.all(np.abs(cmd) <= TAU_MAX * (1 + 1e-9))
+
+
+def last_counters(probe):
+    full = [s for s in probe.status if 'counters' in s]
+    return full[-1]['counters']
+
+
+def test_reordered_joint_names_simply_work(controller):
+    probe, proc, _ = controller
+    a = probe.send_state()
+    b = probe.send_state(names=NAMES[::-1], position=Q0[::-1])
+    assert np.allclose(a, b, atol=1e-6)
+    assert probe.status[-1]['status'] == 'ok'
+
+
+@pytest.mark.parametrize('case', ['nan_position', 'inf_velocity', 'unknown_name',
+                                  'missing_name', 'wrong_length'])
+def test_bad_joint_state_is_answered_safely_and_counted(controller, case):
+    probe, proc, _ = controller
+    before = last_counters(probe)['bad_state']
+    names, pos, vel = list(NAMES), list(Q0), [0.0] * 6
+    if case == 'nan_position':
+        pos[1] = math.nan
+    elif case == 'inf_velocity':
+        vel[2] = math.inf
+    elif case == 'unknown_name':
+        names[3] = 'elbow_joint_typo'
+    elif case == 'missing_name':
+        names, pos, vel = names[:5], pos[:5], vel[:5]
+    elif case == 'wrong_length':
+        pos = pos[:4]
+    cmd = probe.send_state(names=names, position=pos, velocity=vel)
+    assert finite_and_bounded(cmd)
+    assert probe.status[-1]['status'].startswith('fallback:')
+    assert last_counters(probe)['bad_state'] == before + 1
+    assert proc.poll() is None
+    assert probe.status[-1]['status'].startswith('fallback')
+    cmd = probe.send_state()                      # and it recovers on the next good state
+    assert probe.status[-1]['status'] == 'ok' and finite_and_bounded(cmd)
+
+
+@pytest.mark.parametrize('force,frame', [((math.nan, 0, 0), 'world'),
+                                         ((1e9, 0, 0), 'world'),
+                                         ((-30.0, 0, 0), 'tool0_rotated')])
+def test_bad_wrench_is_rejected_and_counted(controller, force, frame):
+    probe, proc, _ = controller
+    before = last_counters(probe)['bad_wrench']
+    probe.send_wrench(force, frame)
+    cmd = probe.send_state()
+    assert finite_and_bounded(cmd)
+    assert last_counters(probe)['bad_wrench'] == before + 1
+    assert all(math.isfinite(v) for v in probe.status[-1]['f_measured'])
+    assert proc.poll() is None
+
+
+def test_stamp_going_backwards_is_counted_and_handled(controller):
+    probe, proc, _ = controller
+    before = last_counters(probe)['stamp_backwards']
+    probe.send_state(stamp_ns=10_000_000_000)
+    cmd = probe.send_state(stamp_ns=1_000_000_000)
+    assert finite_and_bounded(cmd)
+    assert last_counters(probe)['stamp_backwards'] == before + 1
+
+
+def test_stale_state_gives_fallback_commands_then_resumes(controller):
+    probe, proc, _ = controller
+    probe.send_state()
+    n = len(probe.commands)
+    # No state for > 0.25 s (the wall-clock floor of stale_state_periods x dt): the watchdog
+    # commands the fallback repeatedly.
+    def stale():
+        return [s for s in probe.status if s.get('status') == 'fallback:stale_state']
+    assert probe.spin_until(lambda: len(stale()) >= 3, 3.0)
+    assert len(probe.commands) >= n + 3
+    assert all(finite_and_bounded(np.array(c)) for c in probe.commands[n:])
+    stale = stale()
+    assert stale and stale[-1]['counters']['stale_commands'] >= 3
+    probe.send_state()
+    assert probe.status[-1]['status'] == 'ok'
+
+
+def test_parameter_services_list_describe_get_set(controller):
+    probe, proc, _ = controller
+    names = probe.call(ListParameters, 'list_parameters', ListParameters.Request()).result.names
+    for expected in ('desired_force', 'formulation', 'impulsive_torque_max', 'restitution_max',
+                     'robot', 'control_rate_hz', 'w_orientation'):
+        assert expected in names
+    desc = probe.call(DescribeParameters, 'describe_parameters',
+                      DescribeParameters.Request(names=['restitution_max', 'robot']))
+    rest, robot = desc.descriptors
+    assert rest.type == ParameterType.PARAMETER_DOUBLE and rest.description
+    assert rest.floating_point_range[0].from_value == 0.0
+    assert rest.floating_point_range[0].to_value == 1.0
+    assert robot.read_only and 'read-only' in robot.description
+    assert probe.get('desired_force') == 57.0
+    # Invalid values: rejected with a reason naming the valid range; old value kept.
+    res = probe.set('restitution_max', 1.5)
+    assert not res.successful and '1.0' in res.reason
+    res = probe.set('control_rate_hz', -5.0)
+    assert not res.successful
+    res = probe.set('impulsive_torque_max', [1.0, 2.0])
+    assert not res.successful and '6 values' in res.reason
+    res = probe.set('robot', 'panda')
+    assert not res.successful and 'read-only' in res.reason
+    assert probe.get('restitution_max') == 0.8
+    # An integer for a double is accepted on purpose.
+    res = probe.set('desired_force', 60)
+    assert res.successful, res.reason
+    assert probe.get('desired_force') == 60.0
+    probe.send_state()
+    assert probe.status[-1]['f_desired'] == 60.0     # in effect at the next step
+    res = probe.set('formulation', 'generic')
+    assert res.successful
+    probe.send_state()
+    assert probe.status[-1]['formulation'] == 'generic'
+    assert proc.poll() is None
