@@ -9,10 +9,6 @@ import sys
 
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import WrenchStamped
-from impact_qp import bag as bagmod
-from impact_qp.bag import (
-    BagError, BagWriter, format_qos_profiles, main, message_definition, rebuild_metadata,
-    recover_bag, type_description_hash)
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 import pytest
@@ -24,6 +20,11 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 import yaml
 import zstandard
+
+from impact_qp import bag as bagmod
+from impact_qp.bag import (
+    BagError, BagWriter, format_qos_profiles, main, message_definition, rebuild_metadata,
+    recover_bag, type_description_hash)
 
 DELIM = '=' * 80 + '\n'
 SHARE = os.path.join(sys.prefix, 'share')
@@ -220,6 +221,23 @@ def test_definition_parsing_rules_of_rosbag2(tmp_path, monkeypatch):
                     + '\n' + DELIM + 'MSG: fake_msgs/Inner\nfloat64 x\r\nother_msgs/Zeta z\n'
                     + '\n' + DELIM + 'MSG: other_msgs/Zeta\nuint8[4] data'
                     + '\n' + DELIM + 'MSG: other_msgs/msg/Alpha\nbool flag\n')
+
+
+def test_idl_fallback_when_msg_file_missing(tmp_path, monkeypatch):
+    msg_dir = tmp_path / 'share' / 'idl_msgs' / 'msg'
+    msg_dir.mkdir(parents=True)
+    only = ('#include "idl_msgs/msg/Dep.idl"\n\nmodule idl_msgs {\n  module msg {\n'
+            '    struct Only {\n      idl_msgs::msg::Dep d;\n    };\n  };\n};\n')
+    dep = ('module idl_msgs {\n  module msg {\n    struct Dep {\n      double x;\n    };\n'
+           '  };\n};\n')
+    (msg_dir / 'Only.idl').write_text(only)
+    (msg_dir / 'Dep.idl').write_text(dep)
+    monkeypatch.setenv('AMENT_PREFIX_PATH', str(tmp_path))
+    assert bagmod.message_definition_with_encoding('idl_msgs/msg/Only') == (
+        'ros2idl', DELIM + 'IDL: idl_msgs/msg/Only\n' + only
+        + '\n' + DELIM + 'IDL: idl_msgs/msg/Dep\n' + dep)
+    with pytest.raises(BagError, match='Only.msg'):
+        message_definition('idl_msgs/msg/Only')
 
 
 def test_unknown_type_names_type_and_directories(tmp_path, monkeypatch):

@@ -10,7 +10,6 @@ import time
 
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import WrenchStamped
-from impact_qp.bag import recover_bag
 from mcap.reader import make_reader
 import pytest
 import rclpy
@@ -22,6 +21,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 import yaml
 import zstandard
+
+from impact_qp.bag import recover_bag
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 _DOMAINS = itertools.count()
