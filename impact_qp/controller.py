@@ -73,7 +73,8 @@ class ImpactController:
                                    eps_abs=cfg.solver_eps_abs, max_iter=cfg.solver_max_iter)
         self._apply_limits()
         self._refresh_geometry()
-        self.reset()
+        self.counters = {}
+        self.reset(counters=True)
 
     # ----------------------------------------------------------------- configuration
     def configure(self, **values) -> None:
@@ -117,11 +118,13 @@ class ImpactController:
                                      f'{dtau.size}')
         self.dtau_max = dtau
 
-    def reset(self) -> None:
-        """Back to the approach phase; the next state sets the held orientation and plane."""
+    def reset(self, counters: bool = False) -> None:
+        """Back to the approach phase; the next state sets the held orientation and plane.
+
+        Counters (steps, QP failures, ...) are kept unless ``counters`` is true.
+        """
         self.phase = 'approach'
         self.t_impact: Optional[float] = None
-        self.impacts_detected = 0
         self.reference: Optional[DynamicsState] = None
         self._prev: Optional[dict] = None
         self._f_qp = np.zeros(3)
@@ -129,8 +132,10 @@ class ImpactController:
         self._admittance: Optional[T.AdmittanceTask] = None
         self._task_cache = {}
         self.solver.reset()
-        self.counters = {'steps': 0, 'qp_failures': 0, 'fallback_steps': 0,
-                         'tau_clipped_steps': 0, 'bad_input': 0}
+        if counters or not self.counters:
+            self.impacts_detected = 0
+            self.counters = {'steps': 0, 'qp_failures': 0, 'fallback_steps': 0,
+                             'tau_clipped_steps': 0, 'bad_input': 0}
 
     # ----------------------------------------------------------------- helpers
     @property

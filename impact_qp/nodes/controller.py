@@ -23,6 +23,7 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
+from std_srvs.srv import Trigger
 
 from impact_qp.config import CONTROLLER_PARAMS, ControllerConfig
 from impact_qp.controller import ImpactController, StepOutput
@@ -64,6 +65,7 @@ class ControllerNode(Node):
         self.create_subscription(JointState, '/joint_states', self.on_joint_state, qos)
         self.create_subscription(WrenchStamped, WRENCH_TOPIC, self.on_wrench, qos)
         self.watchdog = self.create_timer(0.05, self.on_watchdog)
+        self.create_service(Trigger, '~/reset', self.on_reset)
 
         self.force = np.zeros(3)
         self.force_stamp = -math.inf
@@ -220,6 +222,14 @@ class ControllerNode(Node):
             'iterations': out.iterations, 'tau_clipped': out.tau_clipped,
             'counters': self._all_counters(),
         }
+
+    def on_reset(self, request: Trigger.Request, response: Trigger.Response):
+        """New episode: back to the approach phase; the next state becomes the reference."""
+        self.core.reset()
+        self.last_state_stamp = -math.inf
+        response.success = True
+        response.message = 'controller reset: approach phase, references from the next state'
+        return response
 
     def on_watchdog(self) -> None:
         if self.counters['states'] == 0:
