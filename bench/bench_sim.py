@@ -1,0 +1,270 @@
+"""Benchmarks of the simulation bridge (figures only, no thresholds).
+
+1. Physics steps per second of :class:`sim_bridge.world.SimWorld` (UR5, free motion and while
+   pressed on the wall).
+2. Closed-loop real-time factor of the lockstep ``sim_bridge`` node at 200 Hz and 1 kHz control,
+   with a trivial controller process (Pinocchio gravity compensation) on the other side of DDS.
+3. ``--calibrate``: the restitution-velocity-threshold calibration of docs/sim_bridge.md (rebound
+   ratio at 0.1/0.3/0.7 m/s and force steadiness of a steady push for a set of thresholds).
+
+Run from the repository root: ``python bench/bench_sim.py [--sim-seconds 10] [--calibrate]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Dict, List, Optional
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+
+def bench_physics(seconds: float = 3.0) -> Dict[str, float]:
+    """Physics steps per second of the world in free motion and in sustained contact."""
+    from sim_bridge.world import SimWorld, WorldConfig
+
+    out = {}
+    with SimWorld(WorldConfig(robot='ur5', wall_distance=0.0)) as world:
+        n = world.dof
+        start = time.perf_counter()
+        steps = 0
+        while time.perf_counter() - start < seconds / 2:
+            world.step(world.gravity_torques(), 5)
+            steps += 5
+        out['free_steps_per_s'] = steps / (time.perf_counter() - start)
+        start = time.perf_counter()
+        steps = 0
+        while time.perf_counter() - start < seconds / 2:
+            q, _ = world.state()
+            tau = world.gravity_torques(q) + world.contact_jacobian(q).T @ (-world.n * 20.0)
+            world.step(tau, 5)
+            steps += 5
+        out['pressed_steps_per_s'] = steps / (time.perf_counter() - start)
+        out['pressed_contact_fraction'] = world.stats['contact_steps'] / max(
+            world.stats['physics_steps'], 1)
+        out['dof'] = n
+    return out
+
+
+# ---------------------------------------------------------------------- trivial controller
+def run_controller(robot: str, idle_exit_s: float = 3.0) -> None:
+    """Gravity compensation from every /joint_states message (the bench's other side)."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+
+    from impact_qp.robot_model import RobotModel
+
+    import pinocchio as pin
+
+    rclpy.init()
+    node = Node('bench_controller', start_parameter_services=False, enable_rosout=False)
+    model = RobotModel.from_name(robot)
+    pub = node.create_publisher(Float64MultiArray, '/effort_controller/commands', 10)
+    state = {'last': time.monotonic() + 30.0, 'order': None}
+
+    def on_state(msg: JointState) -> None:
+        if state['order'] is None:
+            state['order'] = [list(msg.name).index(j) for j in model.joint_names]
+        order = state['order']
+        q = np.asarray(msg.position)[order]
+        g = pin.computeGeneralizedGravity(model.model, model.data, q)
+        tau = np.empty(len(order))
+        tau[order] = g
+        pub.publish(Float64MultiArray(data=tau.tolist()))
+        state['last'] = time.monotonic()
+
+    sub = node.create_subscription(JointState, '/joint_states', on_state, 10)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    # Lean loop: a wait set with the state subscription only (executor.spin_once costs ~0.2 ms
+    # per call); see sim_bridge.node._CommandWaiter.
+    from rclpy.impl.implementation_singleton import rclpy_implementation as impl
+    wait_set = impl.WaitSet(1, 0, 0, 0, 0, 0, node.context.handle)
+    try:
+        while rclpy.ok() and time.monotonic() - state['last'] < idle_exit_s:
+            with sub.handle:
+                wait_set.clear_entities()
+                wait_set.add_subscription(sub.handle)
+                wait_set.wait(100_000_000)
+                taken = (sub.handle.take_message(sub.msg_type, sub.raw)
+                         if wait_set.get_ready_entities('subscription') else None)
+            if taken is not None:
+                on_state(taken[0])
+    except KeyboardInterrupt:
+        pass
+    finally:
+        node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+
+
+# ---------------------------------------------------------------------- closed loop
+def _env(domain: int) -> Dict[str, str]:
+    env = dict(os.environ)
+    env['ROS_DOMAIN_ID'] = str(domain)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env['PYTHONPATH'] = os.pathsep.join(
+        [str(ROOT)] + [p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p])
+    return env
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        try:
+            os.killpg(proc.pid, signal.SIGINT)
+            proc.wait(timeout=10)
+        except (ProcessLookupError, subprocess.TimeoutExpired):
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            proc.wait()
+
+
+def bench_lockstep(control_rate_hz: float, sim_seconds: float, robot: str = 'ur5'
+                   ) -> Optional[dict]:
+    """Run bridge + controller for ``sim_seconds`` of sim time; return the bridge report."""
+    domain = random.randint(101, 200)
+    env = _env(domain)
+    with tempfile.TemporaryDirectory() as tmp:
+        report = Path(tmp) / 'report.json'
+        ctrl = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), '--controller',
+                                 '--robot', robot], env=env, start_new_session=True,
+                                cwd=str(ROOT))
+        bridge = subprocess.Popen(
+            [sys.executable, '-m', 'sim_bridge.node', '--ros-args', '-p', f'robot:={robot}',
+             '-p', f'control_rate_hz:={control_rate_hz}', '-p', f'duration_s:={sim_seconds}',
+             '-p', f'report_path:={report}', '-p', 'wall_distance:=0.3', '--log-level',
+             'warn'], env=env, start_new_session=True, cwd=str(ROOT))
+        try:
+            bridge.wait(timeout=120 + 10 * sim_seconds)
+        finally:
+            _stop(bridge)
+            _stop(ctrl)
+        if not report.exists():
+            return None
+        return json.loads(report.read_text())
+
+
+# ---------------------------------------------------------------------- calibration
+def calibrate(thresholds: List[float], forces: List[float], robot: str = 'ur5') -> None:
+    """Rebound ratios and steady-push force quality per restitution velocity threshold."""
+    from sim_bridge.world import SimWorld, WorldConfig
+
+    offset = (0.0, 0.0, 0.015) if robot == 'panda' else None
+    for thr in thresholds:
+        cfg = WorldConfig(robot=robot, contact_offset=offset, gravity=False, wall_distance=0.004,
+                          restitution_velocity_threshold=thr)
+        ratios = []
+        with SimWorld(cfg) as world:
+            n = world.n
+            for v in (0.1, 0.3, 0.7):
+                world.reset()
+                q = world.state()[0]
+                world.set_state(q, np.linalg.pinv(world.contact_jacobian(q)) @ (-n * v))
+                for _ in range(100):
+                    world.step(np.zeros(world.dof), 1)
+                    if world.impacts:
+                        break
+                ratios.append(world.impacts[0].restitution_ratio if world.impacts else np.nan)
+        line = [f'threshold {thr:5.3f} m/s  rebound ratio at 0.1/0.3/0.7 m/s: '
+                + ' / '.join(f'{r:.3f}' for r in ratios)]
+        for fstar in forces:
+            line.append(_press(robot, offset, thr, fstar))
+        print('\n    '.join(line), flush=True)
+
+
+def _press(robot: str, offset, thr: float, fstar: float, rate: int = 200) -> str:
+    """Approach at 0.1 m/s, then push with f* for 2 s (200 Hz torque, held 5 physics steps)."""
+    from sim_bridge.world import SimWorld, WorldConfig
+
+    cfg = WorldConfig(robot=robot, contact_offset=offset, wall_distance=0.03,
+                      restitution_velocity_threshold=thr)
+    with SimWorld(cfg) as world:
+        n = world.n
+        q0, _ = world.state()
+        p0 = world.contact_point()
+        J = world.contact_jacobian()
+        m_eff = 1.0 / float(n @ J @ np.linalg.solve(world.mass_matrix(), J.T) @ n)
+        per_step: List[float] = []
+        for k in range(2 * rate):
+            q, dq = world.state()
+            J = world.contact_jacobian(q)
+            p = world.contact_point()
+            v = J @ dq
+            et = (p0 - p) - n * (n @ (p0 - p))
+            F = 400.0 * et - 40.0 * (v - n * (n @ v))
+            if world.impacts or world.in_contact:
+                F += -n * fstar
+            else:
+                F += -n * 50.0 * (0.1 - float(-n @ v))
+            Jp = np.linalg.pinv(J)
+            N = np.eye(world.dof) - Jp @ J
+            tau = (world.gravity_torques(q) + J.T @ F
+                   + world.mass_matrix(q) @ (N @ (-20.0 * (q - q0) - 10.0 * dq)))
+            world.step(tau, 1000 // rate)
+            per_step.append(float(n @ world.contact_wrench(last_physics_step=True)[0]))
+        f = np.array(per_step[rate:])
+        last = world.impacts[-1].t_s if world.impacts else float('nan')
+        return (f'f* {fstar:5.1f} N (m_eff {m_eff:.2f} kg, 5.5 f* dt/m_eff = '
+                f'{5.5 * fstar * 1e-3 / m_eff:.3f} m/s): mean {f.mean():7.2f} N, '
+                f'std {f.std() / max(abs(f.mean()), 1e-9) * 100:6.1f} %, zero-force steps '
+                f'{np.mean(f < 1e-6) * 100:5.1f} %, impacts {len(world.impacts)}, last at '
+                f'{last:.3f} s')
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """Parse the options and print the figures."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--controller', action='store_true', help=argparse.SUPPRESS)
+    parser.add_argument('--robot', default='ur5')
+    parser.add_argument('--sim-seconds', type=float, default=10.0,
+                        help='sim time per closed-loop run [s]')
+    parser.add_argument('--rates', default='200,1000', help='control rates [Hz]')
+    parser.add_argument('--calibrate', action='store_true',
+                        help='also run the restitution threshold calibration')
+    parser.add_argument('--skip-closed-loop', action='store_true')
+    args = parser.parse_args(argv)
+    if args.controller:
+        run_controller(args.robot)
+        return 0
+    phys = bench_physics()
+    print(f'SimWorld ({args.robot if False else "ur5"}, {phys["dof"]} joints, 1 kHz physics): '
+          f'{phys["free_steps_per_s"]:.0f} physics steps/s free, '
+          f'{phys["pressed_steps_per_s"]:.0f} steps/s pressed on the wall '
+          f'(contact in {phys["pressed_contact_fraction"] * 100:.0f} % of steps)', flush=True)
+    if not args.skip_closed_loop:
+        for rate in (float(r) for r in args.rates.split(',')):
+            rep = bench_lockstep(rate, args.sim_seconds, args.robot)
+            if rep is None:
+                print(f'lockstep {rate:g} Hz: no report (bridge failed)')
+                continue
+            print(f'lockstep {rate:6g} Hz control: real-time factor '
+                  f'{rep["real_time_factor"]:.2f} ({rep["control_steps"]} control steps, '
+                  f'{rep["sim_time_s"]:.1f} s sim in {rep["wall_time_s"]:.2f} s wall, '
+                  f'{1e3 * rep["wall_time_s"] / max(rep["control_steps"], 1):.3f} ms per '
+                  f'round trip; missed {rep["missed_commands"]}, rejected '
+                  f'{rep["commands_rejected"]})', flush=True)
+    if args.calibrate:
+        calibrate([0.0, 0.02, 0.04, 0.06, 0.08, 0.1, 0.15], [20.0, 57.0, 100.0, 150.0],
+                  args.robot)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,840 @@
+"""ROS 2 node ``sim_bridge``: the pybullet world of :mod:`sim_bridge.world` behind
+ros2_control-like topics, stepped in lockstep with a controller (or paced on the wall clock).
+
+Run: ``python -m sim_bridge.node --ros-args -p robot:=ur5 -p control_rate_hz:=200.0``.
+Topics, parameters, the lockstep protocol and the impact-event JSON layout are documented in
+``docs/sim_bridge.md``.
+
+The bridge publishes ``/clock`` and never uses sim time itself: every wait is on the wall clock.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from typing import Callable, Dict, List, Optional, Sequence
+
+import numpy as np
+import rclpy
+from builtin_interfaces.msg import Time as TimeMsg
+from geometry_msgs.msg import WrenchStamped
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                SetParametersResult)
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.logging import get_logger
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, String
+from std_srvs.srv import SetBool, Trigger
+
+from impact_qp.errors import ConfigurationError, ImpactQPError
+from sim_bridge.world import (TIP_SHAPES, WALL_COLLISION_MODES, SimWorld, StepResult,
+                              WorldConfig)
+
+NODE_NAME = 'sim_bridge'
+EFFORT_TOPIC = '/effort_controller/commands'
+ACCELERATION_TOPIC = '/acceleration_controller/commands'
+WRENCH_TOPIC = '/force_torque_sensor_broadcaster/wrench'
+IMPACTS_TOPIC = '/sim_bridge/impacts'
+STATUS_TOPIC = '/sim_bridge/status'
+TIMINGS = ('lockstep', 'realtime')
+COMMAND_INTERFACES = ('effort', 'acceleration')
+SAFE_MODES = ('gravity_damping', 'zero')
+REPUBLISH_PERIOD_S = 0.05
+SETTLE_S = 0.03
+# While waiting for commands on the fast path, services and parameters are served this often.
+SERVICE_POLL_PERIOD_S = 0.02
+REJECT_LOG_PERIOD_S = 1.0
+
+T = Parameter.Type
+
+
+def _descriptor(description: str, read_only: bool = False, float_range=None,
+                int_range=None, constraints: str = '') -> ParameterDescriptor:
+    desc = ParameterDescriptor(description=description, read_only=read_only,
+                               additional_constraints=constraints)
+    if float_range is not None:
+        desc.floating_point_range = [FloatingPointRange(
+            from_value=float(float_range[0]), to_value=float(float_range[1]), step=0.0)]
+    if int_range is not None:
+        desc.integer_range = [IntegerRange(from_value=int(int_range[0]),
+                                           to_value=int(int_range[1]), step=0)]
+    return desc
+
+
+# name: (type, default, description, read_only, float_range, int_range, constraints)
+# Read-only parameters are fixed at start-up (command line / YAML); the others may change at
+# run time: contact coefficients at once, seed and wall distances at the next ~/reset,
+# timeouts and modes at the next control step.
+_PARAMS = {
+    'robot': (T.STRING, 'ur5', 'example-robot-data name (ur5, ur3, ur10, panda) or URDF path',
+              True, None, None, ''),
+    'contact_frame': (T.STRING, '', 'frame carrying the contact point; empty = robot default',
+                      True, None, None, ''),
+    'contact_offset': (T.DOUBLE_ARRAY, [], 'contact point in contact_frame [m]; empty = '
+                       'robot default', True, None, None, '3 values or empty'),
+    'q0': (T.DOUBLE_ARRAY, [], 'start configuration [rad], model joint order; empty = robot '
+           'default', True, None, None, 'one value per joint or empty'),
+    'tip': (T.STRING, 'sphere', 'tip shape: sphere | palm', True, None, None,
+            ' | '.join(TIP_SHAPES)),
+    'tip_radius': (T.DOUBLE, 0.01, 'tip sphere radius [m]', True, (1e-4, 0.2), None, ''),
+    'tip_mass': (T.DOUBLE, 1e-3, 'tip mass [kg]', True, (1e-6, 10.0), None, ''),
+    'wall_normal': (T.DOUBLE_ARRAY, [-1.0, 0.0, 0.0], 'outward wall normal towards the robot '
+                    '(world = robot base frame)', True, None, None, '3 values, nonzero'),
+    'wall_distance': (T.DOUBLE, -1.0, 'distance [m] from the tip start contact point to the '
+                      'wall along -n; < 0 = random from seed (applied at ~/reset)', False,
+                      (-1.0, 10.0), None, ''),
+    'wall_distance_min': (T.DOUBLE, 0.08, 'lower end of the random wall distance [m]', False,
+                          (0.0, 10.0), None, '<= wall_distance_max'),
+    'wall_distance_max': (T.DOUBLE, 0.25, 'upper end of the random wall distance [m]', False,
+                          (0.0, 10.0), None, '>= wall_distance_min'),
+    'wall_collision': (T.STRING, 'all', 'robot links colliding with the wall: all | tip', True,
+                       None, None, ' | '.join(WALL_COLLISION_MODES)),
+    'seed': (T.INTEGER, 0, 'seed of the random wall distance (applied at ~/reset)', False, None,
+             (0, 2 ** 31 - 1), ''),
+    'restitution': (T.DOUBLE, 0.8, 'effective restitution coefficient of tip-wall contact',
+                    False, (0.0, 1.0), None, ''),
+    'friction': (T.DOUBLE, 0.7, 'effective Coulomb friction coefficient', False, (0.0, 10.0),
+                 None, ''),
+    'restitution_velocity_threshold': (
+        T.DOUBLE, 0.08, 'no restitution below this approach speed [m/s]; must exceed ~5.5 '
+        'f* dt / m_eff for a steady push', False, (0.0, 10.0), None, ''),
+    'contact_processing_threshold': (T.DOUBLE, 1e-6, 'Bullet contact processing threshold [m]',
+                                     True, (0.0, 0.1), None, ''),
+    'solver_iterations': (T.INTEGER, 50, 'Bullet solver iterations per physics step', True,
+                          None, (1, 10000), ''),
+    'physics_rate_hz': (T.DOUBLE, 1000.0, 'physics steps per second', True, (10.0, 100000.0),
+                        None, 'integer multiple of control_rate_hz'),
+    'gravity': (T.BOOL, True, 'gravity on (-9.81 m/s^2 along world z)', True, None, None, ''),
+    'gui': (T.BOOL, False, 'open the pybullet GUI (needs a display)', True, None, None, ''),
+    'effort_limits': (T.DOUBLE_ARRAY, [], 'torque limits [Nm] in model joint order; empty = '
+                      'URDF effort', True, None, None, 'one positive value per joint or empty'),
+    'max_command_ratio': (T.DOUBLE, 10.0, 'commands with |tau| > ratio x limit are rejected',
+                          False, (1.0, 1e6), None, ''),
+    'impact_duration': (T.DOUBLE, 0.005, 'impact duration delta_t [s] for average_force_N',
+                        True, (1e-6, 1.0), None, ''),
+    'impact_window_steps': (T.INTEGER, 1, 'physics steps summed into one impact impulse', True,
+                            None, (1, 1000), ''),
+    'joints': (T.STRING_ARRAY, [], 'command/state joint order; empty = model order', True,
+               None, None, 'a permutation of the model joint names'),
+    'control_rate_hz': (T.DOUBLE, 200.0, 'control steps per second', True, (1.0, 100000.0),
+                        None, 'physics_rate_hz / control_rate_hz must be an integer'),
+    'timing': (T.STRING, 'lockstep', 'lockstep (wait for each command) | realtime', True, None,
+               None, ' | '.join(TIMINGS)),
+    'command_interface': (T.STRING, 'effort', 'effort (torques) | acceleration (joint '
+                          'accelerations, converted by inverse dynamics)', True, None, None,
+                          ' | '.join(COMMAND_INTERFACES)),
+    'command_timeout_s': (T.DOUBLE, 1.0, 'wall time to wait for a command per control step',
+                          False, (1e-4, 3600.0), None, ''),
+    'max_missed_commands': (T.INTEGER, 5, 'consecutive misses before the safe torque', False,
+                            None, (1, 1000000), ''),
+    'safe_mode': (T.STRING, 'gravity_damping', 'safe torque: gravity_damping | zero', False,
+                  None, None, ' | '.join(SAFE_MODES)),
+    'safe_damping_time_s': (T.DOUBLE, 0.2, 'velocity decay time of the safe damping '
+                            'tau = g - M dq / T [s]', False, (1e-3, 100.0), None, ''),
+    'startup_timeout_s': (T.DOUBLE, 30.0, 'wall time to wait for the first command; 0 = '
+                          'forever; then the sim starts in safe mode', False, (0.0, 1e6), None,
+                          ''),
+    'duration_s': (T.DOUBLE, 0.0, 'stop after this sim time and exit 0; 0 = run until '
+                   'shutdown', False, (0.0, 1e9), None, ''),
+    'report_path': (T.STRING, '', 'write a JSON report here at exit; empty = none', False,
+                    None, None, ''),
+    'wrench_frame': (T.STRING, 'world', 'frame_id of the wrench (values are in world = base '
+                     'axes)', False, None, None, 'non-empty'),
+    'status_period_s': (T.DOUBLE, 0.1, 'wall-time period of /sim_bridge/status [s]', False,
+                        (0.001, 3600.0), None, ''),
+}
+
+_DOUBLE_TYPES = {T.DOUBLE: T.INTEGER, T.DOUBLE_ARRAY: T.INTEGER_ARRAY}
+_KIND = {T.STRING: 'string', T.DOUBLE: 'double', T.INTEGER: 'int', T.BOOL: 'bool',
+         T.DOUBLE_ARRAY: 'double_array', T.STRING_ARRAY: 'string_array'}
+_CHOICES = {'tip': TIP_SHAPES, 'wall_collision': WALL_COLLISION_MODES, 'timing': TIMINGS,
+            'command_interface': COMMAND_INTERFACES, 'safe_mode': SAFE_MODES}
+
+
+def bridge_param_specs():
+    """The node's parameters as :class:`impact_qp.config.ParamSpec` rows (for the docs)."""
+    from impact_qp.config import ParamSpec
+    rows = []
+    for name, (ptype, default, desc, read_only, frange, irange, _cons) in _PARAMS.items():
+        low, high = frange or irange or (None, None)
+        length = 3 if name in ('contact_offset', 'wall_normal') else None
+        rows.append(ParamSpec(name=name, kind=_KIND[ptype], default=default, description=desc,
+                              live=not read_only, low=low, high=high,
+                              choices=_CHOICES.get(name), length=length))
+    return tuple(rows)
+
+
+def _coerce(param: Parameter, expected: Parameter.Type) -> Parameter:
+    """Integers for a double parameter are accepted deliberately (``100`` for ``100.0``)."""
+    if expected in _DOUBLE_TYPES and param.type_ == _DOUBLE_TYPES[expected]:
+        if expected == T.DOUBLE:
+            return Parameter(param.name, T.DOUBLE, float(param.value))
+        return Parameter(param.name, T.DOUBLE_ARRAY, [float(v) for v in param.value])
+    return param
+
+
+class _RateLimitedLog:
+    """At most one log line per period and key, with the number of suppressed lines."""
+
+    def __init__(self, log: Callable[[str], None], period_s: float) -> None:
+        self._log = log
+        self._period = period_s
+        self._last: Dict[str, float] = {}
+        self._suppressed: Dict[str, int] = {}
+
+    def __call__(self, key: str, message: str) -> None:
+        now = time.monotonic()
+        if now - self._last.get(key, -math.inf) >= self._period:
+            extra = self._suppressed.pop(key, 0)
+            self._log(message + (f' ({extra} similar suppressed)' if extra else ''))
+            self._last[key] = now
+        else:
+            self._suppressed[key] = self._suppressed.get(key, 0) + 1
+
+
+def _stamp(ns: int) -> TimeMsg:
+    return TimeMsg(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def _finite_list(values: np.ndarray) -> List[float]:
+    """Plain floats with every non-finite value replaced by 0 (never publish NaN)."""
+    arr = np.asarray(values, dtype=float)
+    if np.isfinite(arr).all():
+        return arr.tolist()
+    return np.where(np.isfinite(arr), arr, 0.0).tolist()
+
+
+class _CommandWaiter:
+    """Wait for the command subscription alone, without the executor's per-call overhead.
+
+    ``SingleThreadedExecutor.spin_once`` rebuilds its wait set from every entity of the node
+    (parameter services, ...) and costs ~0.2 ms per call in Jazzy's rclpy, as much as five
+    physics steps. This waits on a wait set holding only the command subscription (the
+    technique of ``rclpy.wait_for_message``) and hands the message to the same callback the
+    executor would call. Falls back to the executor if rclpy's implementation module differs.
+    """
+
+    def __init__(self, node: Node, subscription, callback: Callable) -> None:
+        self._sub = subscription
+        self._callback = callback
+        self._ws = None
+        try:
+            from rclpy.impl.implementation_singleton import rclpy_implementation
+            self._ws = rclpy_implementation.WaitSet(1, 0, 0, 0, 0, 0, node.context.handle)
+        except (ImportError, AttributeError, TypeError, RuntimeError):
+            self._ws = None
+
+    @property
+    def available(self) -> bool:
+        return self._ws is not None
+
+    def wait(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for one command; run the callback; True if one came."""
+        ws, sub = self._ws, self._sub
+        try:
+            with sub.handle:
+                ws.clear_entities()
+                ws.add_subscription(sub.handle)
+                ws.wait(max(int(timeout_s * 1e9), 0))
+                if not ws.get_ready_entities('subscription'):
+                    return False
+                taken = sub.handle.take_message(sub.msg_type, sub.raw)
+        except Exception:  # implementation mismatch or shutdown: use the executor from now on
+            self._ws = None
+            return False
+        if taken is None:
+            return False
+        self._callback(taken[0])
+        return True
+
+
+class SimBridgeNode(Node):
+    """The ``sim_bridge`` node; :meth:`run` is its (blocking) main loop."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        self._declare_parameters()
+        if self.get_parameter('use_sim_time').value:
+            self.get_logger().warning('use_sim_time=true ignored: the bridge publishes /clock '
+                                      'and runs on the wall clock')
+            self.set_parameters([Parameter('use_sim_time', T.BOOL, False)])
+        self._p = {name: self.get_parameter_or(name).value for name in _PARAMS}
+        for name in _PARAMS:
+            if self._p[name] is None:  # arrays declared by type only
+                self._p[name] = []
+        self._check_static(self._p)
+        self.world = SimWorld(self._world_config(self._p))
+        for msg in self.world.warnings:
+            self.get_logger().warning(msg)
+        names = self.world.joint_names
+        joints = list(self._p['joints']) or list(names)
+        if sorted(joints) != sorted(names) or len(set(joints)) != len(joints):
+            self.world.close()
+            raise ConfigurationError(f'joints must be a permutation of the model joints '
+                                     f'{names}, got {joints}')
+        self.joints = joints
+        # cmd index i -> model index perm[i]
+        self._perm = np.array([names.index(j) for j in joints], dtype=int)
+        self.dof = len(joints)
+        ratio = self._p['physics_rate_hz'] / self._p['control_rate_hz']
+        self.substeps = int(round(ratio))
+        self.control_period_s = 1.0 / self._p['control_rate_hz']
+        self.add_pre_set_parameters_callback(self._pre_set)
+        self.add_on_set_parameters_callback(self._on_set)
+        self.add_post_set_parameters_callback(self._post_set)
+
+        reliable = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
+                              history=HistoryPolicy.KEEP_LAST, depth=10)
+        latched = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
+                             history=HistoryPolicy.KEEP_LAST, depth=100,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.pub_clock = self.create_publisher(Clock, '/clock', reliable)
+        self.pub_joints = self.create_publisher(JointState, '/joint_states', reliable)
+        self.pub_wrench = self.create_publisher(WrenchStamped, WRENCH_TOPIC, reliable)
+        self.pub_impacts = self.create_publisher(String, IMPACTS_TOPIC, latched)
+        self.pub_status = self.create_publisher(String, STATUS_TOPIC, reliable)
+        self.acceleration = self._p['command_interface'] == 'acceleration'
+        topic = ACCELERATION_TOPIC if self.acceleration else EFFORT_TOPIC
+        self.sub_cmd = self.create_subscription(Float64MultiArray, topic, self._on_command,
+                                                reliable)
+        self._wrench_msg = WrenchStamped()
+        self._joint_msg = JointState()
+        self._joint_msg.name = list(self.joints)
+        self._waiter = _CommandWaiter(self, self.sub_cmd, self._on_command)
+        self._last_service_poll = -math.inf
+        self.srv_reset = self.create_service(Trigger, '~/reset', self._on_reset)
+        self.srv_pause = self.create_service(SetBool, '~/pause', self._on_pause)
+
+        self._log_reject = _RateLimitedLog(self.get_logger().warning, REJECT_LOG_PERIOD_S)
+        self._log_miss = _RateLimitedLog(self.get_logger().warning, REJECT_LOG_PERIOD_S)
+        # Command state (model joint order).
+        self._cmd_model: Optional[np.ndarray] = None  # torque or acceleration
+        self._cmd_seq = 0  # messages that answered (accepted or rejected)
+        self._cmd_wall = -math.inf
+        self.counters = {
+            'commands_received': 0, 'commands_accepted': 0, 'commands_rejected': 0,
+            'missed_commands': 0, 'consecutive_missed': 0, 'safe_steps': 0,
+            'control_steps': 0, 'clipped_steps': 0, 'resets': 0, 'diverged': 0,
+            'republished': 0,
+        }
+        self.reject_reasons: Dict[str, int] = {}
+        self.last_reject_reason = ''
+        self.clipped_per_joint = np.zeros(self.dof, dtype=int)
+        self.impacts_log: List[dict] = []
+        self.episode = 0
+        self.paused = False
+        self._state_dirty = False  # a reset happened: republish before stepping
+        self.mode = 'waiting_first_command'
+        self._last_status_wall = -math.inf
+        self._wall_start = time.monotonic()
+        self._sim_start = self.world.time
+        self._tau_last_model = np.zeros(self.dof)
+        self.exit_reason = ''
+        self.get_logger().info(
+            f'sim_bridge: {self.world.spec.name}, {self.dof} joints {self.joints}, '
+            f'{self._p["timing"]} at {self._p["control_rate_hz"]:g} Hz control / '
+            f'{self._p["physics_rate_hz"]:g} Hz physics, {self._p["command_interface"]} '
+            f'commands on {topic}, wall at {self.world.wall_distance:.4f} m')
+
+    # ------------------------------------------------------------------ parameters
+    def _declare_parameters(self) -> None:
+        overrides = getattr(self, '_parameter_overrides', None)
+        for name, (ptype, default, desc, read_only, frange, irange, cons) in _PARAMS.items():
+            if isinstance(overrides, dict) and name in overrides:
+                overrides[name] = _coerce(overrides[name], ptype)
+            descriptor = _descriptor(desc, read_only, frange, irange, cons)
+            try:
+                if isinstance(default, list) and not default:
+                    # An empty default cannot carry its type: declare by type (NOT_SET unless
+                    # overridden); NOT_SET reads as the empty default.
+                    self.declare_parameter(name, ptype, descriptor)
+                else:
+                    self.declare_parameter(name, default, descriptor)
+            except InvalidParameterTypeException as exc:
+                raise ConfigurationError(f'parameter {name}: {exc}') from exc
+            except InvalidParameterValueException as exc:
+                raise ConfigurationError(f'parameter {name}: {exc}') from exc
+
+    def _pre_set(self, params: List[Parameter]) -> List[Parameter]:
+        return [_coerce(p, _PARAMS[p.name][0]) if p.name in _PARAMS else p for p in params]
+
+    @staticmethod
+    def _check_static(values: dict) -> None:
+        """Checks the descriptors cannot express; raise ConfigurationError with the reason."""
+        for name, allowed in (('tip', TIP_SHAPES), ('timing', TIMINGS),
+                              ('command_interface', COMMAND_INTERFACES),
+                              ('safe_mode', SAFE_MODES), ('wall_collision', WALL_COLLISION_MODES)):
+            if values[name] not in allowed:
+                raise ConfigurationError(f'{name} must be one of {allowed}, got {values[name]!r}')
+        ratio = values['physics_rate_hz'] / values['control_rate_hz']
+        if abs(ratio - round(ratio)) > 1e-9 * ratio or round(ratio) < 1:
+            raise ConfigurationError(
+                f'physics_rate_hz / control_rate_hz must be an integer >= 1, got '
+                f'{values["physics_rate_hz"]:g} / {values["control_rate_hz"]:g} = {ratio:g}')
+        if values['wall_distance_min'] > values['wall_distance_max']:
+            raise ConfigurationError(
+                f'wall_distance_min ({values["wall_distance_min"]}) must not exceed '
+                f'wall_distance_max ({values["wall_distance_max"]})')
+        for name, size in (('contact_offset', 3), ('wall_normal', 3)):
+            arr = list(values[name])
+            if arr and len(arr) != size or not all(math.isfinite(v) for v in arr):
+                raise ConfigurationError(f'{name} needs {size} finite values, got {arr}')
+        if not values['wrench_frame']:
+            raise ConfigurationError('wrench_frame must not be empty')
+
+    @staticmethod
+    def _world_config(values: dict) -> WorldConfig:
+        wd = values['wall_distance']
+        return WorldConfig(
+            robot=values['robot'], contact_frame=values['contact_frame'] or None,
+            contact_offset=list(values['contact_offset']) or None,
+            q0=list(values['q0']) or None, tip=values['tip'], tip_radius=values['tip_radius'],
+            tip_mass=values['tip_mass'], wall_normal=list(values['wall_normal']),
+            wall_distance=None if wd < 0 else wd,
+            wall_distance_min=values['wall_distance_min'],
+            wall_distance_max=values['wall_distance_max'],
+            wall_collision=values['wall_collision'], seed=values['seed'],
+            restitution=values['restitution'], friction=values['friction'],
+            restitution_velocity_threshold=values['restitution_velocity_threshold'],
+            contact_processing_threshold=values['contact_processing_threshold'],
+            solver_iterations=values['solver_iterations'],
+            physics_rate_hz=values['physics_rate_hz'], gravity=values['gravity'],
+            gui=values['gui'], effort_limits=list(values['effort_limits']) or None,
+            max_command_ratio=values['max_command_ratio'],
+            impact_duration=values['impact_duration'],
+            impact_window_steps=values['impact_window_steps'])
+
+    def _on_set(self, params: List[Parameter]) -> SetParametersResult:
+        values = dict(self._p)
+        for param in params:
+            if param.name in _PARAMS:
+                values[param.name] = param.value if param.value is not None else []
+            elif param.name == 'use_sim_time' and param.value:
+                return SetParametersResult(
+                    successful=False, reason='sim_bridge publishes /clock and must not use sim '
+                    'time itself')
+        try:
+            self._check_static(values)
+            self._world_config(values).validate()
+        except ConfigurationError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True)
+
+    def _post_set(self, params: List[Parameter]) -> None:
+        contact = {}
+        for param in params:
+            if param.name not in _PARAMS:
+                continue
+            self._p[param.name] = param.value
+            if param.name in ('restitution', 'friction', 'restitution_velocity_threshold'):
+                contact[param.name] = param.value
+            if param.name in ('wall_distance_min', 'wall_distance_max'):
+                setattr(self.world.config, param.name, float(param.value))
+        if contact:
+            self.world.set_contact_parameters(**contact)
+
+    # ------------------------------------------------------------------ callbacks
+    def _reject(self, reason_key: str, message: str) -> None:
+        self.counters['commands_rejected'] += 1
+        self.reject_reasons[reason_key] = self.reject_reasons.get(reason_key, 0) + 1
+        self.last_reject_reason = message
+        self._log_reject(reason_key, f'command rejected: {message}; last good command stays '
+                         f'applied ({self.counters["commands_rejected"]} rejected so far)')
+
+    def _on_command(self, msg: Float64MultiArray) -> None:
+        try:
+            self.counters['commands_received'] += 1
+            self._cmd_seq += 1
+            self._cmd_wall = time.monotonic()
+            data = np.asarray(msg.data, dtype=float)
+            if data.shape != (self.dof,):
+                self._reject('wrong_length', f'{data.size} values, expected {self.dof} '
+                             f'({", ".join(self.joints)})')
+                return
+            bad = ~np.isfinite(data)
+            if bad.any():
+                self._reject('not_finite', f'non-finite value for joint '
+                             f'{self.joints[int(np.argmax(bad))]}')
+                return
+            cmd = np.empty(self.dof)
+            cmd[self._perm] = data
+            tau = self._torque_of(cmd) if self.acceleration else cmd
+            limit = self.world.effort_limits * self._p['max_command_ratio']
+            over = np.abs(tau) > limit
+            if over.any():
+                i = int(np.argmax(over))
+                kind = 'torque from acceleration' if self.acceleration else 'torque'
+                self._reject('absurd', f'{kind} {tau[i]:.4g} Nm for joint '
+                             f'{self.world.joint_names[i]} exceeds max_command_ratio x limit '
+                             f'= {limit[i]:.4g} Nm')
+                return
+            self._cmd_model = cmd
+            self.counters['commands_accepted'] += 1
+        except Exception as exc:  # never crash on a message
+            self._reject('error', f'cannot process the message: {exc!r}')
+
+    def _torque_of(self, cmd_model: np.ndarray) -> np.ndarray:
+        """Torque of a command in model order (identity or inverse dynamics)."""
+        if not self.acceleration:
+            return cmd_model
+        q, dq = self.world.state()
+        return self.world.inverse_dynamics(q, dq, cmd_model)
+
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response):
+        try:
+            wd = self._p['wall_distance']
+            seed = int(self._p['seed'])
+            distance = self.world.reset(
+                seed=seed, wall_distance=self.world.wall_distance_for_seed(seed) if wd < 0
+                else wd)
+        except ImpactQPError as exc:
+            response.success = False
+            response.message = str(exc)
+            return response
+        self.episode += 1
+        self.counters['resets'] += 1
+        self.counters['consecutive_missed'] = 0
+        self._state_dirty = True
+        response.success = True
+        response.message = (f'episode {self.episode}: seed {self._p["seed"]}, wall distance '
+                            f'{distance:.6f} m')
+        self.get_logger().info(f'reset: {response.message}')
+        return response
+
+    def _on_pause(self, request: SetBool.Request, response: SetBool.Response):
+        self.paused = bool(request.data)
+        self._state_dirty = True
+        response.success = True
+        response.message = 'paused' if self.paused else 'running'
+        return response
+
+    # ------------------------------------------------------------------ publishing
+    def publish_state(self) -> None:
+        """/clock, the wrench, then /joint_states last (all stamped with the sim time)."""
+        world = self.world
+        stamp = _stamp(world.time_ns)
+        self.pub_clock.publish(Clock(clock=stamp))
+        force, torque = world.contact_wrench()
+        wmsg = self._wrench_msg
+        wmsg.header.stamp = stamp
+        wmsg.header.frame_id = self._p['wrench_frame']
+        fx, fy, fz = _finite_list(force)
+        tx, ty, tz = _finite_list(torque)
+        wmsg.wrench.force.x, wmsg.wrench.force.y, wmsg.wrench.force.z = fx, fy, fz
+        wmsg.wrench.torque.x, wmsg.wrench.torque.y, wmsg.wrench.torque.z = tx, ty, tz
+        self.pub_wrench.publish(wmsg)
+        q, dq = world.state()
+        js = self._joint_msg
+        js.header.stamp = stamp
+        js.position = _finite_list(q[self._perm])
+        js.velocity = _finite_list(dq[self._perm])
+        js.effort = _finite_list(self._tau_last_model[self._perm])
+        self.pub_joints.publish(js)
+
+    def status(self) -> dict:
+        """Counters and state as a JSON-safe dict (also the body of the report)."""
+        wall = time.monotonic() - self._wall_start
+        sim = self.world.time - self._sim_start
+        return {
+            'time_s': self.world.time, 'mode': self.mode, 'paused': self.paused,
+            'episode': self.episode, 'physics_steps': self.world.steps,
+            **{k: int(v) for k, v in self.counters.items()},
+            'reject_reasons': dict(self.reject_reasons),
+            'last_reject_reason': self.last_reject_reason,
+            'impact_count': len(self.impacts_log), 'wall_distance_m': self.world.wall_distance,
+            'wall_time_s': wall, 'real_time_factor': sim / wall if wall > 0 else None,
+            'in_contact': self.world.in_contact,
+        }
+
+    def _maybe_publish_status(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if force or now - self._last_status_wall >= self._p['status_period_s']:
+            self._last_status_wall = now
+            self.pub_status.publish(String(data=json.dumps(self.status())))
+
+    def _publish_impacts(self, result: StepResult) -> None:
+        for event in result.new_impacts:
+            record = event.to_dict()
+            record['episode'] = self.episode
+            record['index'] = len(self.impacts_log)
+            record['joint_names'] = list(self.world.joint_names)
+            self.impacts_log.append(record)
+            self.pub_impacts.publish(String(data=json.dumps(record)))
+
+    # ------------------------------------------------------------------ stepping
+    def _safe_torque_fn(self):
+        if self._p['safe_mode'] == 'zero':
+            return np.zeros(self.dof)
+        damping = self._p['safe_damping_time_s']
+        gravity = self.world.config.gravity
+        return lambda q, dq: self.world.safe_torque(q, dq, damping, gravity)
+
+    def control_step(self, safe: bool) -> None:
+        """Apply the current (or safe) command for one control period."""
+        if safe or self._cmd_model is None:
+            tau = self._safe_torque_fn()
+            self.counters['safe_steps'] += 1
+        else:
+            tau = self._torque_of(self._cmd_model)
+        result = self.world.step(tau, self.substeps)
+        self.counters['control_steps'] += 1
+        if result.clipped_joints:
+            self.counters['clipped_steps'] += 1
+            for name in result.clipped_joints:
+                self.clipped_per_joint[self.world.joint_names.index(name)] += 1
+        self._tau_last_model = result.tau_applied
+        q, dq = self.world.state()
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(dq))):
+            self.counters['diverged'] += 1
+            self.get_logger().error('simulation diverged (non-finite state): resetting the '
+                                    'world')
+            self.world.reset()
+            self._tau_last_model = np.zeros(self.dof)
+            self.episode += 1
+        self._publish_impacts(result)
+
+    def _done(self) -> bool:
+        duration = self._p['duration_s']
+        if duration > 0 and self.world.time - self._sim_start >= duration - 1e-12:
+            self.exit_reason = f'duration_s={duration:g} reached'
+            return True
+        return False
+
+    def _spin_until(self, executor: SingleThreadedExecutor, deadline: float,
+                    stop: Callable[[], bool]) -> bool:
+        """Serve callbacks until ``stop()`` or the wall-clock deadline; True if ``stop()``.
+
+        Commands are taken on the fast path (:class:`_CommandWaiter`); the executor serves
+        services and parameters at least every ``SERVICE_POLL_PERIOD_S``.
+        """
+        waiter = self._waiter
+        while True:
+            if stop():
+                return True
+            now = time.monotonic()
+            remaining = deadline - now
+            if remaining <= 0:
+                return stop()
+            if not waiter.available:
+                executor.spin_once(timeout_sec=min(remaining, 0.1))
+                continue
+            if now - self._last_service_poll >= SERVICE_POLL_PERIOD_S:
+                self._last_service_poll = now
+                executor.spin_once(timeout_sec=0.0)
+                continue
+            if not rclpy.ok(context=self.context):
+                raise ExternalShutdownException()
+            waiter.wait(min(remaining, SERVICE_POLL_PERIOD_S))
+
+    def _hold(self, executor: SingleThreadedExecutor, stop: Callable[[], bool],
+              timeout_s: float) -> bool:
+        """Republish every ~50 ms without stepping until ``stop()`` or the timeout (0 = none).
+
+        Returns True if ``stop()`` became true.
+        """
+        start = time.monotonic()
+        while rclpy.ok():
+            self.publish_state()
+            self.counters['republished'] += 1
+            self._maybe_publish_status()
+            deadline = time.monotonic() + REPUBLISH_PERIOD_S
+            if timeout_s > 0:
+                deadline = min(deadline, start + timeout_s)
+            if self._spin_until(executor, deadline, stop):
+                return True
+            if timeout_s > 0 and time.monotonic() - start >= timeout_s:
+                return False
+        return False
+
+    def run(self, executor: Optional[SingleThreadedExecutor] = None) -> int:
+        """Main loop; returns the process exit code."""
+        own = executor is None
+        executor = executor or SingleThreadedExecutor()
+        executor.add_node(self)
+        try:
+            self._wait_first_command(executor)
+            if self._p['timing'] == 'lockstep':
+                self._run_lockstep(executor)
+            else:
+                self._run_realtime(executor)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            self.exit_reason = self.exit_reason or 'shutdown'
+        finally:
+            self.mode = 'stopped'
+            try:
+                self._maybe_publish_status(force=True)
+            except Exception:  # context may be gone already
+                pass
+            self.write_report()
+            executor.remove_node(self)
+            if own:
+                executor.shutdown()
+        return 0
+
+    def _wait_first_command(self, executor: SingleThreadedExecutor) -> None:
+        self.mode = 'waiting_first_command'
+        timeout = self._p['startup_timeout_s']
+        got = self._hold(executor, lambda: self._cmd_seq > 0, timeout)
+        if not got and rclpy.ok():
+            self.get_logger().warning(
+                f'no command within startup_timeout_s={timeout:g} s: starting with the safe '
+                'torque')
+        # The command that ended the wait answers the last publish: it is applied now.
+        self._seq_at_publish = self._cmd_seq - 1 if got else self._cmd_seq
+        self.mode = 'running'
+
+    def _run_lockstep(self, executor: SingleThreadedExecutor) -> None:
+        self._wall_start = time.monotonic()
+        self._sim_start = self.world.time
+        # After republishing one state several times (start-up, pause) or a reset, a
+        # controller may have answers to older copies in flight; absorbing them for
+        # SETTLE_S before stepping keeps it from running one command ahead for good.
+        settle = True
+        while rclpy.ok() and not self._done():
+            if self.paused or self._state_dirty:
+                self._state_dirty = False
+                settle = True
+                if self.paused:
+                    self.mode = 'paused'
+                    self._hold(executor, lambda: not self.paused or self._state_dirty, 0.0)
+                    continue
+                seq = self._cmd_seq
+                self.publish_state()
+                self._seq_at_publish = seq
+            # Wait for an answer to the last publish.
+            if self._cmd_seq <= self._seq_at_publish:
+                deadline = time.monotonic() + self._p['command_timeout_s']
+                got = self._spin_until(
+                    executor, deadline,
+                    lambda: self._cmd_seq > self._seq_at_publish or self._state_dirty
+                    or self.paused)
+                if self._state_dirty or self.paused:
+                    continue
+            else:
+                got = True
+            if got and settle:
+                self._spin_until(executor, time.monotonic() + SETTLE_S,
+                                 lambda: self._state_dirty or self.paused)
+                if self._state_dirty or self.paused:
+                    continue
+            settle = False
+            if got:
+                self.counters['consecutive_missed'] = 0
+            else:
+                self.counters['missed_commands'] += 1
+                self.counters['consecutive_missed'] += 1
+                self._log_miss('miss', f'no command within command_timeout_s='
+                               f'{self._p["command_timeout_s"]:g} s '
+                               f'({self.counters["consecutive_missed"]} in a row)')
+            safe = self.counters['consecutive_missed'] >= self._p['max_missed_commands']
+            self.mode = 'safe' if safe or self._cmd_model is None else 'running'
+            self.control_step(safe)
+            self._seq_at_publish = self._cmd_seq
+            self.publish_state()
+            self._maybe_publish_status()
+
+    def _run_realtime(self, executor: SingleThreadedExecutor) -> None:
+        period = self.control_period_s
+        self._wall_start = time.monotonic()
+        self._sim_start = self.world.time
+        next_tick = time.monotonic()
+        last_seq = self._cmd_seq
+        while rclpy.ok() and not self._done():
+            if self.paused:
+                self.mode = 'paused'
+                self._hold(executor, lambda: not self.paused, 0.0)
+                next_tick = time.monotonic()
+                continue
+            self._state_dirty = False
+            next_tick += period
+            now = time.monotonic()
+            if next_tick < now - 10 * period:  # far behind (e.g. debugger): resynchronise
+                next_tick = now
+            self._spin_until(executor, next_tick, lambda: False)
+            if self._cmd_seq > last_seq:
+                last_seq = self._cmd_seq
+            if time.monotonic() - self._cmd_wall <= self._p['command_timeout_s']:
+                self.counters['consecutive_missed'] = 0
+            else:
+                self.counters['missed_commands'] += 1
+                self.counters['consecutive_missed'] += 1
+            safe = self.counters['consecutive_missed'] >= self._p['max_missed_commands']
+            self.mode = 'safe' if safe or self._cmd_model is None else 'running'
+            self.control_step(safe)
+            self.publish_state()
+            self._maybe_publish_status()
+
+    # ------------------------------------------------------------------ report
+    def report(self) -> dict:
+        """The exit report (JSON-safe)."""
+        stats = self.world.stats
+        names = self.world.joint_names
+        report = self.status()
+        report.update({
+            'exit_reason': self.exit_reason,
+            'rejected_commands': self.counters['commands_rejected'],
+            'sim_time_s': self.world.time - self._sim_start,
+            'robot': self.world.spec.name, 'joints': self.joints,
+            'clipped_per_joint': {n: int(c) for n, c in zip(
+                names, self.clipped_per_joint)},
+            'max_abs_velocity_over_limit': {n: float(v) for n, v in zip(
+                names, stats['max_dq_ratio'])},
+            'position_limit_violations': {
+                n: {'samples': int(s), 'max_rad': float(m)} for n, s, m in zip(
+                    names, stats['q_limit_violation_samples'], stats['max_q_limit_violation'])},
+            'contact_steps': int(stats['contact_steps']),
+            'other_link_contact_steps': int(stats['other_contact_steps']),
+            'parameters': {k: (list(v) if isinstance(v, (list, tuple)) else v)
+                           for k, v in self._p.items()},
+            'impacts': self.impacts_log,
+        })
+        return report
+
+    def write_report(self) -> None:
+        path = self._p.get('report_path')
+        if not path:
+            return
+        try:
+            tmp = f'{path}.tmp'
+            with open(tmp, 'w') as stream:
+                json.dump(self.report(), stream, indent=1, allow_nan=False, default=float)
+            os.replace(tmp, path)
+            self.get_logger().info(f'report written to {path}')
+        except (OSError, ValueError, TypeError) as exc:
+            self.get_logger().error(f'cannot write the report to {path}: {exc}')
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Entry point: ``python -m sim_bridge.node --ros-args -p name:=value ...``."""
+    args = list(sys.argv if argv is None else argv)
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        try:
+            node = SimBridgeNode()
+        except (ConfigurationError, ImpactQPError) as exc:
+            get_logger(NODE_NAME).fatal(f'invalid configuration: {exc}')
+            return 2
+        code = node.run()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        code = 0
+    finally:
+        if node is not None:
+            node.world.close()
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return code
+
+
+if __name__ == '__main__':
+    sys.exit(main())
