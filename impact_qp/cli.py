@@ -73,6 +73,24 @@ def cmd_sweep(args) -> int:
     return 0
 
 
+def cmd_soak(args) -> int:
+    from impact_qp.soak import passed, run_soak
+    result = run_soak(args.out, sim_minutes=args.sim_minutes, episode_s=args.episode_s,
+                      scenario=args.scenario, control_rate=args.control_rate)
+    growth = result['memory_growth_first_to_last_minute']
+    print(f"soak: {result['sim_time_s'] / 60:.1f} min simulated in "
+          f"{result['wall_time_s'] / 60:.1f} min, {result['episodes']} episodes, "
+          f"{result['impacts']} impacts, max impulsive-torque ratio "
+          f"{result['max_impulsive_torque_ratio']:.3f} ({result['impacts_over_1_05']} over 1.05)")
+    print(f"soak: crashes {result['crashes']}, NaN commands {result['nan_commands']}, NaN "
+          f"status {result['nan_status']}, QP failures {result['qp_failures']}, memory growth "
+          f"bridge {100 * growth['sim_bridge_kib']:.1f} %, controller "
+          f"{100 * growth['controller_kib']:.1f} %")
+    ok = passed(result)
+    print('soak: PASSED' if ok else 'soak: FAILED')
+    return 0 if ok else 1
+
+
 def cmd_plot(args) -> int:
     from impact_qp.plot import plot_bag
     for path in plot_bag(args.bag, args.out):
@@ -120,6 +138,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--jobs', type=int, help='runs at once (default: number of cores)')
     p.add_argument('--record', action='store_true', help='record a bag per run')
     p.set_defaults(func=cmd_sweep)
+    p = sub.add_parser('soak', help='long run of repeated impacts (reliability)')
+    p.add_argument('--out', required=True)
+    p.add_argument('--sim-minutes', type=float, default=30.0)
+    p.add_argument('--episode-s', type=float, default=3.0)
+    p.add_argument('--scenario', default='stabilization',
+                   choices=['feasibility', 'stabilization', 'max-impulse'])
+    p.add_argument('--control-rate', type=float)
+    p.set_defaults(func=cmd_soak)
     p = sub.add_parser('plot', help="plot the paper's figures from a bag")
     p.add_argument('bag')
     p.add_argument('--out', required=True)
