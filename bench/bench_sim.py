@@ -37,6 +37,7 @@ def bench_physics(seconds: float = 3.0) -> Dict[str, float]:
 
     out = {}
     with SimWorld(WorldConfig(robot='ur5', wall_distance=0.0)) as world:
+        world.reset_stats()
         n = world.dof
         start = time.perf_counter()
         steps = 0
@@ -44,14 +45,17 @@ def bench_physics(seconds: float = 3.0) -> Dict[str, float]:
             world.step(world.gravity_torques(), 5)
             steps += 5
         out['free_steps_per_s'] = steps / (time.perf_counter() - start)
+        world.reset_stats()
         start = time.perf_counter()
         steps = 0
         while time.perf_counter() - start < seconds / 2:
-            q, _ = world.state()
-            tau = world.gravity_torques(q) + world.contact_jacobian(q).T @ (-world.n * 20.0)
+            q, dq = world.state()
+            tau = (world.gravity_torques(q) + world.contact_jacobian(q).T @ (-world.n * 30.0)
+                   - world.mass_matrix(q) @ dq * 10.0)
             world.step(tau, 5)
             steps += 5
         out['pressed_steps_per_s'] = steps / (time.perf_counter() - start)
+        out['pressed_force_N'] = float(world.n @ world.contact_wrench()[0])
         out['pressed_contact_fraction'] = world.stats['contact_steps'] / max(
             world.stats['physics_steps'], 1)
         out['dof'] = n
@@ -244,10 +248,11 @@ def main(argv: Optional[List[str]] = None) -> int:
         run_controller(args.robot)
         return 0
     phys = bench_physics()
-    print(f'SimWorld ({args.robot if False else "ur5"}, {phys["dof"]} joints, 1 kHz physics): '
+    print(f'SimWorld (ur5, {phys["dof"]} joints, 1 kHz physics): '
           f'{phys["free_steps_per_s"]:.0f} physics steps/s free, '
           f'{phys["pressed_steps_per_s"]:.0f} steps/s pressed on the wall '
-          f'(contact in {phys["pressed_contact_fraction"] * 100:.0f} % of steps)', flush=True)
+          f'(contact in {phys["pressed_contact_fraction"] * 100:.0f} % of the steps, '
+          f'{phys["pressed_force_N"]:.2f} N)', flush=True)
     if not args.skip_closed_loop:
         for rate in (float(r) for r in args.rates.split(',')):
             rep = bench_lockstep(rate, args.sim_seconds, args.robot)

@@ -290,6 +290,13 @@ class _Pending:
     other: bool = False
 
 
+def _cross(a, b) -> np.ndarray:
+    """3-D cross product (np.cross costs ~20 µs per call; this ~2 µs)."""
+    a0, a1, a2 = a
+    b0, b1, b2 = b
+    return np.array((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0))
+
+
 def _rotation_x_to(n: np.ndarray) -> Tuple[float, float, float, float]:
     """Quaternion (x, y, z, w) rotating the x axis onto the unit vector n."""
     x = np.array([1.0, 0.0, 0.0])
@@ -715,7 +722,7 @@ class SimWorld:
         st = self._p.getLinkState(self.robot, self._tip_link, computeLinkVelocity=1,
                                   computeForwardKinematics=1, physicsClientId=self._cid)
         R = np.array(self._p.getMatrixFromQuaternion(st[5])).reshape(3, 3)
-        return np.array(st[6]) + np.cross(np.array(st[7]), self._front * R[:, 2])
+        return np.array(st[6]) + _cross(st[7], self._front * R[:, 2])
 
     def normal_velocity(self) -> float:
         """Approach velocity v_n = -nᵀṗ of the contact point [m/s]."""
@@ -897,7 +904,7 @@ class SimWorld:
         point = np.zeros(3)
         for pos, f, fn in tip_pts:
             force += f
-            torque += np.cross(pos - p_c, f)
+            torque += _cross(pos - p_c, f)
             point += fn * pos
             weight += fn
         return force, torque, point / weight, other
