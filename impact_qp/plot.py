@@ -1,0 +1,693 @@
+"""The paper's figures (Wang & Kheddar, RSS 2019, Sec. VI, Figs. 3-8) drawn from a recorded bag.
+
+:func:`plot_bag` reads one rosbag2 MCAP bag directory (``metadata.yaml`` and ``<name>_0.mcap``)
+with the ``mcap`` reader and the ``mcap_ros2`` decoder (the message definitions stored in the
+file; no ROS import), and writes four PNG figures:
+
+``contact_velocity.png`` (Figs. 3 and 5)
+    The contact normal velocity v_n [m/s] (> 0 approaching) from the controller status, with the
+    simulator's measured v_n before and after each impact.
+``joint_torques.png`` (Figs. 4 and 6)
+    One subplot per joint: the applied torque (``/joint_states`` effort, solid), the predicted
+    impulsive torque δτ (dashed), its bounds ±δτ_max (dotted) and the measured impulsive torque
+    of each impact (markers).
+``contact_force.png`` (Fig. 7)
+    The measured normal contact force nᵀf [N] (wrench topic), the desired force f* and the
+    normal component nᵀf_QP of the force the QP assigned.
+``impulsive_force.png`` (Fig. 8)
+    The measured normal force at the recorded resolution, with the average impulsive force
+    f̄ = nᵀΠ/δt of each impact annotated in N.
+
+Every time axis is the simulated time (message header stamps, the status ``t``, the impact
+``t_s``), never the log time. Impact instants are shaded light red on every axis; a span is
+δt wide (the impact's ``impact_duration_s``) but at least 0.6 % of the plotted time range, so
+it stays visible. Missing topics, bags without an impact or without contact, and reduced
+fallback status messages never raise: the figure is still written, the empty series is noted
+in its title.
+
+Sign conventions: the wrench is the force the wall exerts on the robot in world axes and the
+normal n is the wall's outward normal, towards the robot, so nᵀf > 0 while pushing.
+"""
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import pathlib
+import sys
+from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple, Union
+
+from impact_qp.errors import ConfigurationError
+import matplotlib
+from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+import numpy as np
+import yaml
+
+__all__ = [
+    'BagData',
+    'DEFAULT_NORMAL',
+    'FIGURES',
+    'main',
+    'plot_bag',
+    'read_bag',
+    'resolve_normal',
+]
+
+JOINT_STATES_TOPIC = '/joint_states'
+WRENCH_TOPIC = '/force_torque_sensor_broadcaster/wrench'
+STATUS_TOPIC = '/impact_qp_controller/status'
+IMPACTS_TOPIC = '/sim_bridge/impacts'
+TOPICS = (JOINT_STATES_TOPIC, WRENCH_TOPIC, STATUS_TOPIC, IMPACTS_TOPIC)
+
+#: Figure names (file stems), in the order :func:`plot_bag` writes them.
+FIGURES = ('contact_velocity', 'joint_torques', 'contact_force', 'impulsive_force')
+#: Outward wall normal used when neither the caller nor the status gives one.
+DEFAULT_NORMAL = (-1.0, 0.0, 0.0)
+#: Below this measured normal force [N] over the whole bag, the figures say "no contact".
+CONTACT_FORCE_N = 1.0
+#: Impact duration δt [s] assumed when an impact record does not carry one.
+DEFAULT_IMPACT_DURATION_S = 0.005
+#: Minimum width of an impact span, as a fraction of the plotted time range.
+MIN_SPAN_FRACTION = 0.006
+DPI = 110
+IMPACT_COLOR = '#f4a6a6'  # light red, as in the paper
+TIME_LABEL = 'time t [s] (sim time)'
+
+Series = Dict[str, Dict[str, int]]
+
+
+# --------------------------------------------------------------------------------------------
+# Reading
+# --------------------------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class BagData:
+    """The series of one bag that the figures need (sim time in s, SI units).
+
+    Attributes:
+        joints: joint names, in the controller status order (``/joint_states`` order when no
+            full status message exists).
+        js_t: stamps of the ``/joint_states`` messages, shape (N,).
+        js_effort: applied torque [Nm] per message and joint, shape (N, len(joints)); NaN where
+            a message lacks the joint.
+        wrench_t: stamps of the wrench messages, shape (M,).
+        wrench_force: force on the robot in world axes [N], shape (M, 3).
+        status: decoded full controller status messages (those with a numeric ``t``).
+        status_reduced: status messages skipped (reduced fallback form or unreadable JSON).
+        impacts: decoded impact records with a numeric ``t_s``.
+        skipped: messages left out per topic: malformed ones, and impact records without
+            a numeric ``t_s`` (reduced status messages are counted in ``status_reduced``).
+        wall_normal: ``wall_normal`` of the first status message carrying one, or ``None``.
+        counts: messages read per topic.
+
+    """
+
+    joints: List[str]
+    js_t: np.ndarray
+    js_effort: np.ndarray
+    wrench_t: np.ndarray
+    wrench_force: np.ndarray
+    status: List[Dict[str, Any]]
+    status_reduced: int
+    impacts: List[Dict[str, Any]]
+    skipped: Dict[str, int]
+    wall_normal: Optional[np.ndarray]
+    counts: Dict[str, int]
+
+
+def _mcap_paths(bag_dir: pathlib.Path) -> List[pathlib.Path]:
+    """Return the MCAP files of a bag: those named by ``metadata.yaml``, else every ``*.mcap``."""
+    if not bag_dir.is_dir():
+        raise ConfigurationError(
+            f'bag directory {bag_dir} does not exist (expected a rosbag2 directory holding '
+            'metadata.yaml and <name>_0.mcap)')
+    listed: List[pathlib.Path] = []
+    metadata = bag_dir / 'metadata.yaml'
+    if metadata.is_file():
+        try:
+            info = yaml.safe_load(metadata.read_text()) or {}
+            names = info['rosbag2_bagfile_information']['relative_file_paths']
+            listed = [bag_dir / str(name) for name in names]
+        except (OSError, yaml.YAMLError, KeyError, TypeError):
+            listed = []
+    listed = [path for path in listed if path.is_file() and path.suffix == '.mcap']
+    if not listed:
+        listed = sorted(path for path in bag_dir.glob('*.mcap') if path.is_file())
+    if not listed:
+        raise ConfigurationError(f'no .mcap file in bag directory {bag_dir}')
+    return listed
+
+
+def _stamp(msg: Any) -> float:
+    stamp = msg.header.stamp
+    return float(stamp.sec) + 1e-9 * float(stamp.nanosec)
+
+
+def _num(value: Any) -> float:
+    """Return ``value`` as a float; NaN for ``None``, booleans and anything not a number."""
+    if isinstance(value, bool) or value is None:
+        return math.nan
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def _json(text: str) -> Optional[Dict[str, Any]]:
+    try:
+        value = json.loads(text)
+    except (TypeError, ValueError):
+        return None
+    return value if isinstance(value, dict) else None
+
+
+def _vector3(value: Any) -> Optional[np.ndarray]:
+    if not isinstance(value, (list, tuple)) or len(value) != 3:
+        return None
+    vec = np.array([_num(v) for v in value])
+    return vec if np.all(np.isfinite(vec)) else None
+
+
+def _unit(normal: Sequence[float]) -> np.ndarray:
+    try:
+        vec = np.asarray(normal, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        vec = np.full(0, math.nan)
+    if vec.shape != (3,) or not np.all(np.isfinite(vec)) or np.linalg.norm(vec) < 1e-12:
+        raise ConfigurationError(f'normal must be a finite nonzero 3-vector, got {normal!r}')
+    return vec / np.linalg.norm(vec)
+
+
+class _Collector:
+    """Accumulate the decoded messages of the four topics the figures use."""
+
+    def __init__(self) -> None:
+        self.js_t: List[float] = []
+        self.js_rows: List[Dict[str, float]] = []
+        self.js_names: List[str] = []
+        self.wrench_t: List[float] = []
+        self.wrench_force: List[Tuple[float, float, float]] = []
+        self.status: List[Dict[str, Any]] = []
+        self.impacts: List[Dict[str, Any]] = []
+        self.counts = {topic: 0 for topic in TOPICS}
+        self.reduced = 0
+        self.skipped = {topic: 0 for topic in TOPICS}
+
+    def add(self, topic: str, msg: Any) -> None:
+        """Take one decoded message; a malformed one is counted in ``skipped``."""
+        self.counts[topic] += 1
+        try:
+            if topic == JOINT_STATES_TOPIC:
+                t = _stamp(msg)
+                row = {str(name): float(value) for name, value in zip(msg.name, msg.effort)}
+                self.js_t.append(t)
+                self.js_rows.append(row)
+                self.js_names.extend(name for name in row if name not in self.js_names)
+            elif topic == WRENCH_TOPIC:
+                t = _stamp(msg)
+                force = msg.wrench.force
+                self.wrench_force.append((float(force.x), float(force.y), float(force.z)))
+                self.wrench_t.append(t)
+            elif topic == STATUS_TOPIC:
+                record = _json(msg.data)
+                if record is None or not math.isfinite(_num(record.get('t'))):
+                    self.reduced += 1  # the reduced fallback form, or not a JSON object
+                else:
+                    self.status.append(record)
+            else:
+                record = _json(msg.data)
+                if record is None or not math.isfinite(_num(record.get('t_s'))):
+                    self.skipped[topic] += 1
+                else:
+                    self.impacts.append(record)
+        except (AttributeError, TypeError, ValueError):
+            self.skipped[topic] += 1
+
+
+def read_bag(bag_dir: Union[str, os.PathLike]) -> BagData:
+    """Read the figure series of a bag directory (no ROS import; definitions from the file).
+
+    :raises ConfigurationError: when the directory or its MCAP file is missing, or the file
+        cannot be read (a truncated file: run ``impact_qp bag-recover BAG`` first).
+    """
+    bag_dir = pathlib.Path(bag_dir)
+    acc = _Collector()
+    for path in _mcap_paths(bag_dir):
+        try:
+            with open(path, 'rb') as stream:
+                reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+                for _, channel, _, msg in reader.iter_decoded_messages(topics=list(TOPICS)):
+                    acc.add(channel.topic, msg)
+        except Exception as err:  # noqa: B902 - mcap raises many types on damaged files
+            raise ConfigurationError(
+                f'cannot read {path} ({type(err).__name__}: {err}); if the recorder was '
+                f'killed, run "impact_qp bag-recover {bag_dir}" first') from err
+    status, js_names, js_rows = acc.status, acc.js_names, acc.js_rows
+    joints: List[str] = []
+    for record in status:
+        if isinstance(record.get('joints'), list) and record['joints']:
+            joints = [str(name) for name in record['joints']]
+            break
+    if not joints:
+        joints = js_names
+    effort = np.full((len(js_rows), len(joints)), math.nan)
+    for row, values in enumerate(js_rows):
+        for col, name in enumerate(joints):
+            effort[row, col] = values.get(name, math.nan)
+    normal = None
+    for record in status:
+        normal = _vector3(record.get('wall_normal'))
+        if normal is not None and np.linalg.norm(normal) > 1e-12:
+            normal = normal / np.linalg.norm(normal)
+            break
+        normal = None
+    return BagData(
+        joints=joints, js_t=np.array(acc.js_t, dtype=float), js_effort=effort,
+        wrench_t=np.array(acc.wrench_t, dtype=float),
+        wrench_force=np.array(acc.wrench_force, dtype=float).reshape(-1, 3), status=status,
+        status_reduced=acc.reduced, impacts=acc.impacts, skipped=acc.skipped,
+        wall_normal=normal, counts=acc.counts)
+
+
+def _status_scalar(data: BagData, key: str) -> Tuple[np.ndarray, np.ndarray]:
+    """Return (t, value) over the full status messages that carry ``key``."""
+    rows = [(float(rec['t']), _num(rec[key])) for rec in data.status if key in rec]
+    arr = np.array(rows, dtype=float).reshape(-1, 2)
+    return arr[:, 0], arr[:, 1]
+
+
+def _reorder(values: Any, names: Any, joints: Sequence[str]) -> np.ndarray:
+    """Return a per-joint list in ``joints`` order (by name when ``names`` is given)."""
+    out = np.full(len(joints), math.nan)
+    if not isinstance(values, (list, tuple)):
+        return out
+    if isinstance(names, (list, tuple)) and len(names) == len(values):
+        index = {str(name): i for i, name in enumerate(names)}
+        for col, name in enumerate(joints):
+            if name in index:
+                out[col] = _num(values[index[name]])
+    elif len(values) == len(joints):
+        out[:] = [_num(v) for v in values]
+    return out
+
+
+def _status_vector(data: BagData, key: str) -> Tuple[np.ndarray, np.ndarray]:
+    """Return (t, values (N, n)) of a per-joint status list, mapped to ``data.joints``."""
+    t, rows = [], []
+    for rec in data.status:
+        if key in rec:
+            t.append(float(rec['t']))
+            rows.append(_reorder(rec[key], rec.get('joints'), data.joints))
+    values = np.array(rows, dtype=float).reshape(len(rows), len(data.joints))
+    return np.array(t, dtype=float), values
+
+
+def _impact_times(data: BagData) -> np.ndarray:
+    return np.array([float(rec['t_s']) for rec in data.impacts], dtype=float)
+
+
+def _impact_scalar(data: BagData, key: str) -> np.ndarray:
+    return np.array([_num(rec.get(key)) for rec in data.impacts], dtype=float)
+
+
+# --------------------------------------------------------------------------------------------
+# Drawing helpers
+# --------------------------------------------------------------------------------------------
+
+def _time_range(data: BagData) -> Tuple[float, float]:
+    times = [arr for arr in (data.js_t, data.wrench_t, _impact_times(data)) if arr.size]
+    status_t = np.array([float(rec['t']) for rec in data.status])
+    if status_t.size:
+        times.append(status_t)
+    if not times:
+        return 0.0, 1.0
+    joined = np.concatenate(times)
+    joined = joined[np.isfinite(joined)]
+    if not joined.size:
+        return 0.0, 1.0
+    low, high = float(joined.min()), float(joined.max())
+    return (low, high) if high > low else (low - 0.5, high + 0.5)
+
+
+def _shade_impacts(ax: Axes, data: BagData, span: Tuple[float, float]) -> int:
+    """Shade each impact instant; return the number of spans drawn."""
+    min_width = MIN_SPAN_FRACTION * (span[1] - span[0])
+    for i, rec in enumerate(data.impacts):
+        duration = _num(rec.get('impact_duration_s'))
+        if not math.isfinite(duration) or duration <= 0:
+            duration = DEFAULT_IMPACT_DURATION_S
+        start = float(rec['t_s'])
+        ax.axvspan(start, start + max(duration, min_width), color=IMPACT_COLOR, alpha=0.6,
+                   lw=0, zorder=0, label='impact (sim)' if i == 0 else None)
+    if not data.impacts:
+        ax.axvspan(math.nan, math.nan, color=IMPACT_COLOR, alpha=0.6, lw=0,
+                   label='impact (sim): none')
+    return len(data.impacts)
+
+
+def _notes(data: BagData, extra: Iterable[str] = ()) -> List[str]:
+    notes = list(extra)
+    if not data.impacts:
+        notes.append('no impacts')
+    if data.status_reduced:
+        notes.append(f'{data.status_reduced} fallback status msgs skipped')
+    malformed = sum(data.skipped.values())
+    if malformed:
+        notes.append(f'{malformed} malformed msgs skipped')
+    return notes
+
+
+def _title(ax_or_fig: Any, title: str, data: BagData, notes: Sequence[str]) -> None:
+    context = []
+    for rec in data.status:
+        if 'formulation' in rec:
+            context.append(f"{rec['formulation']} QP")
+            if rec.get('task_set'):
+                context.append(f"tasks: {rec['task_set']}")
+            break
+    if context:
+        title = f'{title} - {", ".join(context)}'
+    if notes:
+        title += '\n(' + '; '.join(notes) + ')'
+    if isinstance(ax_or_fig, Figure):
+        ax_or_fig.suptitle(title)
+    else:
+        ax_or_fig.set_title(title)
+
+
+def _new_figure(size: Tuple[float, float]) -> Figure:
+    fig = Figure(figsize=size, dpi=DPI, layout='constrained')
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig: Figure, out_dir: pathlib.Path, name: str) -> pathlib.Path:
+    path = out_dir / f'{name}.png'
+    fig.savefig(path, format='png')
+    return path
+
+
+def _normal_force(data: BagData, normal: np.ndarray) -> np.ndarray:
+    return data.wrench_force @ normal
+
+
+def _contact_note(data: BagData, force_n: np.ndarray) -> List[str]:
+    if not force_n.size:
+        return ['no contact force messages']
+    finite = force_n[np.isfinite(force_n)]
+    if not finite.size or float(np.max(finite)) < CONTACT_FORCE_N:
+        return [f'no contact: nᵀf < {CONTACT_FORCE_N:g} N']
+    return []
+
+
+def _normal_text(normal: np.ndarray) -> str:
+    return 'n = (' + ', '.join(f'{v:.3g}' for v in normal) + ')'
+
+
+# --------------------------------------------------------------------------------------------
+# Figures
+# --------------------------------------------------------------------------------------------
+
+def _fig_contact_velocity(data: BagData, out_dir: pathlib.Path,
+                          span: Tuple[float, float]) -> Tuple[pathlib.Path, Dict[str, int]]:
+    """Figs. 3 and 5: contact normal velocity over time, impacts shaded."""
+    fig = _new_figure((9.0, 4.8))
+    ax = fig.add_subplot()
+    t, v_n = _status_scalar(data, 'normal_velocity')
+    t_imp = _impact_times(data)
+    v_pre = _impact_scalar(data, 'normal_velocity_pre_mps')
+    v_post = _impact_scalar(data, 'normal_velocity_post_mps')
+    impacts = _shade_impacts(ax, data, span)
+    ax.axhline(0.0, color='0.6', lw=0.8, zorder=1)
+    ax.plot(t, v_n, color='tab:blue', lw=1.6, label=r'$v_n$ (controller status)')
+    ax.plot(t_imp, v_pre, 'v', color='tab:red', ms=7, ls='none',
+            label=r'$v_n^-$ before impact (sim)')
+    ax.plot(t_imp, v_post, '^', color='tab:purple', ms=7, ls='none',
+            label=r'$v_n^+$ after impact (sim)')
+    for t_i, v_i in zip(t_imp, v_pre):
+        if math.isfinite(v_i):
+            ax.annotate(f'{v_i:.3f} m/s', (t_i, v_i), xytext=(6, 6),
+                        textcoords='offset points', fontsize=8, color='tab:red')
+    ax.set_xlabel(TIME_LABEL)
+    ax.set_ylabel(r'contact normal velocity $v_n$ [m/s] ($>0$ approaching)')
+    ax.margins(y=0.12)
+    ax.set_xlim(*span)
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc='best', fontsize=9)
+    notes = _notes(data, [] if t.size else ['no controller status'])
+    _title(ax, 'Contact velocity (paper Figs. 3, 5)', data, notes)
+    path = _save(fig, out_dir, 'contact_velocity')
+    return path, {'normal_velocity': int(t.size), 'impact_velocity_pre': int(t_imp.size),
+                  'impact_velocity_post': int(t_imp.size), 'impacts': impacts}
+
+
+def _column(t: np.ndarray, values: np.ndarray, i: int) -> Tuple[np.ndarray, np.ndarray]:
+    """Return (t, values[:, i]), or two empty arrays when there is no joint column i."""
+    if i >= values.shape[1]:
+        return np.empty(0), np.empty(0)
+    return t, values[:, i]
+
+
+def _fig_joint_torques(data: BagData, out_dir: pathlib.Path,
+                       span: Tuple[float, float]) -> Tuple[pathlib.Path, Dict[str, int]]:
+    """Figs. 4 and 6: applied, predicted impulsive, bound and measured impulsive torques."""
+    joints = data.joints
+    n = len(joints)
+    cols = 1 if n <= 1 else 2
+    rows = max(1, math.ceil(n / cols))
+    fig = _new_figure((11.0, 1.2 + 2.3 * rows))
+    axes = fig.subplots(rows, cols, sharex=True, squeeze=False).reshape(-1)
+    t_pred, pred = _status_vector(data, 'predicted_dtau')
+    t_bound, bound = _status_vector(data, 'dtau_bound')
+    t_imp = _impact_times(data)
+    measured = np.array(
+        [_reorder(rec.get('measured_impulsive_torque_Nm'), rec.get('joint_names'), joints)
+         for rec in data.impacts], dtype=float).reshape(len(data.impacts), n)
+    impacts = 0
+    for i, ax in enumerate(axes):
+        if i >= max(n, 1):
+            ax.set_axis_off()
+            continue
+        impacts = _shade_impacts(ax, data, span)
+        effort = _column(data.js_t, data.js_effort, i)
+        predicted = _column(t_pred, pred, i)
+        bounds = _column(t_bound, bound, i)
+        ax.plot(*effort, color='tab:blue', lw=1.4, ls='-',
+                label=r'$\tau$ applied (/joint_states effort)')
+        ax.plot(*predicted, color='tab:orange', lw=1.4, ls='--',
+                label=r'$\delta\tau$ predicted (status)')
+        ax.plot(*bounds, color='tab:red', lw=1.1, ls=':', label=r'$\pm\delta\tau_{max}$ bound')
+        ax.plot(bounds[0], -bounds[1], color='tab:red', lw=1.1, ls=':')
+        ax.plot(*_column(t_imp, measured, i), 'o', color='tab:green', ms=6, ls='none',
+                label=r'$\delta\tau$ measured at impact (sim)')
+        ax.set_ylabel(f'{joints[i]} [Nm]' if n else 'torque [Nm]')
+        ax.grid(True, alpha=0.3)
+        ax.set_xlim(*span)
+    for ax in axes[-cols:]:
+        if ax.axison:
+            ax.set_xlabel(TIME_LABEL)
+    if n and rows * cols > n:  # an odd joint count: label the last axis of the other column
+        axes[n - 1 - (cols - 1)].tick_params(labelbottom=True)
+        axes[n - 1 - (cols - 1)].set_xlabel(TIME_LABEL)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc='outside lower center', ncols=min(len(labels), 3),
+               fontsize=9)
+    notes = []
+    if not data.js_t.size:
+        notes.append('no /joint_states')
+    if not t_pred.size:
+        notes.append('no controller status')
+    if not n:
+        notes.append('no joint names')
+    _title(fig, 'Joint torques and impulsive torques (paper Figs. 4, 6)', data,
+           _notes(data, notes))
+    path = _save(fig, out_dir, 'joint_torques')
+    return path, {'effort': int(data.js_t.size), 'predicted_dtau': int(t_pred.size),
+                  'dtau_bound': int(t_bound.size),
+                  'measured_impulsive_torque': int(t_imp.size), 'impacts': impacts}
+
+
+def _fig_contact_force(data: BagData, normal: np.ndarray, out_dir: pathlib.Path,
+                       span: Tuple[float, float]) -> Tuple[pathlib.Path, Dict[str, int]]:
+    """Fig. 7: measured normal force, desired force f* and the QP's force nᵀf_QP."""
+    fig = _new_figure((9.0, 4.8))
+    ax = fig.add_subplot()
+    force_n = _normal_force(data, normal)
+    t_des, f_des = _status_scalar(data, 'f_desired')
+    qp = [(float(rec['t']), rec['f_qp']) for rec in data.status if 'f_qp' in rec]
+    t_qp = np.array([t for t, _ in qp], dtype=float)
+    f_qp = np.array([float(normal @ v) if (v := _vector3(f)) is not None else math.nan
+                     for _, f in qp], dtype=float)
+    impacts = _shade_impacts(ax, data, span)
+    ax.plot(data.wrench_t, force_n, color='tab:green', lw=1.5,
+            label=r'$n^T f$ measured (wrench)')
+    ax.plot(t_des, f_des, color='tab:blue', lw=1.5, label=r'$f^*$ desired (status)')
+    ax.plot(t_qp, f_qp, color='tab:red', lw=1.3, ls='--', label=r'$n^T f_{QP}$ (status)')
+    ax.set_xlabel(TIME_LABEL)
+    ax.set_ylabel(f'normal contact force [N], {_normal_text(normal)}')
+    ax.set_xlim(*span)
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc='best', fontsize=9)
+    notes = _contact_note(data, force_n)
+    if not t_des.size:
+        notes.append('no controller status')
+    _title(ax, 'Contact force regulation (paper Fig. 7)', data, _notes(data, notes))
+    path = _save(fig, out_dir, 'contact_force')
+    return path, {'force_normal': int(force_n.size), 'f_desired': int(t_des.size),
+                  'f_qp_normal': int(t_qp.size), 'impacts': impacts}
+
+
+def _draw_impulsive(ax: Axes, data: BagData, force_n: np.ndarray, rate: str,
+                    span: Tuple[float, float]) -> int:
+    """Draw the measured normal force and the annotated average impulsive forces on ``ax``."""
+    t_imp = _impact_times(data)
+    average = _impact_scalar(data, 'average_force_N')
+    impulse = _impact_scalar(data, 'impulse_Ns')
+    impacts = _shade_impacts(ax, data, span)
+    ax.axhline(0.0, color='0.6', lw=0.8, zorder=1)
+    ax.plot(data.wrench_t, force_n, color='tab:green', lw=1.2, marker='.', ms=3,
+            drawstyle='steps-post', label=rf'$n^T f$ measured (wrench{rate})')
+    finite = np.isfinite(average)
+    ax.vlines(t_imp[finite], 0.0, average[finite], color='tab:red', lw=2.0)
+    ax.plot(t_imp, average, 'D', color='tab:red', ms=7, ls='none',
+            label=r'$\bar f = n^T\Pi/\delta t$ average impulsive force (sim)')
+    for t_i, f_i, p_i in zip(t_imp, average, impulse):
+        if math.isfinite(f_i) and span[0] <= t_i <= span[1]:
+            text = f'{f_i:.1f} N'
+            if math.isfinite(p_i):
+                text += f'\n(Π = {p_i:.3g} N s)'
+            ax.annotate(text, (t_i, f_i), xytext=(8, -4), textcoords='offset points',
+                        fontsize=9, color='tab:red', va='top')
+    ax.set_ylabel('normal force [N]')
+    ax.set_xlim(*span)
+    top = [arr[np.isfinite(arr)] for arr in (force_n, average)]
+    top = [float(arr.max()) for arr in top if arr.size]
+    if top and max(top) > 0:
+        ax.set_ylim(top=1.15 * max(top))
+    ax.grid(True, alpha=0.3)
+    return impacts
+
+
+def _fig_impulsive_force(data: BagData, normal: np.ndarray, out_dir: pathlib.Path,
+                         span: Tuple[float, float]) -> Tuple[pathlib.Path, Dict[str, int]]:
+    """Fig. 8: measured normal force with the average impulsive force of each impact.
+
+    With impacts, a second panel zooms on the one of largest average force (from 10 samples
+    before to 30 after) so that the sampling resolution of the measured force is visible.
+    """
+    force_n = _normal_force(data, normal)
+    t_imp = _impact_times(data)
+    period = 0.0
+    if data.wrench_t.size > 1:
+        steps = np.diff(data.wrench_t)
+        steps = steps[steps > 0]
+        period = float(np.median(steps)) if steps.size else 0.0
+    rate = f' at {1.0 / period:.0f} Hz' if period > 0 else ''
+    if t_imp.size:
+        fig = _new_figure((9.0, 7.2))
+        ax, zoom = fig.subplots(2, 1, height_ratios=(3, 2))
+    else:
+        fig = _new_figure((9.0, 4.8))
+        ax, zoom = fig.add_subplot(), None
+    impacts = _draw_impulsive(ax, data, force_n, rate, span)
+    ax.set_xlabel(TIME_LABEL)
+    ax.set_ylabel(f'normal force [N], {_normal_text(normal)}')
+    ax.legend(loc='best', fontsize=9)
+    if zoom is not None:
+        step = period if period > 0 else DEFAULT_IMPACT_DURATION_S
+        average = _impact_scalar(data, 'average_force_N')
+        index = int(np.nanargmax(average)) if np.any(np.isfinite(average)) else 0
+        t_zoom = float(t_imp[index])
+        window = (t_zoom - 10 * step, t_zoom + 30 * step)
+        _draw_impulsive(zoom, data, force_n, rate, window)
+        zoom.set_xlabel(TIME_LABEL)
+        zoom.set_title(f'zoom on the impact of largest average force (t = {t_zoom:.3f} s)',
+                       fontsize=10)
+    _title(ax, 'Impulsive force (paper Fig. 8)', data,
+           _notes(data, _contact_note(data, force_n)))
+    path = _save(fig, out_dir, 'impulsive_force')
+    return path, {'force_normal': int(force_n.size), 'average_force': int(t_imp.size),
+                  'impacts': impacts}
+
+
+# --------------------------------------------------------------------------------------------
+# Entry points
+# --------------------------------------------------------------------------------------------
+
+def resolve_normal(data: BagData, normal: Optional[Sequence[float]] = None) -> np.ndarray:
+    """Return the unit wall normal to use: ``normal``, else the status one, else the default.
+
+    :raises ConfigurationError: when ``normal`` is not a finite nonzero 3-vector.
+    """
+    if normal is not None:
+        return _unit(normal)
+    if data.wall_normal is not None:
+        return data.wall_normal
+    return _unit(DEFAULT_NORMAL)
+
+
+def plot_bag(bag_dir: Union[str, os.PathLike], out_dir: Union[str, os.PathLike], *,
+             normal: Optional[Sequence[float]] = None, return_series: bool = False
+             ) -> Union[List[pathlib.Path], Tuple[List[pathlib.Path], Series]]:
+    """Write the paper's figures of one bag as PNG files; return their paths.
+
+    :param bag_dir: rosbag2 MCAP bag directory (``metadata.yaml``, ``<name>_0.mcap``).
+    :param out_dir: output directory (created when missing).
+    :param normal: outward wall normal n (towards the robot) for the normal forces; ``None``
+        (default) takes the status ``wall_normal`` when the bag has one, else (-1, 0, 0).
+    :param return_series: also return, per figure name, the number of points of each series
+        (``{'contact_velocity': {'normal_velocity': 300, ...}, ...}``).
+    :returns: the paths of ``contact_velocity.png``, ``joint_torques.png``,
+        ``contact_force.png`` and ``impulsive_force.png``, or ``(paths, series)``.
+    :raises ConfigurationError: when the bag directory or its MCAP file is missing or
+        unreadable, or ``normal`` is not a nonzero 3-vector.
+    """
+    data = read_bag(bag_dir)
+    n_vec = resolve_normal(data, normal)
+    out = pathlib.Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ConfigurationError(f'cannot create output directory {out}: {err}') from err
+    span = _time_range(data)
+    with matplotlib.rc_context({'font.size': 10, 'axes.titlesize': 11}):
+        results = [
+            _fig_contact_velocity(data, out, span),
+            _fig_joint_torques(data, out, span),
+            _fig_contact_force(data, n_vec, out, span),
+            _fig_impulsive_force(data, n_vec, out, span),
+        ]
+    paths = [path for path, _ in results]
+    if return_series:
+        return paths, {name: counts for name, (_, counts) in zip(FIGURES, results)}
+    return paths
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Command line: ``impact_qp plot BAG --out DIR``; print the written paths."""
+    parser = argparse.ArgumentParser(
+        prog='impact_qp plot',
+        description="Plot the paper's figures (contact velocity, joint torques, contact and "
+                    'impulsive force) from a recorded bag as PNG files.')
+    parser.add_argument('bag', metavar='BAG', help='rosbag2 MCAP bag directory')
+    parser.add_argument('--out', metavar='DIR', required=True, help='output directory')
+    parser.add_argument('--normal', metavar=('NX', 'NY', 'NZ'), type=float, nargs=3,
+                        help='outward wall normal (default: from the status, else -1 0 0)')
+    args = parser.parse_args(None if argv is None else list(argv))
+    try:
+        paths = plot_bag(args.bag, args.out, normal=args.normal)
+    except ConfigurationError as err:
+        print(f'impact_qp plot: error: {err}', file=sys.stderr)
+        return 1
+    for path in paths:
+        print(path)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
