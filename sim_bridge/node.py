@@ -807,9 +807,16 @@ class SimBridgeNode(Node):
             with open(tmp, 'w') as stream:
                 json.dump(self.report(), stream, indent=1, allow_nan=False, default=float)
             os.replace(tmp, path)
-            self.get_logger().info(f'report written to {path}')
+            self._log_late('info', f'report written to {path}')
         except (OSError, ValueError, TypeError) as exc:
-            self.get_logger().error(f'cannot write the report to {path}: {exc}')
+            self._log_late('error', f'cannot write the report to {path}: {exc}')
+
+    def _log_late(self, level: str, message: str) -> None:
+        """Log also after the context is shut down (then to stderr, not to /rosout)."""
+        if self.context.ok():
+            getattr(self.get_logger(), level)(message)
+        else:
+            print(f'[{level.upper()}] [{NODE_NAME}]: {message}', file=sys.stderr)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
