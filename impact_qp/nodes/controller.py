@@ -18,6 +18,7 @@ from typing import Dict, List, Optional
 import numpy as np
 import rclpy
 from geometry_msgs.msg import WrenchStamped
+from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -64,7 +65,10 @@ class ControllerNode(Node):
         self.status_pub = self.create_publisher(String, STATUS_TOPIC, qos)
         self.create_subscription(JointState, '/joint_states', self.on_joint_state, qos)
         self.create_subscription(WrenchStamped, WRENCH_TOPIC, self.on_wrench, qos)
-        self.watchdog = self.create_timer(0.05, self.on_watchdog)
+        # The watchdog runs on the steady clock: with use_sim_time a sim-time timer would stop
+        # exactly when it is needed (the bridge, and so /clock, died).
+        self.watchdog = self.create_timer(0.05, self.on_watchdog,
+                                          clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.create_service(Trigger, '~/reset', self.on_reset)
 
         self.force = np.zeros(3)
@@ -214,6 +218,7 @@ class ControllerNode(Node):
             'f_qp': [float(v) for v in out.f_qp],
             'f_measured': [float(v) for v in out.f_measured],
             'f_desired': float(cfg.desired_force),
+            'wall_normal': [float(v) for v in self.core.normal],
             'normal_velocity': out.normal_velocity,
             'impact_detected': out.impact_detected,
             'impacts_detected': self.core.impacts_detected,
