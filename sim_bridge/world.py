@@ -848,8 +848,12 @@ class SimWorld:
                     pend.drift += self._free_acceleration(q_pre, dq_pre, applied) * self.dt
                     pend.steps += 1
                     pend.other = pend.other or other
-                if not in_contact or pend.steps >= window:
-                    new_impacts.append(self._finish_impact(pend))
+                if not in_contact:  # the window closed at the end of the previous step
+                    post = qdq_pre if qdq_pre is not None else self._convert(raw_pre)
+                    new_impacts.append(self._finish_impact(pend, *post))
+                    self._pending = None
+                elif pend.steps >= window:
+                    new_impacts.append(self._finish_impact(pend, self._q, self._dq))
                     self._pending = None
             self._in_contact = in_contact
         self._tau_last = applied
@@ -914,8 +918,8 @@ class SimWorld:
         h = self.inverse_dynamics(q, dq, np.zeros(self.dof))
         return np.linalg.solve(self.mass_matrix(q), tau - h)
 
-    def _finish_impact(self, pend: _Pending) -> ImpactEvent:
-        q_post, dq_post = self._q, self._dq
+    def _finish_impact(self, pend: _Pending, q_post: np.ndarray,
+                       dq_post: np.ndarray) -> ImpactEvent:
         v_post = self.contact_jacobian(q_post) @ dq_post
         jump = dq_post - pend.dq_pre - pend.drift
         delta_t = float(self.config.impact_duration)
