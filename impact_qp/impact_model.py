@@ -14,7 +14,9 @@ Three jump models are offered, all linear in the contact-point velocity ṗ⁻ =
 - ``'sticking'``: the normal velocity as above and the tangential velocity brought to zero;
   exact for a simulator whose friction holds the tip during the impact.
 
-All three coincide for a pre-impact contact velocity along n.
+The paper's model and the sticking one coincide for a pre-impact contact velocity along n (the
+whole contact velocity is then reversed); the frictionless one does not, since M_eq couples the
+normal impulse with tangential velocity.
 """
 
 from __future__ import annotations

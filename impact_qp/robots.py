@@ -50,7 +50,9 @@ _REGISTRY: Dict[str, Tuple[str, str, Tuple[float, float, float], Tuple[str, ...]
             (0.0, -1.9, 2.0, -0.1, 1.5707963, 0.0)),
     'ur10': ('ur_description/urdf/ur10_robot.urdf', 'tool0', (0.0, 0.0, 0.02), (),
              (0.0, -1.9, 2.0, -0.1, 1.5707963, 0.0)),
-    'panda': ('panda_description/urdf/panda.urdf', 'panda_hand_tcp', (0.0, 0.0, 0.0),
+    # The Panda's fingers reach about 1 cm past panda_hand_tcp: the contact point sits beyond
+    # them so the tip, not a finger, touches first.
+    'panda': ('panda_description/urdf/panda.urdf', 'panda_hand_tcp', (0.0, 0.0, 0.015),
               ('panda_finger_joint1', 'panda_finger_joint2'),
               (0.0, 0.3, 0.0, -1.9, 0.0, 3.7, 0.785)),
 }
