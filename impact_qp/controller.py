@@ -10,6 +10,7 @@ torque limits) and an explicit status; nothing here raises on a bad measurement 
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from typing import Dict, List, Optional, Sequence
 
@@ -239,8 +240,8 @@ class ImpactController:
         except InputError as exc:
             self.counters['bad_input'] += 1
             return self._fallback(t, None, f'bad_input: {exc}', t_start)
-        if f_meas.shape != (3,) or not np.all(np.isfinite(f_meas)) or \
-                np.linalg.norm(f_meas) > cfg.max_force_magnitude:
+        if f_meas.shape != (3,) or not math.isfinite(float(f_meas @ f_meas)) or \
+                float(f_meas @ f_meas) > cfg.max_force_magnitude ** 2:
             self.counters['bad_input'] += 1
             f_meas = np.zeros(3)
         st = self.model.update(q, dq)
@@ -300,7 +301,7 @@ class ImpactController:
             formulation=cfg.formulation, task_set=cfg.task_set,
             predicted_dq_jump=dq_jump.copy(),
             predicted_dtau=st.M @ dq_jump / cfg.impact_duration_s, f_qp=f_qp,
-            f_measured=f_meas, normal_velocity=v_n, margins=prob.margins(res.x),
+            f_measured=f_meas, normal_velocity=v_n, margins=prob.margins(res.x, res.Cx),
             solve_time_s=res.solve_time_s, step_time_s=time.perf_counter() - t_start,
             iterations=res.iterations, tau_clipped=clipped, impact_detected=impact,
             update_time_s=t_update - t_start, assemble_time_s=t_assemble - t_update)

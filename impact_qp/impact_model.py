@@ -67,7 +67,19 @@ def average_impulsive_force_eq5(M_eq: np.ndarray, dp_dot: np.ndarray,
 
 def equivalent_mass_eq6(J: np.ndarray, M_inv: np.ndarray) -> np.ndarray:
     """(6): M_eq = (J M⁻¹ Jᵀ)⁻¹, the operational-space inertia at the contact point [kg]."""
-    return np.linalg.inv(J @ M_inv @ J.T)
+    return _inverse3(J @ M_inv @ J.T)
+
+
+def _inverse3(A: np.ndarray) -> np.ndarray:
+    """Inverse of a 3×3 matrix by its adjugate (numpy's inv costs ~15 µs at this size)."""
+    (a, b, c), (d, e, f), (g, h, i) = A.tolist()
+    co = [e * i - f * h, c * h - b * i, b * f - c * e,
+          f * g - d * i, a * i - c * g, c * d - a * f,
+          d * h - e * g, b * g - a * h, a * e - b * d]
+    det = a * co[0] + b * co[3] + c * co[6]
+    if abs(det) < 1e-300:
+        raise np.linalg.LinAlgError('singular 3x3 matrix (contact Jacobian rank-deficient)')
+    return np.array(co).reshape(3, 3) / det
 
 
 def weighted_pseudo_inverse_eq19(J: np.ndarray, M_inv: np.ndarray) -> np.ndarray:

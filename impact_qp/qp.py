@@ -8,6 +8,7 @@ updated and warm-started (explicitly: its default initial guess is not a warm st
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from typing import List, Optional, Sequence
 
@@ -52,16 +53,17 @@ class QPProblem:
     inequalities: List[cons.Rows]
     equalities: List[cons.Equality]
 
-    def margins(self, x: np.ndarray) -> dict:
-        """Smallest slack per constraint group (inf when inactive) and equality residuals."""
-        y = self.C @ x
-        slack = np.minimum(np.where(self.l > -INF, y - self.l, np.inf),
-                           np.where(self.u < INF, self.u - y, np.inf))
-        out, start = {}, 0
-        for rows in self.inequalities:
-            stop = start + rows.C.shape[0]
-            out[rows.name] = float(np.min(slack[start:stop])) if stop > start else np.inf
-            start = stop
+    def margins(self, x: np.ndarray, Cx: Optional[np.ndarray] = None) -> dict:
+        """Smallest slack per constraint group (inf when inactive) and equality residuals.
+
+        ``Cx`` may pass C x if already computed.
+        """
+        y = self.C @ x if Cx is None else Cx
+        slack = np.minimum(y - self.l, self.u - y)
+        starts = np.cumsum([0] + [r.C.shape[0] for r in self.inequalities[:-1]])
+        mins = np.minimum.reduceat(slack, starts)
+        out = {rows.name: (float(v) if v < 0.5 * INF else float('inf'))
+               for rows, v in zip(self.inequalities, mins)}
         for eq in self.equalities:
             out[eq.name + '_residual'] = eq.residual(x)
         return out
@@ -133,6 +135,7 @@ class SolveResult:
     iterations: int
     solve_time_s: float
     max_violation: float
+    Cx: Optional[np.ndarray] = None
 
 
 class ProxQPSolver:
@@ -181,7 +184,8 @@ class ProxQPSolver:
         elapsed = time.perf_counter() - t0
         self.solves += 1
         solved = status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
-        violation = _max_violation(prob, x) if np.all(np.isfinite(x)) else np.inf
+        Cx = prob.C @ x
+        violation = _max_violation(prob, x, Cx) if math.isfinite(float(x.sum())) else np.inf
         ok = bool(solved and violation <= self.check_tolerance)
         name = str(status).split('.')[-1]
         if solved and not ok:
@@ -190,11 +194,11 @@ class ProxQPSolver:
             self.reset()
         return SolveResult(ok=ok, status=name, x=x if ok else None,
                            iterations=int(res.info.iter), solve_time_s=elapsed,
-                           max_violation=float(violation))
+                           max_violation=float(violation), Cx=Cx if ok else None)
 
 
-def _max_violation(prob: QPProblem, x: np.ndarray) -> float:
-    y = prob.C @ x
-    v_in = np.max(np.concatenate([prob.l - y, y - prob.u, [0.0]]))
+def _max_violation(prob: QPProblem, x: np.ndarray, Cx: np.ndarray) -> float:
+    y = Cx
+    v_in = max(0.0, float(np.max(prob.l - y)), float(np.max(y - prob.u)))
     v_eq = np.max(np.abs(prob.A @ x - prob.b)) if prob.b.size else 0.0
     return float(max(v_in, v_eq))

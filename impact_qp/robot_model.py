@@ -7,6 +7,7 @@ the world frame), named at each call. Units: SI (m, rad, s, N, Nm).
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Optional, Sequence
 
 import numpy as np
@@ -153,7 +154,8 @@ class RobotModel:
         for name, arr in (('q', q), ('dq', dq)):
             if arr.shape != (self.n,):
                 raise InputError(f'{name} must have {self.n} values, got shape {arr.shape}')
-            if not np.all(np.isfinite(arr)):
+            # A sum is non-finite iff an element is (or it overflows, equally unusable).
+            if not math.isfinite(float(arr.sum())):
                 raise InputError(f'{name} is not finite: {arr.tolist()}')
 
     def update(self, q: Sequence[float], dq: Sequence[float]) -> DynamicsState:
@@ -168,7 +170,10 @@ class RobotModel:
         pin.updateFramePlacements(model, data)
         M = data.M.copy()
         M[self._lower] = M.T[self._lower]      # Pinocchio fills the upper triangle only
-        M_inv = np.linalg.inv(M)
+        # M⁻¹ by Pinocchio's O(n) algorithm (also upper triangle only): several times cheaper
+        # than numpy's inv for these sizes.
+        M_inv = pin.computeMinverse(model, data, q).copy()
+        M_inv[self._lower] = M_inv.T[self._lower]
         N = data.nle.copy()
         g = data.g.copy()                      # computeAllTerms also fills g(q)
         J6 = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)

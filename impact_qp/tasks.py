@@ -98,9 +98,9 @@ def tangent_axes(n) -> np.ndarray:
     return np.vstack(tangent_basis(n))
 
 
-def approach_velocity(st: DynamicsState, n) -> float:
-    """v_n = −nᵀ ṗ: contact-point speed towards the surface (positive approaching) [m/s]."""
-    return float(-unit_normal(n) @ st.v)
+def approach_velocity(st: DynamicsState, n: np.ndarray) -> float:
+    """v_n = −nᵀ ṗ for a unit normal n: speed towards the surface (positive approaching) [m/s]."""
+    return -float(n @ st.v)
 
 
 class NormalVelocityTask(Task):

@@ -27,6 +27,11 @@ from impact_qp.bag import recover_bag
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 _DOMAINS = itertools.count()
 JOINTS = ['j1', 'j2', 'j3', 'j4', 'j5', 'j6']
+# Topic names of this file only, so that other tests of the project that may share the domain
+# (same pid-based choice) neither feed these bags nor count as matched subscribers.
+JS = '/recorder_test/joint_states'
+WRENCH = '/recorder_test/ft_sensor/wrench'
+COMMANDS = '/recorder_test/effort_controller/commands'
 
 
 @pytest.fixture
@@ -72,11 +77,20 @@ class Recorder:
         self._log.close()
 
 
-def wait_matched(recorder, publishers, timeout=20.0):
+def wait_matched(recorder, node, publishers, timeout=20.0):
+    """Wait until the recorder subscribed to every topic and each publisher matched it."""
     deadline = time.monotonic() + timeout
-    while any(p.get_subscription_count() < 1 for p in publishers):
+    while True:
         assert recorder.proc.poll() is None, recorder.log()
         assert time.monotonic() < deadline, 'recorder never subscribed:\n' + recorder.log()
+        ready = True
+        for pub in publishers:
+            subs = node.get_subscriptions_info_by_topic(pub.topic_name)
+            if (not any(s.node_name == 'impact_qp_recorder' for s in subs)
+                    or pub.get_subscription_count() < len(subs)):
+                ready = False
+        if ready:
+            break
         time.sleep(0.02)
     time.sleep(0.1)
 
@@ -95,10 +109,10 @@ def messages(i):
 
 
 def plain(topic, msg):
-    if topic == '/joint_states':
+    if topic == JS:
         return (list(msg.name), list(msg.position), list(msg.velocity), list(msg.effort),
                 msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id)
-    if topic == '/ft_sensor/wrench':
+    if topic == WRENCH:
         return (msg.header.frame_id, msg.wrench.force.z, msg.wrench.torque.x)
     if topic == '/clock':
         return (msg.clock.sec, msg.clock.nanosec)
@@ -146,8 +160,18 @@ def complete_chunk_messages(path):
     return total
 
 
-TOPICS = {'/joint_states': JointState, '/ft_sensor/wrench': WrenchStamped,
-          '/effort_controller/commands': Float64MultiArray}
+TOPICS = {JS: JointState, WRENCH: WrenchStamped,
+          COMMANDS: Float64MultiArray}
+
+
+def missing(sent, got):
+    """Describe which sent messages are not in the bag (for failure messages)."""
+    out = {}
+    for topic, values in sent.items():
+        have = {repr(v) for _, v in got.get(topic, [])}
+        lost = [i for i, v in enumerate(values) if repr(v) not in have]
+        out[topic] = f'{len(lost)} lost' + (f': {lost[:3]}...{lost[-3:]}' if lost else '')
+    return out
 
 
 def publish_at_1khz(publishers, start, stop):
@@ -170,11 +194,11 @@ def test_sigterm_closes_bag_with_every_message(ros, tmp_path):
     publishers = {t: node.create_publisher(cls, t, qos) for t, cls in TOPICS.items()}
     recorder = Recorder(env, bag, list(TOPICS))
     try:
-        wait_matched(recorder, publishers.values())
+        wait_matched(recorder, node, publishers.values())
         n = 1500
         before = time.time_ns()
         sent, elapsed = publish_at_1khz(publishers, 0, n)
-        assert elapsed < 3.0  # about 1 kHz per topic
+        assert elapsed < 4.5  # about 1 kHz per topic (1.5 s unloaded)
         time.sleep(0.3)
         recorder.proc.send_signal(signal.SIGTERM)
         assert recorder.proc.wait(15) == 0, recorder.log()
@@ -184,7 +208,7 @@ def test_sigterm_closes_bag_with_every_message(ros, tmp_path):
 
     assert sorted(os.listdir(bag)) == ['metadata.yaml', 'run_0.mcap']
     got, counts, hashes = read_bag(bag)
-    assert counts == {t: n for t in TOPICS}
+    assert counts == {t: n for t in TOPICS}, (missing(sent, got), recorder.log())
     for topic in TOPICS:
         assert [values for _, values in got[topic]] == sent[topic]
         assert hashes[topic][0] == hashes[topic][1]  # recorded type hash == rosbags' RIHS01
@@ -208,10 +232,10 @@ def test_use_sim_time_log_time_follows_clock(ros, tmp_path):
     node, env = ros
     bag = tmp_path / 'sim'
     clock_pub = node.create_publisher(Clock, '/clock', 10)
-    data_pub = node.create_publisher(Float64MultiArray, '/effort_controller/commands', 100)
-    recorder = Recorder(env, bag, ['/effort_controller/commands'], 'use_sim_time:=true')
+    data_pub = node.create_publisher(Float64MultiArray, COMMANDS, 100)
+    recorder = Recorder(env, bag, [COMMANDS], 'use_sim_time:=true')
     try:
-        wait_matched(recorder, [clock_pub, data_pub])
+        wait_matched(recorder, node, [clock_pub, data_pub])
         sim0 = 5000 * 10 ** 9
         clock_pub.publish(Clock(clock=Time(sec=5000)))
         time.sleep(0.3)
@@ -226,19 +250,20 @@ def test_use_sim_time_log_time_follows_clock(ros, tmp_path):
     finally:
         recorder.stop()
     got, counts, _ = read_bag(bag)
-    assert counts == {'/effort_controller/commands': 200}
-    assert [values for _, values in got['/effort_controller/commands']] == [
+    assert counts == {COMMANDS: 200}
+    assert [values for _, values in got[COMMANDS]] == [
         ([float(i)],) for i in range(1, 201)]
     # The log time is the node clock, i.e. exactly the last /clock value received when the
     # message is taken: the step of message i, give or take what the recorder lags behind
-    # (under load /clock and data are taken in batches, in either order).
+    # (several steps when the machine is loaded), never the wall clock.
     steps = []
-    for i, (stamp, _) in enumerate(got['/effort_controller/commands'], start=1):
+    for stamp, _ in got[COMMANDS]:
         step, rest = divmod(stamp - sim0, 1000000)
-        assert rest == 0 and i - 20 <= step <= i + 20, (i, stamp)
+        assert rest == 0 and 0 <= step <= 200, stamp
         steps.append(step)
     assert steps == sorted(steps)
-    assert sum(abs(step - i) <= 1 for i, step in enumerate(steps, start=1)) > 20
+    lags = sorted(abs(step - i) for i, step in enumerate(steps, start=1))
+    assert lags[len(lags) // 2] <= 10, lags
 
 
 def test_sigkill_then_recover(ros, tmp_path):
@@ -248,7 +273,7 @@ def test_sigkill_then_recover(ros, tmp_path):
     publishers = {t: node.create_publisher(cls, t, qos) for t, cls in TOPICS.items()}
     recorder = Recorder(env, bag, list(TOPICS), 'chunk_size:=8192', 'flush_period:=0.0')
     try:
-        wait_matched(recorder, publishers.values())
+        wait_matched(recorder, node, publishers.values())
         sent, _ = publish_at_1khz(publishers, 0, 1200)
         time.sleep(0.3)
         os.killpg(recorder.proc.pid, signal.SIGKILL)

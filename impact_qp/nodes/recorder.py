@@ -35,6 +35,7 @@ from impact_qp.bag import BagError, BagWriter, format_qos_profiles
 NODE_NAME = 'impact_qp_recorder'
 DEFAULT_EXCLUDE = ['/rosout', '/parameter_events']
 BATCH_SLEEP = 0.002  # s; see main()
+DRAIN_TIMEOUT = 5.0  # s: at most this long to take what is queued after SIGINT/SIGTERM
 
 
 def _descriptor(description: str, read_only: bool = True, **kwargs: Any) -> ParameterDescriptor:
@@ -273,8 +274,8 @@ def main(argv: Optional[List[str]] = None) -> int:
                 # This divides the executor's per-wake-up cost (~0.25 ms) among them.
                 last = node.received
                 time.sleep(BATCH_SLEEP)
-        # Drain what is already queued, until the subscriptions are quiet for 0.1 s.
-        deadline = time.monotonic() + 2.0
+        # Drain what is already queued, until the subscriptions are quiet for 0.25 s.
+        deadline = time.monotonic() + DRAIN_TIMEOUT
         quiet_since = time.monotonic()
         last = node.received
         while rclpy.ok() and stop['signals'] < 2 and time.monotonic() < deadline:
@@ -282,7 +283,7 @@ def main(argv: Optional[List[str]] = None) -> int:
             if node.received != last:
                 last = node.received
                 quiet_since = time.monotonic()
-            elif time.monotonic() - quiet_since > 0.1:
+            elif time.monotonic() - quiet_since > 0.25:
                 break
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
