@@ -7,12 +7,14 @@ import struct
 import subprocess
 import sys
 import time
+from types import SimpleNamespace
 
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import WrenchStamped
 from mcap.reader import make_reader
 import pytest
 import rclpy
+from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import get_types_from_msg, get_typestore, Stores
@@ -23,6 +25,7 @@ import yaml
 import zstandard
 
 from impact_qp.bag import recover_bag
+from impact_qp.nodes.recorder import RecorderNode
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 _DOMAINS = itertools.count()
@@ -77,8 +80,13 @@ class Recorder:
         self._log.close()
 
 
-def wait_matched(recorder, node, publishers, timeout=20.0):
-    """Wait until the recorder subscribed to every topic and each publisher matched it."""
+def wait_matched(recorder, node, publishers, timeout=20.0, needed=None):
+    """Wait until the recorder subscribed to every topic and each publisher matched it.
+
+    ``needed`` maps a topic to the number of the recorder's subscriptions to wait for (1 by
+    default; 2 for /clock under use_sim_time: the node's time source and the recording).
+    """
+    needed = needed or {}
     deadline = time.monotonic() + timeout
     while True:
         assert recorder.proc.poll() is None, recorder.log()
@@ -86,8 +94,8 @@ def wait_matched(recorder, node, publishers, timeout=20.0):
         ready = True
         for pub in publishers:
             subs = node.get_subscriptions_info_by_topic(pub.topic_name)
-            if (not any(s.node_name == 'impact_qp_recorder' for s in subs)
-                    or pub.get_subscription_count() < len(subs)):
+            own = sum(s.node_name == 'impact_qp_recorder' for s in subs)
+            if own < needed.get(pub.topic_name, 1) or pub.get_subscription_count() < len(subs):
                 ready = False
         if ready:
             break
@@ -228,14 +236,14 @@ def test_sigterm_closes_bag_with_every_message(ros, tmp_path):
     assert 'closed, 4500 messages' in recorder.log()
 
 
-def test_use_sim_time_log_time_follows_clock(ros, tmp_path):
+def test_all_topics_on_sim_time_log_time_follows_clock(ros, tmp_path):
     node, env = ros
     bag = tmp_path / 'sim'
-    clock_pub = node.create_publisher(Clock, '/clock', 10)
-    data_pub = node.create_publisher(Float64MultiArray, COMMANDS, 100)
-    recorder = Recorder(env, bag, [COMMANDS], 'use_sim_time:=true')
+    clock_pub = node.create_publisher(Clock, '/clock', 300)
+    data_pub = node.create_publisher(Float64MultiArray, COMMANDS, 300)
+    recorder = Recorder(env, bag, [], 'use_sim_time:=true')  # every topic it discovers
     try:
-        wait_matched(recorder, node, [clock_pub, data_pub])
+        wait_matched(recorder, node, [clock_pub, data_pub], needed={'/clock': 2})
         sim0 = 5000 * 10 ** 9
         clock_pub.publish(Clock(clock=Time(sec=5000)))
         time.sleep(0.3)
@@ -250,9 +258,11 @@ def test_use_sim_time_log_time_follows_clock(ros, tmp_path):
     finally:
         recorder.stop()
     got, counts, _ = read_bag(bag)
-    assert counts == {COMMANDS: 200}
+    assert counts[COMMANDS] == 200 and counts['/clock'] == 201
+    assert '/rosout' not in counts and '/parameter_events' not in counts  # excluded
     assert [values for _, values in got[COMMANDS]] == [
         ([float(i)],) for i in range(1, 201)]
+    assert [values for _, values in got['/clock']] == [(5000, i * 1000000) for i in range(201)]
     # The log time is the node clock, i.e. exactly the last /clock value received when the
     # message is taken: the step of message i, give or take what the recorder lags behind
     # (several steps when the machine is loaded), never the wall clock.
@@ -292,3 +302,40 @@ def test_sigkill_then_recover(ros, tmp_path):
     assert read_counts == counts
     for topic, values in got.items():  # each topic: exactly the first messages sent
         assert [v for _, v in values] == sent[topic][:len(values)]
+
+
+def test_unresolvable_type_is_logged_once_and_skipped(ros, tmp_path, monkeypatch):
+    node, _ = ros
+    recorder = RecorderNode(context=node.context, parameter_overrides=[
+        Parameter('output', value=str(tmp_path / 'ghost')),
+        Parameter('topics', value=['/ghost', COMMANDS])])
+    errors = []
+    logger = recorder.get_logger()
+    monkeypatch.setattr(recorder, 'get_logger', lambda: FakeLogger(logger, errors))
+    monkeypatch.setattr(recorder, 'get_topic_names_and_types', lambda: [
+        ('/ghost', ['ghost_msgs/msg/Nothing']), (COMMANDS, ['std_msgs/msg/Float64MultiArray']),
+        ('/not_wanted', ['std_msgs/msg/String'])])
+    offered = SimpleNamespace(qos_profile=QoSProfile(depth=10), topic_type_hash='INVALID')
+    monkeypatch.setattr(recorder, 'get_publishers_info_by_topic', lambda topic: [offered])
+    try:
+        for _ in range(3):
+            recorder.discover()
+        assert recorder.writer.topics == {COMMANDS: 'std_msgs/msg/Float64MultiArray'}
+        assert len(errors) == 1 and '/ghost' in errors[0] and 'ghost_msgs' in errors[0]
+    finally:
+        recorder.close()
+        recorder.destroy_node()
+    _, counts, _ = read_bag(tmp_path / 'ghost')
+    assert counts == {COMMANDS: 0}
+
+
+class FakeLogger:
+    def __init__(self, logger, errors):
+        self._logger = logger
+        self._errors = errors
+
+    def error(self, text):
+        self._errors.append(text)
+
+    def __getattr__(self, name):
+        return getattr(self._logger, name)
