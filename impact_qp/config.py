@@ -144,6 +144,9 @@ CONTROLLER_PARAMS: Tuple[ParamSpec, ...] = (
        'controller commands the fallback and reports it', low=1, high=100000),
     _p('max_force_magnitude', 'double', 1e5, 'wrenches with a larger force are rejected as '
        'absurd [N]', low=1.0, high=1e9),
+    _p('min_subscribers', 'int', 0, 'answer joint states only once every command and status '
+       'publisher has this many matched subscriptions (1 when a recorder must miss nothing)',
+       live=False, low=0, high=100),
     _p('report_path', 'string', '', 'write a JSON run report here at shutdown (empty: none)'),
 )
 

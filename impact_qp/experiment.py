@@ -96,6 +96,8 @@ def build_parameters(scenario: str, mode: str, *, params_file: Optional[str] = N
     ctl.update(controller or {})
     brg.update(bridge or {})
     ctl['use_sim_time'] = True
+    ctl.setdefault('min_subscribers', 0)
+    brg.setdefault('min_subscribers', 0)
     # The bridge publishes /clock and must not wait on sim time itself.
     brg['use_sim_time'] = False
     if brg.get('wall_normal') != ctl.get('wall_normal'):
@@ -220,6 +222,11 @@ def run_experiment(scenario: str, mode: str, out: str, *, record: bool = True,
     duration = params[BRIDGE]['duration_s']
     params[CONTROLLER]['report_path'] = str(out_dir / 'controller_report.json')
     params[BRIDGE]['report_path'] = str(out_dir / 'bridge_report.json')
+    if record:
+        # DDS discovery between the recorder and busy nodes can take seconds: neither node
+        # starts until the recorder has matched its topics, so the bag misses nothing.
+        params[CONTROLLER]['min_subscribers'] = 1
+        params[BRIDGE]['min_subscribers'] = 1
     for stale in ('controller_report.json', 'bridge_report.json', 'summary.json'):
         (out_dir / stale).unlink(missing_ok=True)
     params_yaml = out_dir / 'params.yaml'

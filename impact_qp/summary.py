@@ -161,13 +161,16 @@ def _bag_metrics(summary: Dict[str, Any], bag_dir: Path, model: RobotModel, n: n
     names = model.joint_names
     lim = model.limits
     v_viol = p_viol = 0
+    v_ratio = 0.0
     for _, msg in data['/joint_states']:
         idx = [list(msg.name).index(j) for j in names]
         q = np.asarray(msg.position, float)[idx]
         dq = np.asarray(msg.velocity, float)[idx]
         v_viol += int(np.any(np.abs(dq) > lim.dq_max * (1 + 1e-9)))
+        v_ratio = max(v_ratio, float(np.max(np.abs(dq) / lim.dq_max)))
         p_viol += int(np.any(q < lim.q_min) or np.any(q > lim.q_max))
     summary['joint_velocity_limit_violations'] = v_viol
+    summary['max_joint_velocity_ratio'] = v_ratio
     summary['joint_position_limit_violations'] = p_viol
     summary['joint_state_samples'] = len(data['/joint_states'])
     if scenario != 'stabilization':

@@ -148,6 +148,9 @@ _PARAMS = {
                     None, None, ''),
     'wrench_frame': (T.STRING, 'world', 'frame_id of the wrench (values are in world = base '
                      'axes)', False, None, None, 'non-empty'),
+    'min_subscribers': (T.INTEGER, 0, 'before the first step, wait (republishing) until every '
+                        'published topic has this many matched subscriptions, e.g. 1 so a '
+                        'recorder started first misses nothing', True, None, (0, 100), ''),
     'status_period_s': (T.DOUBLE, 0.1, 'wall-time period of /sim_bridge/status [s]', False,
                         (0.001, 3600.0), None, ''),
 }
@@ -326,6 +329,8 @@ class SimBridgeNode(Node):
             'republished': 0,
         }
         self.reject_reasons: Dict[str, int] = {}
+        self.published: Dict[str, int] = {}
+        self._ready_seen = False
         self.last_reject_reason = ''
         self.clipped_per_joint = np.zeros(self.dof, dtype=int)
         self.impacts_log: List[dict] = []
@@ -522,6 +527,7 @@ class SimBridgeNode(Node):
         world = self.world
         stamp = _stamp(world.time_ns)
         self.pub_clock.publish(Clock(clock=stamp))
+        self._count_published('/clock')
         force, torque = world.contact_wrench()
         wmsg = self._wrench_msg
         wmsg.header.stamp = stamp
@@ -531,6 +537,7 @@ class SimBridgeNode(Node):
         wmsg.wrench.force.x, wmsg.wrench.force.y, wmsg.wrench.force.z = fx, fy, fz
         wmsg.wrench.torque.x, wmsg.wrench.torque.y, wmsg.wrench.torque.z = tx, ty, tz
         self.pub_wrench.publish(wmsg)
+        self._count_published('wrench')
         q, dq = world.state()
         js = self._joint_msg
         js.header.stamp = stamp
@@ -538,6 +545,7 @@ class SimBridgeNode(Node):
         js.velocity = _finite_list(dq[self._perm])
         js.effort = _finite_list(self._tau_last_model[self._perm])
         self.pub_joints.publish(js)
+        self._count_published('/joint_states')
 
     def status(self) -> dict:
         """Counters and state as a JSON-safe dict (also the body of the report)."""
@@ -559,6 +567,7 @@ class SimBridgeNode(Node):
         if force or now - self._last_status_wall >= self._p['status_period_s']:
             self._last_status_wall = now
             self.pub_status.publish(String(data=json.dumps(self.status())))
+            self._count_published('/sim_bridge/status')
 
     def _publish_impacts(self, result: StepResult) -> None:
         for event in result.new_impacts:
@@ -568,6 +577,7 @@ class SimBridgeNode(Node):
             record['joint_names'] = list(self.world.joint_names)
             self.impacts_log.append(record)
             self.pub_impacts.publish(String(data=json.dumps(record)))
+            self._count_published('/sim_bridge/impacts')
 
     # ------------------------------------------------------------------ stepping
     def _safe_torque_fn(self):
@@ -682,7 +692,8 @@ class SimBridgeNode(Node):
     def _wait_first_command(self, executor: SingleThreadedExecutor) -> None:
         self.mode = 'waiting_first_command'
         timeout = self._p['startup_timeout_s']
-        got = self._hold(executor, lambda: self._cmd_seq > 0, timeout)
+        got = self._hold(executor, lambda: self._cmd_seq > 0 and self._subscribers_ready(),
+                         timeout)
         if not got and rclpy.ok():
             self.get_logger().warning(
                 f'no command within startup_timeout_s={timeout:g} s: starting with the safe '
@@ -690,6 +701,20 @@ class SimBridgeNode(Node):
         # The command that ended the wait answers the last publish: it is applied now.
         self._seq_at_publish = self._cmd_seq - 1 if got else self._cmd_seq
         self.mode = 'running'
+
+    def _count_published(self, topic: str) -> None:
+        """Messages published per topic once the subscribers were ready (for loss checks)."""
+        if self._ready_seen or self._subscribers_ready():
+            self._ready_seen = True
+            self.published[topic] = self.published.get(topic, 0) + 1
+
+    def _subscribers_ready(self) -> bool:
+        """Every publisher has min_subscribers matched subscriptions (DDS discovery done)."""
+        need = self._p['min_subscribers']
+        return need <= 0 or all(
+            pub.get_subscription_count() >= need
+            for pub in (self.pub_clock, self.pub_joints, self.pub_wrench, self.pub_impacts,
+                        self.pub_status))
 
     def _run_lockstep(self, executor: SingleThreadedExecutor) -> None:
         self._wall_start = time.monotonic()
@@ -795,6 +820,7 @@ class SimBridgeNode(Node):
             'parameters': {k: (list(v) if isinstance(v, (list, tuple)) else v)
                            for k, v in self._p.items()},
             'impacts': self.impacts_log,
+            'published_after_subscribers_ready': dict(self.published),
         })
         return report
 

@@ -79,8 +79,9 @@ class ControllerNode(Node):
         self.stale = False
         self.counters: Dict[str, int] = {
             'states': 0, 'bad_state': 0, 'bad_wrench': 0, 'stamp_backwards': 0,
-            'stale_commands': 0, 'unknown_joint_names': 0}
+            'stale_commands': 0, 'unknown_joint_names': 0, 'waiting_for_subscribers': 0}
         self.step_times: List[float] = []
+        self.published = {'commands': 0, 'status': 0}
         self.max_torque_ratio = 0.0
         self._last_log: Dict[str, float] = {}
         self.get_logger().info(
@@ -113,6 +114,7 @@ class ControllerNode(Node):
         self.max_torque_ratio = max(self.max_torque_ratio, float(np.max(np.abs(tau) / lim)))
         self.effort_pub.publish(self._array(tau, 'joints'))
         self.accel_pub.publish(self._array(ddq, 'joints'))
+        self.published['commands'] += 1
 
     def publish_fallback(self, reason: str) -> None:
         st = None
@@ -123,6 +125,7 @@ class ControllerNode(Node):
         self.publish_command(tau, ddq)
         self.status_pub.publish(String(data=json.dumps({
             'status': 'fallback:' + reason, 'counters': self._all_counters()})))
+        self.published['status'] += 1
 
     def _all_counters(self) -> Dict[str, int]:
         out = dict(self.counters)
@@ -183,6 +186,14 @@ class ControllerNode(Node):
             self.warn_limited('stamp', f'joint state stamp went backwards ({t:.6f} s < '
                               f'{self.last_state_stamp:.6f} s); controller reset')
             self.core.reset()
+        need = self.core.config.min_subscribers
+        if need and not all(p.get_subscription_count() >= need for p in
+                            (self.effort_pub, self.accel_pub, self.status_pub)):
+            self.counters['waiting_for_subscribers'] += 1
+            self.last_state_wall = time.monotonic()   # states arrive: not stale, just waiting
+            self.warn_limited('subs', f'waiting for {need} subscriber(s) on every output topic '
+                              'before answering (min_subscribers)')
+            return
         self.last_state_stamp = t
         self.last_state_wall = time.monotonic()
         if self.stale:
@@ -200,6 +211,7 @@ class ControllerNode(Node):
         self.step_times.append(out.step_time_s)
         self.publish_command(out.tau, out.ddq)
         self.status_pub.publish(String(data=json.dumps(self.status_dict(out))))
+        self.published['status'] += 1
 
     def status_dict(self, out: StepOutput) -> dict:
         """The per-step status message (layout documented in the README)."""
@@ -261,6 +273,7 @@ class ControllerNode(Node):
                                    'p99': float(np.percentile(times, 99)),
                                    'max': float(np.max(times))},
             'max_torque_ratio': self.max_torque_ratio,
+            'published': dict(self.published),
         }
 
     def write_report(self) -> None:

@@ -78,7 +78,9 @@ class RecorderNode(Node):
         super().__init__(NODE_NAME, **kwargs)
         self.declare_parameter('topics', Parameter.Type.STRING_ARRAY, _descriptor(
             'Topics to record; empty: every topic discovered (graph re-checked every '
-            'discovery_period s), minus exclude_topics.', read_only=False))
+            'discovery_period s), minus exclude_topics. An entry /name:pkg/msg/Type is '
+            'subscribed at once (reliable, volatile), before any publisher exists, so nothing '
+            'its publishers send later is missed.', read_only=False))
         self.declare_parameter('exclude_topics', Parameter.Type.STRING_ARRAY, _descriptor(
             "Topics never recorded (default ['/rosout', '/parameter_events']; pass [''] to "
             'exclude nothing).', read_only=False))
@@ -102,7 +104,13 @@ class RecorderNode(Node):
             integer_range=[IntegerRange(from_value=1, to_value=100000, step=1)]))
 
         self._topics = self._string_array('topics', [])
-        self._wanted_topics = {self.resolve_topic_name(t) for t in self._topics if t}
+        self._typed: Dict[str, str] = {}
+        for entry in self._topics:
+            if ':' in entry:
+                name, type_name = entry.split(':', 1)
+                self._typed[self.resolve_topic_name(name)] = type_name
+        self._wanted_topics = {self.resolve_topic_name(t.split(':', 1)[0])
+                               for t in self._topics if t}
         self._exclude = set(self._string_array('exclude_topics', DEFAULT_EXCLUDE)) - {''}
         output = self.get_parameter('output').value or time.strftime('bag_%Y%m%d-%H%M%S')
         compression = self.get_parameter('compression').value
@@ -124,6 +132,9 @@ class RecorderNode(Node):
             self.create_timer(flush_period, self.writer.flush, clock=steady)
         wanted = ', '.join(self._topics) if self._topics else 'all topics'
         self.get_logger().info(f'recording {wanted} to {self.writer.path}')
+        for topic, type_name in self._typed.items():
+            if topic not in self._exclude:
+                self._subscribe(topic, [type_name], [])
         self.discover()
 
     def _string_array(self, name: str, default: List[str]) -> List[str]:
@@ -171,16 +182,21 @@ class RecorderNode(Node):
         except Exception as err:  # noqa: B902 - any import failure means: skip the topic
             self._skip(topic, f'cannot load message type {type_name}: {err}')
             return
+        # Without publishers (a typed entry of `topics`): reliable and volatile, which matches
+        # every reliable publisher whatever its durability; the offered QoS stored is then the
+        # subscription's own (the publishers are not known yet).
         reliable = all(p.qos_profile.reliability == ReliabilityPolicy.RELIABLE
                        for p in publishers)
-        transient = all(p.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
-                        for p in publishers)
+        transient = bool(publishers) and all(
+            p.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in publishers)
         qos = QoSProfile(
             history=HistoryPolicy.KEEP_LAST, depth=self._depth,
             reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
             durability=(DurabilityPolicy.TRANSIENT_LOCAL if transient
                         else DurabilityPolicy.VOLATILE))
-        type_hash = str(publishers[0].topic_type_hash)
+        type_hash = str(publishers[0].topic_type_hash) if publishers else ''
+        offered = ([_qos_dict(p.qos_profile) for p in publishers] if publishers
+                   else [_qos_dict(qos)])
         try:
             subscription = self.create_subscription(
                 msg_type, topic, self._make_callback(topic), qos, raw=True)
@@ -189,8 +205,7 @@ class RecorderNode(Node):
             return
         try:
             self.writer.add_topic(
-                topic, type_name, format_qos_profiles(_qos_dict(p.qos_profile)
-                                                      for p in publishers),
+                topic, type_name, format_qos_profiles(offered),
                 type_description_hash='' if type_hash == 'INVALID' else type_hash)
         except Exception as err:  # noqa: B902 - never crash on one topic
             self.destroy_subscription(subscription)

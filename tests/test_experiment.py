@@ -1,0 +1,189 @@
+"""End to end: `impact_qp experiment` through real processes and DDS, summary numbers asserted.
+
+Each run starts the recorder, the simulation bridge and the controller as separate processes in
+their own ROS domain, records a bag and writes summary.json.
+"""
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from impact_qp.plot import plot_bag
+from impact_qp.summary import read_bag_topics
+
+TOPIC_OF_BRIDGE_COUNT = {'/clock': '/clock', '/joint_states': '/joint_states',
+                         '/force_torque_sensor_broadcaster/wrench': 'wrench',
+                         '/sim_bridge/impacts': '/sim_bridge/impacts',
+                         '/sim_bridge/status': '/sim_bridge/status'}
+
+
+def experiment(tmp_path_factory, scenario, mode, duration, seed, *extra):
+    out = tmp_path_factory.mktemp(f'{scenario}_{mode}')
+    proc = subprocess.run([sys.executable, '-m', 'impact_qp.cli', 'experiment', '--scenario',
+                           scenario, '--mode', mode, '--out', str(out), '--duration',
+                           str(duration), '--seed', str(seed), '--quiet', *extra],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert 'first contact velocity' in proc.stdout       # the human-readable table
+    return out, json.loads((out / 'summary.json').read_text())
+
+
+def assert_nothing_lost(out):
+    """Per-topic bag counts equal what the nodes published once the recorder was matched."""
+    meta = (out / 'bag' / 'metadata.yaml').read_text()
+    assert 'storage_identifier: mcap' in meta
+    bridge = json.loads((out / 'bridge_report.json').read_text())
+    ctl = json.loads((out / 'controller_report.json').read_text())
+    topics = list(TOPIC_OF_BRIDGE_COUNT) + ['/effort_controller/commands',
+                                            '/acceleration_controller/commands',
+                                            '/impact_qp_controller/status']
+    data = read_bag_topics(out / 'bag', topics)
+    published = bridge['published_after_subscribers_ready']
+    for topic, key in TOPIC_OF_BRIDGE_COUNT.items():
+        assert len(data[topic]) == published.get(key, 0), topic
+    for topic in ('/effort_controller/commands', '/acceleration_controller/commands'):
+        assert len(data[topic]) == ctl['published']['commands'], topic
+    assert len(data['/impact_qp_controller/status']) == ctl['published']['status']
+    return data
+
+
+@pytest.fixture(scope='module')
+def generic(tmp_path_factory):
+    return experiment(tmp_path_factory, 'feasibility', 'generic', 1.2, 3)
+
+
+@pytest.fixture(scope='module')
+def aware(tmp_path_factory):
+    return experiment(tmp_path_factory, 'feasibility', 'impact-aware', 1.6, 3)
+
+
+@pytest.fixture(scope='module')
+def stabilization(tmp_path_factory):
+    return experiment(tmp_path_factory, 'stabilization', 'impact-aware', 3.0, 1)
+
+
+def test_generic_qp_breaks_the_impulsive_torque_bounds(generic):
+    out, s = generic
+    assert s['first_contact_velocity_mps'] >= 0.5
+    assert s['max_impulsive_torque_ratio'] > 1.0
+    assert s['jump_prediction_error_median'] is not None
+    assert_nothing_lost(out)
+
+
+def test_impact_aware_qp_keeps_them_at_the_fastest_safe_speed(aware):
+    out, s = aware
+    assert s['max_impulsive_torque_ratio'] <= 1.05
+    assert s['qp_failures'] == 0
+    v, v_max = s['first_contact_velocity_mps'], s['closed_form_max_normal_velocity_mps']
+    assert abs(v - v_max) / v_max <= 0.20
+    # (17) holds for the *predicted* jump; the measured one differs by the model error (a few
+    # per cent with the paper's model in Bullet), so the same 5 % tolerance as for (20).
+    assert s['max_joint_velocity_ratio'] <= 1.05
+    assert s['joint_position_limit_violations'] == 0
+    assert s['jump_prediction_error_median'] < 0.3
+    assert_nothing_lost(out)
+
+
+def test_stabilization_regulates_the_contact_force(stabilization):
+    out, s = stabilization
+    f_star = s['desired_force_N']
+    assert abs(s['post_impact_force_mean_N'] - f_star) <= 0.05 * f_star
+    assert s['post_impact_force_std_N'] <= 0.10 * f_star
+    assert s['contact_maintained'] is True
+    assert s['max_impulsive_torque_ratio'] <= 1.05
+    assert s['qp_failures'] == 0
+
+
+def test_plots_read_from_the_bag_alone(stabilization):
+    out, _ = stabilization
+    data = assert_nothing_lost(out)
+    paths = sorted(p.name for p in (out / 'plots').glob('*.png'))
+    assert paths == ['contact_force.png', 'contact_velocity.png', 'impulsive_force.png',
+                     'joint_torques.png']
+    _, series = plot_bag(out / 'bag', out / 'replot', return_series=True)
+    n_states = len(data['/joint_states'])
+    n_wrench = len(data['/force_torque_sensor_broadcaster/wrench'])
+    n_full_status = sum(1 for _, m in data['/impact_qp_controller/status']
+                        if 'normal_velocity' in json.loads(m.data))
+    assert series['joint_torques']['effort'] == n_states
+    assert series['contact_velocity']['normal_velocity'] == n_full_status
+    assert series['contact_force']['force_normal'] == n_wrench
+    assert series['contact_force']['f_qp_normal'] == n_full_status
+    assert series['contact_velocity']['impacts'] == len(data['/sim_bridge/impacts'])
+
+
+def test_max_impulse_beats_statics(tmp_path_factory):
+    out, s = experiment(tmp_path_factory, 'max-impulse', 'impact-aware', 1.5, 0, '--no-plots')
+    assert s['average_impulsive_force_N'] > s['max_static_normal_force_N']
+    assert s['impulsive_to_static_force_ratio'] > 1.0
+    assert s['max_impulsive_torque_ratio'] <= 1.05
+
+
+def test_a_dead_node_fails_the_experiment_with_a_message(tmp_path):
+    proc = subprocess.run([sys.executable, '-m', 'impact_qp.cli', 'experiment', '--scenario',
+                           'feasibility', '--out', str(tmp_path), '--duration', '1', '--quiet',
+                           '-p', 'robot:=kuka_kr5', '--no-record'],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0
+    assert 'controller' in proc.stderr and 'kuka_kr5' in proc.stderr
+
+
+def test_desired_force_set_live_moves_the_regulated_force(tmp_path):
+    """`ros2 param set impact_qp_controller desired_force 80` during a run, over the service."""
+    domain = 100 - os.getpid() % 10
+    out = tmp_path / 'live'
+    run = subprocess.Popen([sys.executable, '-m', 'impact_qp.cli', 'experiment', '--scenario',
+                            'stabilization', '--out', str(out), '--duration', '4.5', '--seed',
+                            '1', '--quiet', '--no-plots', '--domain-id', str(domain)],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    env_before = dict(os.environ)
+    os.environ['ROS_DOMAIN_ID'] = str(domain)
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    import rclpy
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.parameter import Parameter
+    from std_msgs.msg import String
+    rclpy.init()
+    node = rclpy.create_node('live_tuner')
+    status = []
+    node.create_subscription(String, '/impact_qp_controller/status',
+                             lambda m: status.append(json.loads(m.data)), 100)
+    try:
+        end = time.monotonic() + 120
+        while time.monotonic() < end and run.poll() is None:
+            rclpy.spin_once(node, timeout_sec=0.05)
+            if status and status[-1].get('phase') == 'contact' and status[-1]['t'] > 1.5:
+                break
+        assert run.poll() is None, run.communicate()
+        client = node.create_client(SetParameters, '/impact_qp_controller/set_parameters')
+        assert client.wait_for_service(10.0)
+        bad = client.call_async(SetParameters.Request(parameters=[
+            Parameter('restitution_max', value=2.0).to_parameter_msg()]))
+        rclpy.spin_until_future_complete(node, bad, timeout_sec=10)
+        assert not bad.result().results[0].successful
+        fut = client.call_async(SetParameters.Request(parameters=[
+            Parameter('desired_force', value=80.0).to_parameter_msg()]))
+        rclpy.spin_until_future_complete(node, fut, timeout_sec=10)
+        assert fut.result().results[0].successful
+        t_set = status[-1]['t']
+    finally:
+        node.destroy_node()
+        rclpy.shutdown()
+        os.environ.clear()
+        os.environ.update(env_before)
+    stdout, stderr = run.communicate(timeout=300)
+    assert run.returncode == 0, stderr[-3000:]
+    wrench = read_bag_topics(out / 'bag', ['/force_torque_sensor_broadcaster/wrench'])
+    t = np.array([m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec
+                  for _, m in wrench['/force_torque_sensor_broadcaster/wrench']])
+    f = np.array([-m.wrench.force.x for _, m in wrench['/force_torque_sensor_broadcaster/wrench']])
+    assert t[-1] - t_set > 1.5, 'the change came too late in the run to settle'
+    last = t > t[-1] - 0.5
+    assert abs(f[last].mean() - 80.0) <= 0.05 * 80.0
+    before = (t > t_set - 0.5) & (t < t_set)
+    assert abs(f[before].mean() - 57.0) <= 0.05 * 57.0
