@@ -35,6 +35,7 @@ from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import SetBool, Trigger
 
 from impact_qp.errors import ConfigurationError, ImpactQPError
+from impact_qp.nodes.params import init_rclpy
 from sim_bridge.world import (TIP_SHAPES, WALL_COLLISION_MODES, SimWorld, StepResult,
                               WorldConfig)
 
@@ -848,7 +849,8 @@ class SimBridgeNode(Node):
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Entry point: ``python -m sim_bridge.node --ros-args -p name:=value ...``."""
     args = list(sys.argv if argv is None else argv)
-    rclpy.init(args=args)
+    if not init_rclpy(args, NODE_NAME):
+        return 2
     node = None
     code = 0
     try:

@@ -29,7 +29,7 @@ from std_srvs.srv import Trigger
 from impact_qp.config import CONTROLLER_PARAMS, ControllerConfig
 from impact_qp.controller import ImpactController, StepOutput
 from impact_qp.errors import ConfigurationError, ImpactQPError
-from impact_qp.nodes.params import declare_all, install_callbacks
+from impact_qp.nodes.params import declare_all, init_rclpy, install_callbacks
 
 NODE_NAME = 'impact_qp_controller'
 EFFORT_TOPIC = '/effort_controller/commands'
@@ -285,7 +285,8 @@ class ControllerNode(Node):
 
 def main(argv=None) -> int:
     """Entry point of ``ros2 run impact_qp controller`` and ``impact_qp controller``."""
-    rclpy.init(args=argv)
+    if not init_rclpy(argv, NODE_NAME):
+        return 2
     node = None
     code = 0
     try:

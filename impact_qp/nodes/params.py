@@ -132,3 +132,21 @@ def install_callbacks(node: Node, specs: Sequence[ParamSpec],
 
     node.add_pre_set_parameters_callback(pre_set)
     node.add_on_set_parameters_callback(on_set)
+
+
+def init_rclpy(argv, node_name: str, **kwargs) -> bool:
+    """rclpy.init that reports bad arguments (a malformed --params-file, say) in one line.
+
+    Returns False after printing ``<node>: invalid arguments: <reason>`` to stderr; the caller
+    then exits with code 2 instead of a traceback.
+    """
+    import sys
+
+    import rclpy
+    try:
+        rclpy.init(args=argv, **kwargs)
+    except Exception as exc:  # rclpy raises RCLError (not exported) for unparsable arguments
+        reason = str(exc).replace('failed to initialize rcl: ', '')
+        print(f'{node_name}: invalid arguments: {reason}', file=sys.stderr)
+        return False
+    return True

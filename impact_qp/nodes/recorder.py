@@ -31,6 +31,7 @@ from rclpy.qos import (
 from rclpy.signals import SignalHandlerOptions
 
 from impact_qp.bag import BagError, BagWriter, format_qos_profiles
+from impact_qp.nodes.params import init_rclpy
 
 NODE_NAME = 'impact_qp_recorder'
 DEFAULT_EXCLUDE = ['/rosout', '/parameter_events']
@@ -267,7 +268,8 @@ class RecorderNode(Node):
 
 def main(argv: Optional[List[str]] = None) -> int:
     """Run the recorder until SIGINT or SIGTERM; return the exit code."""
-    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    if not init_rclpy(argv, NODE_NAME, signal_handler_options=SignalHandlerOptions.NO):
+        return 2
     stop = {'requested': False, 'signals': 0}
 
     def on_signal(signum: int, frame: Any) -> None:
