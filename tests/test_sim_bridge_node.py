@@ -301,15 +301,23 @@ def test_bad_commands_timeouts_and_services(ros, tmp_dir, ur5):
         assert driver.status[-1]['missed_commands'] >= 5
         assert np.all(np.isfinite(q)) and np.all(np.isfinite(dq))
         # Commands return: normal operation again (answer the newest state each time).
+        # The status goes out every status_period_s of wall time, so keep answering until one
+        # taken while commands flow shows the recovery (10 quick steps may all fall between
+        # two status messages).
         n_status = len(driver.status)
         msg = driver.states[-1]
-        for _ in range(10):
+
+        def recovered():
+            return any(st['mode'] == 'running' and st['consecutive_missed'] == 0
+                       for st in driver.status[n_status:])
+        for _ in range(400):
             driver.send(gravity_command(ur5, msg, joints))
             msg = driver.next_state(bridge, after=msg)
             msg = driver.states[-1]
-        driver.spin_until(lambda: any(st['mode'] == 'running' and st['consecutive_missed'] == 0
-                                      for st in driver.status[n_status:]), 5.0,
-                          'running mode', bridge)
+            if recovered():
+                break
+        assert recovered(), 'the bridge did not return to running mode'
+
         # Parameters: an invalid combination is refused with a reason; a new seed + reset
         # moves the wall.
         bad = driver.set_param(bridge, 'wall_distance_min', 0.5)
