@@ -35,6 +35,7 @@ from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import SetBool, Trigger
 
 from impact_qp.errors import ConfigurationError, ImpactQPError
+from impact_qp.nodes.fastwait import SubscriptionWaiter
 from impact_qp.nodes.params import init_rclpy
 from sim_bridge.world import (TIP_SHAPES, WALL_COLLISION_MODES, SimWorld, StepResult,
                               WorldConfig)
@@ -216,48 +217,8 @@ def _finite_list(values: np.ndarray) -> List[float]:
     return np.where(np.isfinite(arr), arr, 0.0).tolist()
 
 
-class _CommandWaiter:
-    """Wait for the command subscription alone, without the executor's per-call overhead.
-
-    ``SingleThreadedExecutor.spin_once`` rebuilds its wait set from every entity of the node
-    (parameter services, ...) and costs ~0.2 ms per call in Jazzy's rclpy, as much as five
-    physics steps. This waits on a wait set holding only the command subscription (the
-    technique of ``rclpy.wait_for_message``) and hands the message to the same callback the
-    executor would call. Falls back to the executor if rclpy's implementation module differs.
-    """
-
-    def __init__(self, node: Node, subscription, callback: Callable) -> None:
-        self._sub = subscription
-        self._callback = callback
-        self._ws = None
-        try:
-            from rclpy.impl.implementation_singleton import rclpy_implementation
-            self._ws = rclpy_implementation.WaitSet(1, 0, 0, 0, 0, 0, node.context.handle)
-        except (ImportError, AttributeError, TypeError, RuntimeError):
-            self._ws = None
-
-    @property
-    def available(self) -> bool:
-        return self._ws is not None
-
-    def wait(self, timeout_s: float) -> bool:
-        """Wait up to ``timeout_s`` for one command; run the callback; True if one came."""
-        ws, sub = self._ws, self._sub
-        try:
-            with sub.handle:
-                ws.clear_entities()
-                ws.add_subscription(sub.handle)
-                ws.wait(max(int(timeout_s * 1e9), 0))
-                if not ws.get_ready_entities('subscription'):
-                    return False
-                taken = sub.handle.take_message(sub.msg_type, sub.raw)
-        except Exception:  # implementation mismatch or shutdown: use the executor from now on
-            self._ws = None
-            return False
-        if taken is None:
-            return False
-        self._callback(taken[0])
-        return True
+# Commands are waited for on a wait set of their own (see impact_qp.nodes.fastwait).
+_CommandWaiter = SubscriptionWaiter
 
 
 class SimBridgeNode(Node):

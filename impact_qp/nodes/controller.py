@@ -19,7 +19,7 @@ import numpy as np
 import rclpy
 from geometry_msgs.msg import WrenchStamped
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
@@ -29,6 +29,7 @@ from std_srvs.srv import Trigger
 from impact_qp.config import CONTROLLER_PARAMS, ControllerConfig
 from impact_qp.controller import ImpactController, StepOutput
 from impact_qp.errors import ConfigurationError, ImpactQPError
+from impact_qp.nodes.fastwait import SubscriptionWaiter, spin_with_fast_path, take_latest
 from impact_qp.nodes.params import declare_all, init_rclpy, install_callbacks
 
 NODE_NAME = 'impact_qp_controller'
@@ -63,8 +64,10 @@ class ControllerNode(Node):
         self.effort_pub = self.create_publisher(Float64MultiArray, EFFORT_TOPIC, qos)
         self.accel_pub = self.create_publisher(Float64MultiArray, ACCEL_TOPIC, qos)
         self.status_pub = self.create_publisher(String, STATUS_TOPIC, qos)
-        self.create_subscription(JointState, '/joint_states', self.on_joint_state, qos)
-        self.create_subscription(WrenchStamped, WRENCH_TOPIC, self.on_wrench, qos)
+        self.state_sub = self.create_subscription(JointState, '/joint_states',
+                                                  self.on_joint_state, qos)
+        self.wrench_sub = self.create_subscription(WrenchStamped, WRENCH_TOPIC, self.on_wrench,
+                                                   qos)
         # The watchdog runs on the steady clock: with use_sim_time a sim-time timer would stop
         # exactly when it is needed (the bridge, and so /clock, died).
         self.watchdog = self.create_timer(0.05, self.on_watchdog,
@@ -173,6 +176,11 @@ class ControllerNode(Node):
 
     def on_joint_state(self, msg: JointState) -> None:
         self.counters['states'] += 1
+        # The bridge publishes the wrench of this step just before the state: take it now
+        # rather than in a later executor wake-up, so the step uses this step's force.
+        wrench = take_latest(self.wrench_sub)
+        if wrench is not None:
+            self.on_wrench(wrench)
         try:
             q, dq = self._parse_state(msg)
         except (ImpactQPError, TypeError, ValueError) as exc:
@@ -291,7 +299,11 @@ def main(argv=None) -> int:
     code = 0
     try:
         node = ControllerNode()
-        rclpy.spin(node)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        spin_with_fast_path(executor, SubscriptionWaiter(node, node.state_sub,
+                                                         node.on_joint_state),
+                            lambda: rclpy.ok(context=node.context))
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except ImpactQPError as exc:

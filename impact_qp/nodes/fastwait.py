@@ -1,0 +1,81 @@
+"""Wait on one subscription without the executor's per-call overhead, and drain others.
+
+``SingleThreadedExecutor.spin_once`` rebuilds its wait set from every entity of the node
+(parameter services, timers, ...) and costs about 0.2 ms per call in Jazzy's rclpy, as much as
+a controller step. In a lockstep loop that cost is paid every step, so the hot subscription gets
+a wait set of its own (the technique of ``rclpy.wait_for_message``) and the executor only serves
+services and timers every few milliseconds. Both use rclpy's implementation module; when it
+differs, :attr:`SubscriptionWaiter.available` is false and callers fall back to the executor.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Callable, Optional
+
+
+class SubscriptionWaiter:
+    """Block on one subscription; hand each message to ``callback`` (as the executor would)."""
+
+    def __init__(self, node, subscription, callback: Callable[[Any], None]) -> None:
+        self._sub = subscription
+        self._callback = callback
+        self._ws = None
+        try:
+            from rclpy.impl.implementation_singleton import rclpy_implementation
+            self._ws = rclpy_implementation.WaitSet(1, 0, 0, 0, 0, 0, node.context.handle)
+        except (ImportError, AttributeError, TypeError, RuntimeError):
+            self._ws = None
+
+    @property
+    def available(self) -> bool:
+        return self._ws is not None
+
+    def wait(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for one message; run the callback; True if one came."""
+        ws, sub = self._ws, self._sub
+        try:
+            with sub.handle:
+                ws.clear_entities()
+                ws.add_subscription(sub.handle)
+                ws.wait(max(int(timeout_s * 1e9), 0))
+                if not ws.get_ready_entities('subscription'):
+                    return False
+                taken = sub.handle.take_message(sub.msg_type, sub.raw)
+        except Exception:  # implementation mismatch or shutdown: the executor from now on
+            self._ws = None
+            return False
+        if taken is None:
+            return False
+        self._callback(taken[0])
+        return True
+
+
+def take_latest(subscription) -> Optional[Any]:
+    """Take every queued message of a subscription now; return the newest (None if none)."""
+    latest = None
+    try:
+        while True:
+            with subscription.handle:
+                taken = subscription.handle.take_message(subscription.msg_type,
+                                                         subscription.raw)
+            if taken is None:
+                return latest
+            latest = taken[0]
+    except Exception:  # destroyed or unsupported: the executor delivers them instead
+        return latest
+
+
+def spin_with_fast_path(executor, waiter: SubscriptionWaiter, ok: Callable[[], bool],
+                        service_period_s: float = 0.02) -> None:
+    """Serve ``waiter`` at once and everything else through ``executor`` every period."""
+    last_poll = 0.0
+    while ok():
+        if not waiter.available:
+            executor.spin_once(timeout_sec=0.1)
+            continue
+        got = waiter.wait(service_period_s)
+        now = time.monotonic()
+        if not got or now - last_poll >= service_period_s:
+            last_poll = now
+            executor.spin_once(timeout_sec=0.0)
