@@ -179,3 +179,20 @@ def test_live_reconfiguration_is_validated_and_atomic():
     assert ctl.config.impulsive_torque_max == [200.0]
     ctl.configure(desired_force=80, formulation='generic')   # int for a double: accepted
     assert ctl.config.desired_force == 80.0 and ctl.config.formulation == 'generic'
+
+
+def test_impact_constraints_only_inside_the_distance_band():
+    """impact_band = [s_min, s_max] on s = -nᵀp: outside it (20) is dropped, inside it holds."""
+    ctl = make('ur5', 'impact-aware')
+    q, dq = approaching_state(ctl, 0.18)
+    s = float(-ctl.normal @ ctl.model.update(q, dq).p)
+    ratios = {}
+    for name, band in (('outside', [s + 0.05, s + 0.5]), ('inside', [s - 0.05, s + 0.5])):
+        ctl.configure(impact_band=band)
+        ctl.reset()
+        out = ctl.step(0.0, q, dq)
+        assert out.ok
+        ratios[name] = float(np.max(np.abs(out.predicted_dtau) / ctl.dtau_max))
+        margin = out.margins['eq20_impulsive_torque']
+        assert (margin == float('inf')) == (name == 'outside')
+    assert ratios['outside'] > 1.2 and ratios['inside'] <= 1.0 + 1e-6, ratios
