@@ -6,7 +6,15 @@ root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 venv="$root/.venv"
 
 pick_python() {
-  for cand in "${PYTHON:-}" python3.11 python3.12 python3; do
+  if [ -n "${PYTHON:-}" ]; then
+    if "$PYTHON" -c 'import sys; sys.exit(0 if sys.version_info[:2] in ((3, 11), (3, 12)) else 1)'
+    then
+      echo "$PYTHON"; return 0
+    fi
+    echo "PYTHON=$PYTHON is not a working Python 3.11 or 3.12" >&2
+    return 1
+  fi
+  for cand in python3.11 python3.12 python3; do
     [ -n "$cand" ] || continue
     if command -v "$cand" >/dev/null 2>&1 &&
        "$cand" -c 'import sys; sys.exit(0 if sys.version_info[:2] in ((3, 11), (3, 12)) else 1)'
