@@ -135,9 +135,11 @@ CONTROLLER_PARAMS: Tuple[ParamSpec, ...] = (
     _p('contact_gate_s', 'double', 0.02, 'unbroken contact needed before the force loop '
        'integrates [s]', low=0.0, high=5.0),
     # --- solver and safety (live) ---
-    _p('solver_max_iter', 'int', 200, 'bound on proxsuite iterations per solve (time budget)',
-       low=5, high=100000),
-    _p('solver_eps_abs', 'double', 1e-9, 'proxsuite absolute tolerance', low=1e-14, high=1e-2),
+    _p('solver_max_iter', 'int', 20, 'bound on proxsuite outer iterations per solve (with '
+       'solver_max_iter_in: the time budget)', low=1, high=100000),
+    _p('solver_max_iter_in', 'int', 10, 'bound on proxsuite inner iterations per outer one; a '
+       'solve does at most solver_max_iter x solver_max_iter_in', low=1, high=100000),
+    _p('solver_eps_abs', 'double', 1e-8, 'proxsuite absolute tolerance', low=1e-14, high=1e-2),
     _p('fallback_damping', 'double', 5.0, 'joint damping of the fallback torque '
        'τ = g(q) − D q̇ [Nm s/rad]', low=0.0, high=1e4),
     _p('stale_state_periods', 'int', 10, 'state older than this many periods is stale: the '

@@ -71,7 +71,8 @@ class ImpactController:
         # Rows: (7), (8), torque, (16), (17), (20) (n each) and λ ≥ 0 (N_c); equality (22) (n).
         self.solver = ProxQPSolver(self.layout.size, self.n,
                                    6 * self.n + self.layout.n_generators,
-                                   eps_abs=cfg.solver_eps_abs, max_iter=cfg.solver_max_iter)
+                                   eps_abs=cfg.solver_eps_abs, max_iter=cfg.solver_max_iter,
+                                   max_iter_in=cfg.solver_max_iter_in)
         self._apply_limits()
         self._refresh_geometry()
         self.counters = {}
@@ -94,6 +95,7 @@ class ImpactController:
             self._apply_limits()
             raise
         self.solver.max_iter = self.config.solver_max_iter
+        self.solver.max_iter_in = self.config.solver_max_iter_in
         self.solver.eps_abs = self.config.solver_eps_abs
         self._refresh_geometry()
         if 'wall_normal' in values or 'formulation' in values:

@@ -141,11 +141,13 @@ class SolveResult:
 class ProxQPSolver:
     """proxsuite dense QP of fixed size: ``init`` once, then ``update`` + warm start."""
 
-    def __init__(self, n_x: int, n_eq: int, n_in: int, eps_abs: float = 1e-9,
-                 max_iter: int = 200, check_tolerance: float = 1e-6) -> None:
+    def __init__(self, n_x: int, n_eq: int, n_in: int, eps_abs: float = 1e-8,
+                 max_iter: int = 20, max_iter_in: int = 10,
+                 check_tolerance: float = 1e-6) -> None:
         self.dims = (n_x, n_eq, n_in)
         self.eps_abs = eps_abs
         self.max_iter = max_iter
+        self.max_iter_in = max_iter_in
         self.check_tolerance = check_tolerance
         self._qp = None
         self.solves = 0
@@ -154,8 +156,8 @@ class ProxQPSolver:
         qp = proxsuite.proxqp.dense.QP(*self.dims)
         qp.settings.eps_abs = self.eps_abs
         qp.settings.eps_rel = 0.0
-        qp.settings.max_iter = self.max_iter
-        qp.settings.max_iter_in = self.max_iter
+        qp.settings.max_iter = self.max_iter          # outer (proximal) iterations
+        qp.settings.max_iter_in = self.max_iter_in    # inner iterations per outer one
         qp.settings.verbose = False
         return qp
 
@@ -168,6 +170,10 @@ class ProxQPSolver:
         if prob.H.shape[0] != self.dims[0] or prob.C.shape[0] != self.dims[2]:
             raise ConfigurationError(f'QP dimensions changed: expected {self.dims}, got '
                                      f'{(prob.H.shape[0], prob.A.shape[0], prob.C.shape[0])}')
+        if self._qp is not None and (self._qp.settings.max_iter != self.max_iter or
+                                     self._qp.settings.max_iter_in != self.max_iter_in or
+                                     self._qp.settings.eps_abs != self.eps_abs):
+            self.reset()                               # settings changed live
         if self._qp is None:
             self._qp = self._new_qp()
             self._qp.init(prob.H, prob.g, prob.A, prob.b, prob.C, prob.l, prob.u)

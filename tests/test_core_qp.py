@@ -144,7 +144,7 @@ def test_largest_admitted_normal_velocity_matches_closed_form_and_scales_linearl
 
 
 def test_infeasible_state_gives_bounded_fallback_then_recovers():
-    ctl = make('ur5', 'impact-aware', solver_max_iter=50)
+    ctl = make('ur5', 'impact-aware', solver_max_iter=5, solver_max_iter_in=10)
     q = ctl.model.neutral()
     dq = 1.5 * ctl.model.limits.dq_max          # beyond the velocity limits: (8) infeasible
     out = ctl.step(0.0, q, dq)
@@ -196,3 +196,28 @@ def test_impact_constraints_only_inside_the_distance_band():
         margin = out.margins['eq20_impulsive_torque']
         assert (margin == float('inf')) == (name == 'outside')
     assert ratios['outside'] > 1.2 and ratios['inside'] <= 1.0 + 1e-6, ratios
+
+
+def test_solves_stay_within_the_iteration_budget_even_when_infeasible():
+    """Infeasible states (velocities beyond the limits, absurd contact force): every solve stops
+    at solver_max_iter, reports the failure, and the worst solve time is bounded."""
+    rng = np.random.default_rng(5)
+    ctl = make('ur5', 'impact-aware', contact=True)      # default budget: 20 x 10 iterations
+    worst_time, worst_iter, failures = 0.0, 0, 0
+    for k in range(200):
+        q = ctl.model.neutral() + rng.normal(0, 0.3, ctl.n)
+        dq = rng.uniform(1.0, 2.0, ctl.n) * ctl.model.limits.dq_max * rng.choice([-1, 1], ctl.n)
+        f = ctl.normal * rng.uniform(1e3, 5e4)
+        ctl.reset()
+        out = ctl.step(0.005 * k, q, dq, f)
+        failures += not out.ok
+        assert np.all(np.isfinite(out.tau)) and np.all(np.abs(out.tau) <= ctl.model.limits.tau_max)
+        worst_time = max(worst_time, out.solve_time_s)
+        worst_iter = max(worst_iter, out.iterations)
+    print(f'infeasible states: {failures}/200 failed, worst solve {worst_time * 1e3:.2f} ms, '
+          f'{worst_iter} iterations')
+    assert failures >= 150
+    assert worst_iter <= 20 * 10
+    # The iteration bound is what bounds the time; the wall-clock figure depends on the
+    # machine's load, so it gets a wide margin (see the README for measured figures).
+    assert worst_time < 0.050
