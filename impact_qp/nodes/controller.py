@@ -31,6 +31,7 @@ from impact_qp.controller import ImpactController, StepOutput
 from impact_qp.errors import ConfigurationError, ImpactQPError
 from impact_qp.nodes.fastwait import SubscriptionWaiter, spin_with_fast_path, take_latest
 from impact_qp.nodes.params import declare_all, init_rclpy, install_callbacks
+from impact_qp.stats import DurationHistogram
 
 NODE_NAME = 'impact_qp_controller'
 EFFORT_TOPIC = '/effort_controller/commands'
@@ -83,7 +84,7 @@ class ControllerNode(Node):
         self.counters: Dict[str, int] = {
             'states': 0, 'bad_state': 0, 'bad_wrench': 0, 'stamp_backwards': 0,
             'stale_commands': 0, 'unknown_joint_names': 0, 'waiting_for_subscribers': 0}
-        self.step_times: List[float] = []
+        self.step_times = DurationHistogram()      # constant memory, however long the run
         self.published = {'commands': 0, 'status': 0}
         self.max_torque_ratio = 0.0
         self._last_log: Dict[str, float] = {}
@@ -216,7 +217,7 @@ class ControllerNode(Node):
             return
         if not out.ok:
             self.warn_limited('qp', f'step at t={t:.3f} s: {out.status}')
-        self.step_times.append(out.step_time_s)
+        self.step_times.add(out.step_time_s)
         self.publish_command(out.tau, out.ddq)
         self.status_pub.publish(String(data=json.dumps(self.status_dict(out))))
         self.published['status'] += 1
@@ -272,14 +273,11 @@ class ControllerNode(Node):
             self.publish_fallback('stale_state')
 
     def report(self) -> dict:
-        times = np.array(self.step_times) * 1e3 if self.step_times else np.zeros(1)
         return {
             'node': NODE_NAME, 'formulation': self.core.config.formulation,
             'task_set': self.core.config.task_set, 'counters': self._all_counters(),
             'impacts_detected': self.core.impacts_detected,
-            'controller_step_ms': {'p50': float(np.percentile(times, 50)),
-                                   'p99': float(np.percentile(times, 99)),
-                                   'max': float(np.max(times))},
+            'controller_step_ms': self.step_times.summary_ms(),
             'max_torque_ratio': self.max_torque_ratio,
             'published': dict(self.published),
         }
