@@ -201,13 +201,16 @@ class ImpactController:
         self._task_cache[phase] = out
         return out
 
-    def _feed_admittance(self, t: float, f_meas: np.ndarray) -> None:
+    def _feed_admittance(self, t: float, f_meas: np.ndarray, touching: bool) -> None:
         adm, cfg = self._admittance, self.config
         if adm is None or self.phase != 'contact':
             return
         gate = (self._contact_since is not None and
                 t - self._contact_since >= cfg.contact_gate_s)
-        target = self._f_qp if 'force' in cfg.contact_tasks else cfg.desired_force * self._n
+        # Set point: f_QP inferred at the previous step while touching (Sec. IV-C); f* itself
+        # while the tip is off the wall (f_QP is then zero), so the arm comes back to it.
+        use_qp = 'force' in cfg.contact_tasks and touching
+        target = self._f_qp if use_qp else cfg.desired_force * self._n
         adm.update_force(f_meas, target, cfg.dt, gate)
 
     def _detect_impact(self, st: DynamicsState, f_meas: np.ndarray) -> bool:
@@ -268,9 +271,13 @@ class ImpactController:
                 self.phase = 'contact'
                 self._plane_point = st.p.copy()
                 self._task_cache.pop('contact', None)
-        contact = self.phase == 'contact'
+        # The contact force K λ is a decision variable only while the tip measurably touches:
+        # in a bounce (or right after a reset) a force the wall cannot exert would enter the
+        # torque of (21) and make the real acceleration, hence the next impact, differ from
+        # the one (20) and (22) were written for.
+        contact = self.phase == 'contact' and touching
         tasks = self._tasks_for(self.phase)
-        self._feed_admittance(t, f_meas)
+        self._feed_admittance(t, f_meas, touching)
         band_ok = True
         if cfg.impact_band:
             s = float(-self._n @ st.p)
