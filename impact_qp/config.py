@@ -144,6 +144,9 @@ CONTROLLER_PARAMS: Tuple[ParamSpec, ...] = (
        'τ = g(q) − D q̇ [Nm s/rad]', low=0.0, high=1e4),
     _p('stale_state_periods', 'int', 10, 'state older than this many periods is stale: the '
        'controller commands the fallback and reports it', low=1, high=100000),
+    _p('stale_state_min_s', 'double', 1.0, 'wall-time floor of the stale-state watchdog [s]: '
+       'a loaded machine in lockstep may legitimately take longer than stale_state_periods',
+       low=0.01, high=3600.0),
     _p('max_force_magnitude', 'double', 1e5, 'wrenches with a larger force are rejected as '
        'absurd [N]', low=1.0, high=1e9),
     _p('min_subscribers', 'int', 0, 'answer joint states only once every command and status '

@@ -175,7 +175,7 @@ def test_stale_state_gives_fallback_commands_then_resumes(controller):
     probe, proc, _ = controller
     probe.send_state()
     n = len(probe.commands)
-    # No state for > 0.25 s (the wall-clock floor of stale_state_periods x dt): the watchdog
+    # No state for > stale_state_min_s (1 s, the floor of stale_state_periods x dt): the watchdog
     # commands the fallback repeatedly.
     def stale():
         return [s for s in probe.status if s.get('status') == 'fallback:stale_state']

@@ -261,9 +261,10 @@ class ControllerNode(Node):
         if self.counters['states'] == 0:
             return
         cfg = self.core.config
-        # Wall-clock watchdog: the state is stale after stale_state_periods control periods
-        # (at least 0.25 s of wall time, so a loaded machine in lockstep is not "stale").
-        limit = max(cfg.stale_state_periods * cfg.dt, 0.25)
+        # Wall-clock watchdog: the state is stale after stale_state_periods control periods,
+        # and at least stale_state_min_s. In lockstep a fallback published too early would be
+        # taken by the bridge as the answer to a slow step, so the floor is generous.
+        limit = max(cfg.stale_state_periods * cfg.dt, cfg.stale_state_min_s)
         if time.monotonic() - self.last_state_wall > limit:
             if not self.stale:
                 self.get_logger().warning(
