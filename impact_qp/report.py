@@ -30,7 +30,8 @@ def format_summary(s: Dict[str, Any]) -> str:
         ('QP failures / fallback steps', f"{s.get('qp_failures')} / {s.get('fallback_steps')}"),
         ('joint vel / pos limit violations', f"{s.get('joint_velocity_limit_violations')} / "
                                              f"{s.get('joint_position_limit_violations')}"),
-        ('jump prediction error (median)', _fmt(s.get('jump_prediction_error_median'))),
+        ('jump prediction error (median / 1st)', f"{_fmt(s.get('jump_prediction_error_median'))}"
+                                                 f" / {_fmt(s.get('first_impact_jump_prediction_error'))}"),
     ]
     if s['scenario'] == 'stabilization':
         rows += [

@@ -126,6 +126,9 @@ def summarize(out_dir: Path, params: Dict[str, Dict[str, Any]], scenario: str, m
         'controller_steps': counters.get('steps', 0),
         'impacts_detected_by_controller': ctl_report.get('impacts_detected', 0),
         'jump_prediction_error_median': float(np.median(errors)) if errors else None,
+        # The first impact is a free-flight one; later contacts include pushes and sub-threshold
+        # (inelastic) re-contacts, which the rigid rebound model does not describe.
+        'first_impact_jump_prediction_error': errors[0] if errors else None,
         'jump_model': cfg.jump_model,
         'controller_step_ms': ctl_report.get('controller_step_ms'),
         'real_time_factor': bridge.get('real_time_factor'),
