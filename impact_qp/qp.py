@@ -106,19 +106,25 @@ def assemble_problem(layout: Layout, st: DynamicsState, lim: JointLimits, dt: fl
     eqs = [cons.jump_prediction_eq22(layout, st, B, dt)]
 
     # Objective: sum_i w_i ||A_i x - b_i||^2 + x'Qx + sum_j w_j g_j'x, as 1/2 x'Hx + g'x.
+    # The least-squares rows are stacked, scaled by sqrt(2 w_i), so H and g take one product.
     H = np.diag(2.0 * reg.diagonal(layout))
     g = np.zeros(layout.size)
+    rows, rhs = [], []
     for task in tasks:
         if task.weight == 0.0:
             continue
         ls = task.least_squares(layout, st)
         if ls is not None:
-            A_t, b_t = ls
-            H += 2.0 * task.weight * A_t.T @ A_t
-            g -= 2.0 * task.weight * A_t.T @ b_t
+            scale = math.sqrt(2.0 * task.weight)
+            rows.append(scale * ls[0])
+            rhs.append(scale * ls[1])
         lin = task.linear(layout, st)
         if lin is not None:
             g += task.weight * lin
+    if rows:
+        R = np.vstack(rows)
+        H += R.T @ R
+        g -= R.T @ np.concatenate(rhs)
     return QPProblem(H=H, g=g, A=np.vstack([e.A for e in eqs]),
                      b=np.concatenate([e.b for e in eqs]),
                      C=np.vstack([r.C for r in ineq]), l=np.concatenate([r.lb for r in ineq]),
