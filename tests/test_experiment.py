@@ -187,3 +187,11 @@ def test_desired_force_set_live_moves_the_regulated_force(tmp_path):
     assert abs(f[last].mean() - 80.0) <= 0.05 * 80.0
     before = (t > t_set - 0.5) & (t < t_set)
     assert abs(f[before].mean() - 57.0) <= 0.05 * 57.0
+
+
+def test_nothing_lost_at_1khz_control(tmp_path_factory):
+    out, s = experiment(tmp_path_factory, 'stabilization', 'impact-aware', 1.5, 1,
+                        '--control-rate', '1000', '--no-plots')
+    data = assert_nothing_lost(out)
+    assert len(data['/joint_states']) >= 1500
+    assert s['max_impulsive_torque_ratio'] <= 1.05 and s['qp_failures'] == 0
