@@ -213,13 +213,16 @@ class ImpactController:
         target = self._f_qp if use_qp else cfg.desired_force * self._n
         adm.update_force(f_meas, target, cfg.dt, gate)
 
-    def _detect_impact(self, st: DynamicsState, f_meas: np.ndarray) -> bool:
+    def _detect_impact(self, t: float, st: DynamicsState, f_meas: np.ndarray) -> bool:
         cfg = self.config
         f_n = float(self.normal @ f_meas)
         if f_n > cfg.impact_force_threshold:
             return True
         prev = self._prev
-        if prev is None:
+        # The velocity test needs exactly one control period since the previous step: a state
+        # repeated at the same time (a simulator republishing while it waits) or after a gap
+        # says nothing about a jump.
+        if prev is None or not 0.5 * cfg.dt < t - prev['t'] < 1.5 * cfg.dt:
             return False
         v_pred = prev['v_n'] + cfg.dt * prev['a_n']
         return abs(T.approach_velocity(st, self.normal) - v_pred) > \
@@ -263,7 +266,7 @@ class ImpactController:
                 self._contact_since = t
         else:
             self._contact_since = None
-        impact = self.phase == 'approach' and self._detect_impact(st, f_meas)
+        impact = self.phase == 'approach' and self._detect_impact(t, st, f_meas)
         if impact:
             self.impacts_detected += 1
             self.t_impact = t
@@ -304,7 +307,8 @@ class ImpactController:
         tau, clipped = self._clip(tau)
         self._f_qp = f_qp
         v_n = T.approach_velocity(st, self.normal)
-        self._prev = {'v_n': v_n, 'a_n': float(-self.normal @ (st.J @ ddq + st.dJ_dq))}
+        a_n = float(-self.normal @ (st.J @ ddq + st.dJ_dq))
+        self._prev = {'t': t, 'v_n': v_n, 'a_n': a_n}
         return StepOutput(
             t=t, ddq=ddq.copy(), tau=tau, status='ok', qp_status=res.status, phase=self.phase,
             formulation=cfg.formulation, task_set=cfg.task_set,

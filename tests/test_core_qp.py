@@ -221,3 +221,18 @@ def test_solves_stay_within_the_iteration_budget_even_when_infeasible():
     # The iteration bound is what bounds the time; the wall-clock figure depends on the
     # machine's load, so it gets a wide margin (see the README for measured figures).
     assert worst_time < 0.050
+
+
+def test_repeated_state_at_the_same_time_is_not_an_impact():
+    """A simulator republishing its start state while it waits must not look like a jump."""
+    ctl = make('ur5', 'impact-aware', contact=True)
+    q, dq = ctl.model.neutral(), np.zeros(ctl.n)
+    for _ in range(5):
+        out = ctl.step(0.0, q, dq)           # same state, same time, big commanded q̈
+        assert out.ok and not out.impact_detected
+    assert ctl.phase == 'approach' and ctl.impacts_detected == 0
+    # A real jump one period later is detected.
+    st = ctl.model.update(q, dq)
+    jump = np.linalg.pinv(st.J) @ (ctl.normal * 0.3)
+    out = ctl.step(DT, q, dq + jump)
+    assert out.impact_detected and ctl.phase == 'contact'

@@ -64,7 +64,7 @@ def aware(tmp_path_factory):
 
 @pytest.fixture(scope='module')
 def stabilization(tmp_path_factory):
-    return experiment(tmp_path_factory, 'stabilization', 'impact-aware', 3.0, 1)
+    return experiment(tmp_path_factory, 'stabilization', 'impact-aware', 3.0, 0)   # README
 
 
 def test_generic_qp_breaks_the_impulsive_torque_bounds(generic):
