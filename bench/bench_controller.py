@@ -35,7 +35,6 @@ def moving_loop(robot: str, steps: int):
         return orig_solve(prob)
     ctl.solver.solve = capture
     for k in range(steps + WARMUP):
-        # Sway the orientation target slowly so the QP keeps changing.
         out = ctl.step(k * DT, q, dq)
         if k >= WARMUP:
             outs.append(out)
@@ -60,10 +59,8 @@ def other_solvers():
         cvxopt.solvers.options['show_progress'] = False
 
         def solve_cvxopt(p):
-            keep = (p.l > -1e19) | (p.u < 1e19)
             G = np.vstack([p.C[p.u < 1e19], -p.C[p.l > -1e19]])
             h = np.concatenate([p.u[p.u < 1e19], -p.l[p.l > -1e19]])
-            del keep
             sol = cvxopt.solvers.qp(cvxopt.matrix(p.H), cvxopt.matrix(p.g), cvxopt.matrix(G),
                                     cvxopt.matrix(h), cvxopt.matrix(p.A), cvxopt.matrix(p.b))
             return np.array(sol['x']).ravel()

@@ -33,13 +33,6 @@ class Rows:
         m = self.C.shape[0]
         return Rows(self.name, self.C, np.full(m, -INF), np.full(m, INF))
 
-    def margin(self, x: np.ndarray) -> float:
-        """Smallest slack of x in these rows (negative = violated); inf if all inactive."""
-        y = self.C @ x
-        slack = np.concatenate([np.where(self.lb > -INF, y - self.lb, np.inf),
-                                np.where(self.ub < INF, self.ub - y, np.inf)])
-        return float(np.min(slack)) if slack.size else float('inf')
-
 
 @dataclasses.dataclass
 class Equality:

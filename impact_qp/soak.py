@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Any, Dict, List
@@ -113,7 +114,7 @@ def run_soak(out: str, sim_minutes: float = 30.0, episode_s: float = 3.0,
     t_wall0 = time.monotonic()
     episodes = 0
     try:
-        py = os.sys.executable
+        py = sys.executable
         args = ['--ros-args', '--params-file', str(params_yaml)]
         procs.start('sim_bridge', [py, '-m', 'sim_bridge.node'] + args)
         procs.start('controller', [py, '-m', 'impact_qp.nodes.controller'] + args)

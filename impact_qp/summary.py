@@ -77,11 +77,14 @@ def summarize(out_dir: Path, params: Dict[str, Dict[str, Any]], scenario: str, m
 
     impacts = []
     ratios, errors = [], []
+    first_q = None          # configuration of the first impact, model joint order
     for ev in bridge.get('impacts', []):
         order = [ev['joint_names'].index(j) for j in joint_names] if 'joint_names' in ev \
             else list(range(model.n))
         q = np.asarray(ev['q'], float)[order]
         dq_pre = np.asarray(ev['dq_pre'], float)[order]
+        if first_q is None:
+            first_q = q
         st = model.update(q, dq_pre)
         pred_jump = joint_velocity_jump_eq22(st.J, st.M_inv, n, cfg.restitution_max, dq_pre,
                                              cfg.jump_model)
@@ -138,9 +141,7 @@ def summarize(out_dir: Path, params: Dict[str, Dict[str, Any]], scenario: str, m
     closed_form = None
     if impacts:
         from impact_qp.impact_model import max_normal_velocity_closed_form
-        st = model.update(np.asarray(bridge['impacts'][0]['q'], float)[
-            [bridge['impacts'][0]['joint_names'].index(j) for j in joint_names]],
-            np.zeros(model.n))
+        st = model.update(first_q, np.zeros(model.n))
         closed_form = max_normal_velocity_closed_form(st.J, st.M_inv, n, cfg.restitution_max,
                                                       cfg.impact_duration_s, dtau_bound)
     summary['closed_form_max_normal_velocity_mps'] = closed_form
@@ -148,9 +149,7 @@ def summarize(out_dir: Path, params: Dict[str, Dict[str, Any]], scenario: str, m
     if bag_dir is not None:
         _bag_metrics(summary, bag_dir, model, n, cfg, scenario)
     if scenario == 'max-impulse' and impacts:
-        q = np.asarray(bridge['impacts'][0]['q'], float)[
-            [bridge['impacts'][0]['joint_names'].index(j) for j in joint_names]]
-        f_static = max_static_normal_force(model, q, n)
+        f_static = max_static_normal_force(model, first_q, n)
         summary['average_impulsive_force_N'] = impacts[0]['average_force_N']
         summary['max_static_normal_force_N'] = f_static
         summary['impulsive_to_static_force_ratio'] = impacts[0]['average_force_N'] / f_static

@@ -7,8 +7,10 @@ with a message naming the parameter and the expected type.
 
 from __future__ import annotations
 
+import sys
 from typing import Callable, Dict, List, Sequence
 
+import rclpy
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType, SetParametersResult)
 from rclpy.node import Node
@@ -140,9 +142,6 @@ def init_rclpy(argv, node_name: str, **kwargs) -> bool:
     Returns False after printing ``<node>: invalid arguments: <reason>`` to stderr; the caller
     then exits with code 2 instead of a traceback.
     """
-    import sys
-
-    import rclpy
     try:
         rclpy.init(args=argv, **kwargs)
     except Exception as exc:  # rclpy raises RCLError (not exported) for unparsable arguments
