@@ -293,6 +293,13 @@ class SimBridgeNode(Node):
         self.reject_reasons: Dict[str, int] = {}
         self.published: Dict[str, int] = {}
         self._ready_seen = False
+        # Per topic, before and after the first control step: the republished start state
+        # may reach a subscriber that matched while the others were still being discovered,
+        # so only the second count is exact against a recorder (see docs/recording.md).
+        self.published_phase: Dict[str, Dict[str, int]] = {'before_first_step': {},
+                                                           'after_first_step': {}}
+        self._stepped = False
+        self._start_time_ns: Optional[int] = None
         self.last_reject_reason = ''
         self.clipped_per_joint = np.zeros(self.dof, dtype=int)
         self.impacts_log: List[dict] = []
@@ -551,6 +558,9 @@ class SimBridgeNode(Node):
 
     def control_step(self, safe: bool) -> None:
         """Apply the current (or safe) command for one control period."""
+        if not self._stepped:
+            self._stepped = True
+            self._start_time_ns = int(self.world.time_ns)
         if safe or self._cmd_model is None:
             tau = self._safe_torque_fn()
             self.counters['safe_steps'] += 1
@@ -669,6 +679,9 @@ class SimBridgeNode(Node):
         if self._ready_seen or self._subscribers_ready():
             self._ready_seen = True
             self.published[topic] = self.published.get(topic, 0) + 1
+        phase = self.published_phase['after_first_step' if self._stepped
+                                     else 'before_first_step']
+        phase[topic] = phase.get(topic, 0) + 1
 
     def _subscribers_ready(self) -> bool:
         """Every publisher has min_subscribers matched subscriptions (DDS discovery done)."""
@@ -783,6 +796,9 @@ class SimBridgeNode(Node):
                            for k, v in self._p.items()},
             'impacts': self.impacts_log,
             'published_after_subscribers_ready': dict(self.published),
+            'published_before_first_step': dict(self.published_phase['before_first_step']),
+            'published_after_first_step': dict(self.published_phase['after_first_step']),
+            'first_step_time_ns': self._start_time_ns,
         })
         return report
 

@@ -33,8 +33,32 @@ def experiment(tmp_path_factory, scenario, mode, duration, seed, *extra):
     return out, json.loads((out / 'summary.json').read_text())
 
 
+STAMPED = ('/clock', '/joint_states', '/force_torque_sensor_broadcaster/wrench')
+
+
+def _stamp_ns(msg):
+    stamp = msg.clock if hasattr(msg, 'clock') else msg.header.stamp
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def _stepped(topic, messages, first_step_ns):
+    """Split a bag topic into the republished start state and what followed the first step."""
+    if topic in STAMPED:
+        after = [m for _, m in messages if _stamp_ns(m) > first_step_ns]
+    elif topic == '/sim_bridge/status':
+        after = [m for _, m in messages
+                 if json.loads(m.data)['mode'] != 'waiting_first_command']
+    else:
+        after = [m for _, m in messages]
+    return len(messages) - len(after), after
+
+
 def assert_nothing_lost(out):
-    """Per-topic bag counts equal what the nodes published once the recorder was matched."""
+    """Every message published from the first control step on is in the bag, in order.
+
+    The start state the bridge republishes while DDS discovery finishes may reach the recorder
+    before every topic is matched, so only an upper bound holds for those copies.
+    """
     meta = (out / 'bag' / 'metadata.yaml').read_text()
     assert 'storage_identifier: mcap' in meta
     bridge = json.loads((out / 'bridge_report.json').read_text())
@@ -43,9 +67,18 @@ def assert_nothing_lost(out):
                                             '/acceleration_controller/commands',
                                             '/impact_qp_controller/status']
     data = read_bag_topics(out / 'bag', topics)
-    published = bridge['published_after_subscribers_ready']
+    before = bridge['published_before_first_step']
+    after = bridge['published_after_first_step']
+    first_ns = bridge['first_step_time_ns']
+    period_ns = 1e9 / bridge['parameters']['control_rate_hz']
     for topic, key in TOPIC_OF_BRIDGE_COUNT.items():
-        assert len(data[topic]) == published.get(key, 0), topic
+        n_before, stepped = _stepped(topic, data[topic], first_ns)
+        assert len(stepped) == after.get(key, 0), topic
+        assert n_before <= before.get(key, 0), topic
+        if topic in STAMPED:
+            stamps = np.array([_stamp_ns(m) for m in stepped])
+            # one message per control period: a lost one would leave a double gap
+            assert stamps.size > 1 and np.all(np.abs(np.diff(stamps) - period_ns) <= 1), topic
     for topic in ('/effort_controller/commands', '/acceleration_controller/commands'):
         assert len(data[topic]) == ctl['published']['commands'], topic
     assert len(data['/impact_qp_controller/status']) == ctl['published']['status']
