@@ -31,7 +31,20 @@ class Rows:
     def deactivated(self) -> 'Rows':
         """Same rows with infinite bounds (keeps the QP's dimensions)."""
         m = self.C.shape[0]
-        return Rows(self.name, self.C, np.full(m, -INF), np.full(m, INF))
+        return Rows(self.name, self.C, _unbounded(-m), _unbounded(m))
+
+
+_UNBOUNDED = {}
+
+
+def _unbounded(m: int) -> np.ndarray:
+    """A read-only vector of |m| entries INF·sign(m) (shared by every inactive row group)."""
+    arr = _UNBOUNDED.get(m)
+    if arr is None:
+        arr = np.full(abs(m), INF if m > 0 else -INF)
+        arr.setflags(write=False)
+        _UNBOUNDED[m] = arr
+    return arr
 
 
 @dataclasses.dataclass
@@ -53,8 +66,7 @@ def joint_position_limits_eq7(layout: Layout, st: DynamicsState, lim: JointLimit
     The paper writes the bound with the state at t_{k-1} (Euler backward); with the state
     measured at t_k the same one-step prediction reads as above.
     """
-    C = layout.zeros(layout.n)
-    C[:, layout.ddq] = layout.eye * dt ** 2
+    C = layout.constant(('eq7', dt), lambda: layout.block_rows(layout.n, ddq=layout.eye * dt ** 2))
     base = st.q + st.dq * dt
     return Rows('eq7_joint_position', C, lim.q_min - base, lim.q_max - base)
 
@@ -62,8 +74,7 @@ def joint_position_limits_eq7(layout: Layout, st: DynamicsState, lim: JointLimit
 def joint_velocity_limits_eq8(layout: Layout, st: DynamicsState, lim: JointLimits,
                               dt: float) -> Rows:
     """(8): q̇_min ≤ q̇ + q̈ Δt ≤ q̇_max, on q̈."""
-    C = layout.zeros(layout.n)
-    C[:, layout.ddq] = layout.eye * dt
+    C = layout.constant(('eq8', dt), lambda: layout.block_rows(layout.n, ddq=layout.eye * dt))
     return Rows('eq8_joint_velocity', C, lim.dq_min - st.dq, lim.dq_max - st.dq)
 
 
@@ -121,17 +132,19 @@ def friction_cone_generators(n, mu: float, n_generators: int = 4) -> np.ndarray:
 
 def friction_cone_weights(layout: Layout, contact_active: bool) -> Rows:
     """λ ≥ 0 of (23); out of contact λ = 0, so no contact force is assumed in free motion."""
-    C = layout.zeros(layout.n_generators)
-    C[:, layout.lam] = np.eye(layout.n_generators)
-    ub = np.full(layout.n_generators, INF if contact_active else 0.0)
-    return Rows('friction_cone_lambda', C, np.zeros(layout.n_generators), ub)
+    nc = layout.n_generators
+    C = layout.constant('lambda_rows', lambda: layout.block_rows(nc, lam=np.eye(nc)))
+    ub = layout.constant(('lambda_ub', contact_active), lambda: np.full(nc, INF if contact_active
+                                                                       else 0.0))
+    return Rows('friction_cone_lambda', C, layout.constant('lambda_lb', lambda: np.zeros(nc)),
+                ub)
 
 
 def jump_prediction_eq22(layout: Layout, st: DynamicsState, B: np.ndarray, dt: float) -> Equality:
     """(22) as an equality on x: δq̇ − B Δt q̈ = B q̇, with B from jump_matrix_eq22."""
-    A = layout.zeros(layout.n)
-    A[:, layout.dq_jump] = layout.eye
-    A[:, layout.ddq] = -B * dt
+    A = layout.constant('eq22_identity', lambda: layout.block_rows(layout.n, dq_jump=layout.eye))
+    A = A.copy()
+    A[:, layout.ddq] = -dt * B
     return Equality('eq22_jump_prediction', A, B @ st.dq)
 
 
@@ -146,14 +159,13 @@ def position_limits_under_jump_eq16(layout: Layout, st: DynamicsState, lim: Join
     ``literal=True`` reproduces the paper's printed (16), where a sign slip cancels q̈:
     −δq̇ ≤ (q_max − q)/Δt and δq̇ ≤ −(q_min − q)/Δt.
     """
-    C = layout.zeros(layout.n)
     eye = layout.eye
     if literal:
-        C[:, layout.dq_jump] = eye
+        C = layout.constant('eq16_literal', lambda: layout.block_rows(layout.n, dq_jump=eye))
         return Rows('eq16_position_under_jump_literal', C, -(lim.q_max - st.q) / dt,
                     -(lim.q_min - st.q) / dt)
-    C[:, layout.ddq] = eye * dt ** 2
-    C[:, layout.dq_jump] = eye * dt
+    C = layout.constant(('eq16', dt), lambda: layout.block_rows(layout.n, ddq=eye * dt ** 2,
+                                                                dq_jump=eye * dt))
     base = st.q + 2.0 * st.dq * dt
     return Rows('eq16_position_under_jump', C, lim.q_min - base, lim.q_max - base)
 
@@ -165,10 +177,9 @@ def velocity_limits_under_jump_eq17(layout: Layout, st: DynamicsState, lim: Join
     Corrected (default): q̇_min ≤ q̇ + q̈ Δt + δq̇ ≤ q̇_max. ``literal=True`` gives the paper's
     printed q̇_min − q̇ ≤ δq̇ ≤ q̇_max − q̇, independent of q̈.
     """
-    C = layout.zeros(layout.n)
-    C[:, layout.dq_jump] = layout.eye
-    if not literal:
-        C[:, layout.ddq] = layout.eye * dt
+    eye = layout.eye
+    C = layout.constant(('eq17', literal, dt), lambda: layout.block_rows(
+        layout.n, dq_jump=eye, **({} if literal else {'ddq': eye * dt})))
     name = 'eq17_velocity_under_jump' + ('_literal' if literal else '')
     return Rows(name, C, lim.dq_min - st.dq, lim.dq_max - st.dq)
 

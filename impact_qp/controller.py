@@ -151,7 +151,8 @@ class ImpactController:
     def _refresh_geometry(self) -> None:
         """Cache what depends only on parameters: n, K, the tangent axes."""
         cfg = self.config
-        self._n = unit_normal(cfg.wall_normal)
+        self._n = unit_normal(cfg.wall_normal).copy()
+        self._n.setflags(write=False)      # shared by the tasks and the impact model
         self._K = friction_cone_generators(self._n, cfg.friction_mu, cfg.friction_generators)
         self._tangents = T.tangent_axes(self._n)
         self._imp = ImpactParameters(normal=self._n, restitution_max=cfg.restitution_max,
@@ -252,7 +253,7 @@ class ImpactController:
                 float(f_meas @ f_meas) > cfg.max_force_magnitude ** 2:
             self.counters['bad_input'] += 1
             f_meas = np.zeros(3)
-        st = self.model.update(q, dq)
+        st = self.model.update(q, dq, checked=True)
         t_update = time.perf_counter()
         if self.reference is None:
             self.reference = st
@@ -314,17 +315,18 @@ class ImpactController:
             formulation=cfg.formulation, task_set=cfg.task_set,
             predicted_dq_jump=dq_jump.copy(),
             predicted_dtau=st.M @ dq_jump / cfg.impact_duration_s, f_qp=f_qp,
-            f_measured=f_meas, normal_velocity=v_n, margins=prob.margins(res.x, res.Cx),
+            f_measured=f_meas, normal_velocity=v_n, margins=prob.margins(res.x, slack=res.slack),
             solve_time_s=res.solve_time_s, step_time_s=time.perf_counter() - t_start,
             iterations=res.iterations, tau_clipped=clipped, impact_detected=impact,
             update_time_s=t_update - t_start, assemble_time_s=t_assemble - t_update)
 
     def _clip(self, tau: np.ndarray):
         lim = self.model.limits.tau_max
-        clipped = bool(np.any(np.abs(tau) > lim * (1 + 1e-9)))
-        if clipped:
-            self.counters['tau_clipped_steps'] += 1
-        return np.clip(tau, -lim, lim), clipped
+        clipped = bool((np.abs(tau) > lim * (1 + 1e-9)).any())
+        if not clipped:
+            return tau, False
+        self.counters['tau_clipped_steps'] += 1
+        return np.minimum(np.maximum(tau, -lim), lim), True
 
     def fallback_torque(self, st: Optional[DynamicsState]) -> np.ndarray:
         """τ = g(q) − D q̇ clipped to the limits; zero when no usable state exists."""

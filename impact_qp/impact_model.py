@@ -40,8 +40,11 @@ def normal_projector(n: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
 
 def unit_normal(n) -> np.ndarray:
     """Return n normalised; raise if it is not a finite nonzero 3-vector."""
-    n = np.asarray(n, dtype=float).reshape(-1)
+    if not (isinstance(n, np.ndarray) and n.dtype == np.float64 and n.ndim == 1):
+        n = np.asarray(n, dtype=float).reshape(-1)
     norm = math.sqrt(float(n @ n)) if n.shape == (3,) else 0.0
+    if norm == 1.0:
+        return n
     if not (1e-9 < norm < math.inf):
         raise ConfigurationError(f'surface normal must be a finite nonzero 3-vector, got {n}')
     return n / norm
@@ -93,7 +96,7 @@ def impulse_map(J: np.ndarray, M_inv: np.ndarray, n: np.ndarray, c: float,
     if model not in JUMP_MODELS:
         raise ConfigurationError(f'jump model {model!r} unknown; choose one of {JUMP_MODELS}')
     n = unit_normal(n)
-    P = np.outer(n, n)
+    P = n[:, None] * n
     if model == 'frictionless':
         inv_lambda_nn = float(n @ J @ M_inv @ J.T @ n)
         return -(1.0 + c) * P / inv_lambda_nn

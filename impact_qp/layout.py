@@ -33,6 +33,7 @@ class Layout:
     dq_jump: slice = dataclasses.field(init=False)
     lam: slice = dataclasses.field(init=False)
     eye: np.ndarray = dataclasses.field(init=False, repr=False, compare=False)
+    _constants: dict = dataclasses.field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         n, nc = self.n, self.n_generators
@@ -43,10 +44,32 @@ class Layout:
         eye = np.eye(n)
         eye.setflags(write=False)
         object.__setattr__(self, 'eye', eye)
+        object.__setattr__(self, '_constants', {})
 
     def zeros(self, rows: int) -> np.ndarray:
         """A rows × size zero block to fill column slices into."""
         return np.zeros((rows, self.size))
+
+    def constant(self, key, build) -> np.ndarray:
+        """``build()`` evaluated once per hashable ``key``, returned read-only afterwards.
+
+        For the blocks of constraint and task rows that depend only on the layout and the
+        periods (identities scaled by Δt, ±inf bounds): rebuilding them every control step was
+        a measurable part of the 1 kHz budget.
+        """
+        arr = self._constants.get(key)
+        if arr is None:
+            arr = np.array(build())
+            arr.setflags(write=False)
+            self._constants[key] = arr
+        return arr
+
+    def block_rows(self, rows: int, **blocks) -> np.ndarray:
+        """A rows × size matrix, zero but for the named column blocks (ddq, dq_jump, lam)."""
+        out = np.zeros((rows, self.size))
+        for name, value in blocks.items():
+            out[:, getattr(self, name)] = value
+        return out
 
     def split(self, x: np.ndarray):
         """(q̈, δq̇, λ) views of a solution vector."""

@@ -52,17 +52,27 @@ class QPProblem:
     u: np.ndarray
     inequalities: List[cons.Rows]
     equalities: List[cons.Equality]
+    group_starts: Optional[np.ndarray] = None   # first row of each inequality group
 
-    def margins(self, x: np.ndarray, Cx: Optional[np.ndarray] = None) -> dict:
+    def slack(self, x: np.ndarray, Cx: Optional[np.ndarray] = None) -> np.ndarray:
+        """Row-wise min(C x − l, u − C x): negative where a row is violated."""
+        y = self.C @ x if Cx is None else Cx
+        return np.minimum(y - self.l, self.u - y)
+
+    def margins(self, x: np.ndarray, Cx: Optional[np.ndarray] = None,
+                slack: Optional[np.ndarray] = None) -> dict:
         """Smallest slack per constraint group (inf when inactive) and equality residuals.
 
-        ``Cx`` may pass C x if already computed.
+        ``Cx`` or ``slack`` may pass what the solver already computed.
         """
-        y = self.C @ x if Cx is None else Cx
-        slack = np.minimum(y - self.l, self.u - y)
-        starts = np.cumsum([0] + [r.C.shape[0] for r in self.inequalities[:-1]])
-        mins = np.minimum.reduceat(slack, starts)
-        out = {rows.name: (float(v) if v < 0.5 * INF else float('inf'))
+        if slack is None:
+            slack = self.slack(x, Cx)
+        starts = self.group_starts
+        if starts is None:
+            starts = np.cumsum([0] + [r.C.shape[0] for r in self.inequalities[:-1]])
+        mins = np.minimum.reduceat(slack, starts).tolist()
+        big = 0.5 * INF
+        out = {rows.name: (v if v < big else math.inf)
                for rows, v in zip(self.inequalities, mins)}
         for eq in self.equalities:
             out[eq.name + '_residual'] = eq.residual(x)
@@ -107,7 +117,8 @@ def assemble_problem(layout: Layout, st: DynamicsState, lim: JointLimits, dt: fl
 
     # Objective: sum_i w_i ||A_i x - b_i||^2 + x'Qx + sum_j w_j g_j'x, as 1/2 x'Hx + g'x.
     # The least-squares rows are stacked, scaled by sqrt(2 w_i), so H and g take one product.
-    H = np.diag(2.0 * reg.diagonal(layout))
+    H = layout.constant(('H_regularization', reg.ddq, reg.dq_jump, reg.lam),
+                        lambda: np.diag(2.0 * reg.diagonal(layout)))
     g = np.zeros(layout.size)
     rows, rhs = [], []
     for task in tasks:
@@ -122,13 +133,19 @@ def assemble_problem(layout: Layout, st: DynamicsState, lim: JointLimits, dt: fl
         if lin is not None:
             g += task.weight * lin
     if rows:
-        R = np.vstack(rows)
-        H += R.T @ R
+        R = np.concatenate(rows)
+        H = H + R.T @ R
         g -= R.T @ np.concatenate(rhs)
-    return QPProblem(H=H, g=g, A=np.vstack([e.A for e in eqs]),
+    else:
+        H = H.copy()
+    starts = layout.constant(('group_starts',) + tuple(r.C.shape[0] for r in ineq),
+                             lambda: np.cumsum([0] + [r.C.shape[0] for r in ineq[:-1]]))
+    return QPProblem(H=H, g=g, A=np.concatenate([e.A for e in eqs]),
                      b=np.concatenate([e.b for e in eqs]),
-                     C=np.vstack([r.C for r in ineq]), l=np.concatenate([r.lb for r in ineq]),
-                     u=np.concatenate([r.ub for r in ineq]), inequalities=ineq, equalities=eqs)
+                     C=np.concatenate([r.C for r in ineq]),
+                     l=np.concatenate([r.lb for r in ineq]),
+                     u=np.concatenate([r.ub for r in ineq]), inequalities=ineq, equalities=eqs,
+                     group_starts=starts)
 
 
 @dataclasses.dataclass
@@ -142,6 +159,7 @@ class SolveResult:
     solve_time_s: float
     max_violation: float
     Cx: Optional[np.ndarray] = None
+    slack: Optional[np.ndarray] = None    # QPProblem.slack at x
 
 
 class ProxQPSolver:
@@ -156,6 +174,7 @@ class ProxQPSolver:
         self.max_iter_in = max_iter_in
         self.check_tolerance = check_tolerance
         self._qp = None
+        self._settings = None
         self.solves = 0
 
     def _new_qp(self):
@@ -176,41 +195,55 @@ class ProxQPSolver:
         if prob.H.shape[0] != self.dims[0] or prob.C.shape[0] != self.dims[2]:
             raise ConfigurationError(f'QP dimensions changed: expected {self.dims}, got '
                                      f'{(prob.H.shape[0], prob.A.shape[0], prob.C.shape[0])}')
-        if self._qp is not None and (self._qp.settings.max_iter != self.max_iter or
-                                     self._qp.settings.max_iter_in != self.max_iter_in or
-                                     self._qp.settings.eps_abs != self.eps_abs):
+        qp = self._qp
+        if qp is not None and self._settings != (self.max_iter, self.max_iter_in, self.eps_abs):
             self.reset()                               # settings changed live
-        if self._qp is None:
-            self._qp = self._new_qp()
-            self._qp.init(prob.H, prob.g, prob.A, prob.b, prob.C, prob.l, prob.u)
-            self._qp.settings.initial_guess = (
-                proxsuite.proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS)
+            qp = None
+        if qp is None:
+            qp = self._qp = self._new_qp()
+            self._settings = (self.max_iter, self.max_iter_in, self.eps_abs)
+            qp.init(prob.H, prob.g, prob.A, prob.b, prob.C, prob.l, prob.u)
+            qp.settings.initial_guess = _COLD_START   # only the first solve after init
+            qp.solve()
+            qp.settings.initial_guess = _WARM_START
         else:
-            self._qp.settings.initial_guess = (
-                proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT)
-            self._qp.update(prob.H, prob.g, prob.A, prob.b, prob.C, prob.l, prob.u)
-        self._qp.solve()
-        res = self._qp.results
+            qp.update(prob.H, prob.g, prob.A, prob.b, prob.C, prob.l, prob.u)
+            qp.solve()
+        res = qp.results
         status = res.info.status
         x = np.array(res.x, dtype=float)
         elapsed = time.perf_counter() - t0
         self.solves += 1
-        solved = status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
-        Cx = prob.C @ x
-        violation = _max_violation(prob, x, Cx) if math.isfinite(float(x.sum())) else np.inf
+        solved = status == _SOLVED
+        Cx = slack = None
+        violation = math.inf
+        if math.isfinite(float(x.sum())):
+            Cx = prob.C @ x
+            slack = prob.slack(x, Cx)
+            violation = max(0.0, -float(slack.min()))
+            if prob.b.size:
+                violation = max(violation, float(np.abs(prob.A @ x - prob.b).max()))
         ok = bool(solved and violation <= self.check_tolerance)
-        name = str(status).split('.')[-1]
+        name = _status_name(status)
         if solved and not ok:
             name = 'PROXQP_SOLVED_BUT_VIOLATED'
         if not ok:
             self.reset()
         return SolveResult(ok=ok, status=name, x=x if ok else None,
                            iterations=int(res.info.iter), solve_time_s=elapsed,
-                           max_violation=float(violation), Cx=Cx if ok else None)
+                           max_violation=float(violation), Cx=Cx if ok else None,
+                           slack=slack if ok else None)
 
 
-def _max_violation(prob: QPProblem, x: np.ndarray, Cx: np.ndarray) -> float:
-    y = Cx
-    v_in = max(0.0, float(np.max(prob.l - y)), float(np.max(y - prob.u)))
-    v_eq = np.max(np.abs(prob.A @ x - prob.b)) if prob.b.size else 0.0
-    return float(max(v_in, v_eq))
+_SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+_COLD_START = proxsuite.proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS
+_WARM_START = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+_STATUS_NAMES = {}
+
+
+def _status_name(status) -> str:
+    """'PROXQP_SOLVED' etc. for a proxsuite status (pybind's str() costs a few µs)."""
+    name = _STATUS_NAMES.get(status)
+    if name is None:
+        name = _STATUS_NAMES[status] = str(status).split('.')[-1]
+    return name

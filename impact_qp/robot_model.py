@@ -158,11 +158,16 @@ class RobotModel:
             if not math.isfinite(float(arr.sum())):
                 raise InputError(f'{name} is not finite: {arr.tolist()}')
 
-    def update(self, q: Sequence[float], dq: Sequence[float]) -> DynamicsState:
-        """Evaluate every term the QP needs at (q, q̇)."""
+    def update(self, q: Sequence[float], dq: Sequence[float],
+               checked: bool = False) -> DynamicsState:
+        """Evaluate every term the QP needs at (q, q̇).
+
+        ``checked=True`` skips :meth:`check_state` for float arrays the caller has just checked.
+        """
         q = np.asarray(q, dtype=float)
         dq = np.asarray(dq, dtype=float)
-        self.check_state(q, dq)
+        if not checked:
+            self.check_state(q, dq)
         model, data, fid = self.model, self.data, self.contact_frame_id
         # computeAllTerms: kinematics with q̈ = 0 (so frame accelerations are the bias J̇q̇),
         # the upper triangle of M, nle = N(q, q̇) and the joint Jacobians.

@@ -173,9 +173,9 @@ class ContactForceTask(Task):
         self.f_desired = np.asarray(f_desired, dtype=float)
 
     def least_squares(self, layout, st):
-        A = layout.zeros(3)
-        A[:, layout.lam] = self.K
-        return A, self.f_desired.copy()
+        A = layout.constant(('force_task', self.K.tobytes()),
+                            lambda: layout.block_rows(3, lam=self.K))
+        return A, self.f_desired
 
 
 class AdmittanceTask(Task):
@@ -237,8 +237,7 @@ class PostureTask(Task):
 
     def least_squares(self, layout, st):
         q_des = st.q if self.q_desired is None else self.q_desired
-        A = layout.zeros(layout.n)
-        A[:, layout.ddq] = np.eye(layout.n)
+        A = layout.constant('posture_task', lambda: layout.block_rows(layout.n, ddq=layout.eye))
         return A, self.kp * (q_des - st.q) - self.kd * st.dq
 
 
