@@ -187,14 +187,17 @@ def velocity_limits_under_jump_eq17(layout: Layout, st: DynamicsState, lim: Join
 def impulsive_torque_limits_eq20(layout: Layout, st: DynamicsState, n, c_max: float,
                                  delta_t: float, dt: float, dtau_min: np.ndarray,
                                  dtau_max: np.ndarray, jump_model: str = 'paper',
-                                 G: Optional[np.ndarray] = None) -> Rows:
+                                 G: Optional[np.ndarray] = None,
+                                 T: Optional[np.ndarray] = None) -> Rows:
     """(20): δτ_min ≤ T (q̇ + q̈ Δt) ≤ δτ_max with T from (19), on q̈.
 
     Erratum (shared/NOTES.md): the printed left-hand side of (20) shows q̇ where q̈ is meant; the
     rows here are linear in q̈, with T q̈ Δt kept whole (like M q̈ in (9)). δt and Δt are separate.
-    With the paper's model T = −(1 + c̄)/δt · J_M† P_n J.
+    With the paper's model T = −(1 + c̄)/δt · J_M† P_n J. ``T`` may pass the matrix of (19)
+    already computed for the same arguments.
     """
-    T = impulsive_torque_matrix_eq19(st.J, st.M_inv, n, c_max, delta_t, jump_model, G)
+    if T is None:
+        T = impulsive_torque_matrix_eq19(st.J, st.M_inv, n, c_max, delta_t, jump_model, G)
     C = layout.zeros(layout.n)
     C[:, layout.ddq] = T * dt
     bias = T @ st.dq

@@ -311,9 +311,9 @@ class ImpactController:
         a_n = float(-self.normal @ (st.J @ ddq + st.dJ_dq))
         self._prev = {'t': t, 'v_n': v_n, 'a_n': a_n}
         return StepOutput(
-            t=t, ddq=ddq.copy(), tau=tau, status='ok', qp_status=res.status, phase=self.phase,
+            t=t, ddq=ddq, tau=tau, status='ok', qp_status=res.status, phase=self.phase,
             formulation=cfg.formulation, task_set=cfg.task_set,
-            predicted_dq_jump=dq_jump.copy(),
+            predicted_dq_jump=dq_jump,          # views of res.x, a fresh array every solve
             predicted_dtau=st.M @ dq_jump / cfg.impact_duration_s, f_qp=f_qp,
             f_measured=f_meas, normal_velocity=v_n, margins=prob.margins(res.x, slack=res.slack),
             solve_time_s=res.solve_time_s, step_time_s=time.perf_counter() - t_start,
@@ -322,11 +322,10 @@ class ImpactController:
 
     def _clip(self, tau: np.ndarray):
         lim = self.model.limits.tau_max
-        clipped = bool((np.abs(tau) > lim * (1 + 1e-9)).any())
-        if not clipped:
-            return tau, False
-        self.counters['tau_clipped_steps'] += 1
-        return np.minimum(np.maximum(tau, -lim), lim), True
+        clipped = bool((np.abs(tau) > lim * (1 + 1e-9)).any())   # beyond round-off
+        if clipped:
+            self.counters['tau_clipped_steps'] += 1
+        return np.minimum(np.maximum(tau, -lim), lim), clipped
 
     def fallback_torque(self, st: Optional[DynamicsState]) -> np.ndarray:
         """τ = g(q) − D q̇ clipped to the limits; zero when no usable state exists."""

@@ -2,7 +2,7 @@
 
 The runner writes one merged parameter file, starts the recorder (explicit topic list, so
 nothing published is missed), then the simulation bridge and the controller, each in its own
-process group with its own log. It shows progress from /clock and /sim_bridge/impacts, waits
+process group with its own log. It shows progress from /sim_bridge/status and /sim_bridge/impacts, waits
 for the bridge to finish its ``duration_s``, stops the others with SIGINT (SIGKILL after a grace
 period), and writes ``summary.json`` from the bridge's and the controller's reports and the bag.
 """
@@ -170,21 +170,25 @@ class _Monitor:
         import rclpy
         from rclpy.node import Node
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-        from rosgraph_msgs.msg import Clock
         from std_msgs.msg import String
         self.rclpy = rclpy
         rclpy.init(args=[])
         self.node = Node('impact_qp_experiment_monitor')
         self.sim_time = 0.0
         self.impacts = 0
-        self.node.create_subscription(Clock, '/clock', self._on_clock, QoSProfile(
+        # Progress from the bridge's 10 Hz status rather than /clock: one more reader of a
+        # 1 kHz topic costs the bridge a delivery every step, on the lockstep's critical path.
+        self.node.create_subscription(String, '/sim_bridge/status', self._on_status, QoSProfile(
             depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
         self.node.create_subscription(String, '/sim_bridge/impacts', self._on_impact, QoSProfile(
             depth=100, reliability=ReliabilityPolicy.RELIABLE,
             durability=DurabilityPolicy.TRANSIENT_LOCAL))
 
-    def _on_clock(self, msg) -> None:
-        self.sim_time = msg.clock.sec + 1e-9 * msg.clock.nanosec
+    def _on_status(self, msg) -> None:
+        try:
+            self.sim_time = float(json.loads(msg.data)['time_s'])
+        except (ValueError, KeyError, TypeError):
+            pass
 
     def _on_impact(self, msg) -> None:
         self.impacts += 1

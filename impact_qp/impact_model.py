@@ -107,16 +107,20 @@ def impulse_map(J: np.ndarray, M_inv: np.ndarray, n: np.ndarray, c: float,
 
 
 def jump_matrix_eq22(J: np.ndarray, M_inv: np.ndarray, n: np.ndarray, c_max: float,
-                     model: str = 'paper', G: Optional[np.ndarray] = None) -> np.ndarray:
+                     model: str = 'paper', G: Optional[np.ndarray] = None,
+                     JtGJ: Optional[np.ndarray] = None) -> np.ndarray:
     """(22): B with δq̇(t_{k+1}) = B q̇⁻(t_{k+1}), q̇⁻(t_{k+1}) = q̇(t_k) + q̈(t_k) Δt.
 
     For the paper's model B = −(1 + c̄) M⁻¹ J_M† P_n J, with c̄ the upper bound of the restitution
     interval. ``model`` selects one of :data:`JUMP_MODELS`; ``G`` may pass a precomputed
-    :func:`impulse_map` for the same arguments.
+    :func:`impulse_map` for the same arguments, ``JtGJ`` the product Jᵀ G J (the joint-space
+    impulse map, shared with (19)).
     """
-    if G is None:
-        G = impulse_map(J, M_inv, n, c_max, model)
-    return M_inv @ (J.T @ G @ J)
+    if JtGJ is None:
+        if G is None:
+            G = impulse_map(J, M_inv, n, c_max, model)
+        JtGJ = J.T @ G @ J
+    return M_inv @ JtGJ
 
 
 def joint_velocity_jump_eq22(J: np.ndarray, M_inv: np.ndarray, n: np.ndarray, c_max: float,
@@ -127,16 +131,20 @@ def joint_velocity_jump_eq22(J: np.ndarray, M_inv: np.ndarray, n: np.ndarray, c_
 
 def impulsive_torque_matrix_eq19(J: np.ndarray, M_inv: np.ndarray, n: np.ndarray, c: float,
                                  delta_t: float, model: str = 'paper',
-                                 G: Optional[np.ndarray] = None) -> np.ndarray:
+                                 G: Optional[np.ndarray] = None,
+                                 JtGJ: Optional[np.ndarray] = None) -> np.ndarray:
     """(19): T with δτ = T q̇⁻; for the paper's model T = −(1 + c)/δt · J_M† P_n J.
 
-    ``G`` may pass a precomputed :func:`impulse_map` for the same arguments.
+    ``G`` may pass a precomputed :func:`impulse_map` for the same arguments, ``JtGJ`` the
+    product Jᵀ G J.
     """
     if delta_t <= 0:
         raise ConfigurationError(f'impact duration delta_t must be > 0 s, got {delta_t}')
-    if G is None:
-        G = impulse_map(J, M_inv, n, c, model)
-    return J.T @ G @ J / delta_t
+    if JtGJ is None:
+        if G is None:
+            G = impulse_map(J, M_inv, n, c, model)
+        JtGJ = J.T @ G @ J
+    return JtGJ / delta_t
 
 
 def impulsive_torque_eq19(J: np.ndarray, M_inv: np.ndarray, n: np.ndarray, c: float,

@@ -17,7 +17,7 @@ import proxsuite
 
 from impact_qp import constraints as cons
 from impact_qp.errors import ConfigurationError
-from impact_qp.impact_model import impulse_map, jump_matrix_eq22
+from impact_qp.impact_model import impulse_map, impulsive_torque_matrix_eq19, jump_matrix_eq22
 from impact_qp.layout import INF, Layout
 from impact_qp.robot_model import DynamicsState, JointLimits
 from impact_qp.tasks import Regularization, Task
@@ -96,14 +96,18 @@ def assemble_problem(layout: Layout, st: DynamicsState, lim: JointLimits, dt: fl
     if K is None:
         K = cons.friction_cone_generators(imp.normal, imp.mu, imp.n_generators)
     G = impulse_map(st.J, st.M_inv, imp.normal, imp.restitution_max, imp.jump_model)
-    B = jump_matrix_eq22(st.J, st.M_inv, imp.normal, imp.restitution_max, imp.jump_model, G)
+    JtGJ = st.J.T @ G @ st.J           # joint-space impulse map, shared by (19)/(20) and (22)
+    B = jump_matrix_eq22(st.J, st.M_inv, imp.normal, imp.restitution_max, imp.jump_model,
+                         JtGJ=JtGJ)
+    T19 = impulsive_torque_matrix_eq19(st.J, st.M_inv, imp.normal, imp.restitution_max,
+                                       imp.impact_duration, imp.jump_model, JtGJ=JtGJ)
     dtau_max = np.asarray(imp.dtau_max, dtype=float)
     generic = formulation == 'generic'
     eq16 = cons.position_limits_under_jump_eq16(layout, st, lim, dt, imp.literal_eq16_17)
     eq17 = cons.velocity_limits_under_jump_eq17(layout, st, lim, dt, imp.literal_eq16_17)
     eq20 = cons.impulsive_torque_limits_eq20(layout, st, imp.normal, imp.restitution_max,
                                              imp.impact_duration, dt, -dtau_max, dtau_max,
-                                             imp.jump_model, G)
+                                             imp.jump_model, G, T=T19)
     if generic or not impact_constraints_active:
         eq16, eq17, eq20 = eq16.deactivated(), eq17.deactivated(), eq20.deactivated()
     torque = (cons.torque_limits_eq9(layout, st, lim, f_measured if contact_active

@@ -292,6 +292,10 @@ class SimBridgeNode(Node):
         }
         self.reject_reasons: Dict[str, int] = {}
         self.published: Dict[str, int] = {}
+        # Where a lockstep period's wall time goes (bench and report): waiting for the
+        # controller's answer, stepping the physics, publishing.
+        self.lockstep_timing = {'steps': 0, 'wait_command_s': 0.0, 'physics_s': 0.0,
+                                'publish_s': 0.0}
         self._ready_seen = False
         # Per topic, before and after the first control step: the republished start state
         # may reach a subscriber that matched while the others were still being discovered,
@@ -492,11 +496,14 @@ class SimBridgeNode(Node):
 
     # ------------------------------------------------------------------ publishing
     def publish_state(self) -> None:
-        """/clock, the wrench, then /joint_states last (all stamped with the sim time)."""
+        """The wrench, /joint_states, then /clock (all stamped with the sim time).
+
+        The controller answers /joint_states after taking the wrench, so those two go first;
+        /clock follows while the controller is already computing (each publish costs a DDS
+        delivery per matched reader, on the lockstep's critical path).
+        """
         world = self.world
         stamp = _stamp(world.time_ns)
-        self.pub_clock.publish(Clock(clock=stamp))
-        self._count_published('/clock')
         force, torque = world.contact_wrench()
         wmsg = self._wrench_msg
         wmsg.header.stamp = stamp
@@ -515,6 +522,8 @@ class SimBridgeNode(Node):
         js.effort = _finite_list(self._tau_last_model[self._perm])
         self.pub_joints.publish(js)
         self._count_published('/joint_states')
+        self.pub_clock.publish(Clock(clock=stamp))
+        self._count_published('/clock')
 
     def status(self) -> dict:
         """Counters and state as a JSON-safe dict (also the body of the report)."""
@@ -710,6 +719,7 @@ class SimBridgeNode(Node):
                 self.publish_state()
                 self._seq_at_publish = seq
             # Wait for an answer to the last publish.
+            t_wait = time.perf_counter()
             if self._cmd_seq <= self._seq_at_publish:
                 deadline = time.monotonic() + self._p['command_timeout_s']
                 got = self._spin_until(
@@ -736,10 +746,17 @@ class SimBridgeNode(Node):
                                f'({self.counters["consecutive_missed"]} in a row)')
             safe = self.counters['consecutive_missed'] >= self._p['max_missed_commands']
             self.mode = 'safe' if safe or self._cmd_model is None else 'running'
+            t_step = time.perf_counter()
             self.control_step(safe)
             self._seq_at_publish = self._cmd_seq
+            t_publish = time.perf_counter()
             self.publish_state()
             self._maybe_publish_status()
+            timing = self.lockstep_timing
+            timing['steps'] += 1
+            timing['wait_command_s'] += t_step - t_wait
+            timing['physics_s'] += t_publish - t_step
+            timing['publish_s'] += time.perf_counter() - t_publish
 
     def _run_realtime(self, executor: SingleThreadedExecutor) -> None:
         period = self.control_period_s
@@ -799,8 +816,18 @@ class SimBridgeNode(Node):
             'published_before_first_step': dict(self.published_phase['before_first_step']),
             'published_after_first_step': dict(self.published_phase['after_first_step']),
             'first_step_time_ns': self._start_time_ns,
+            'lockstep_ms_per_step': self._lockstep_ms(),
         })
         return report
+
+    def _lockstep_ms(self) -> dict:
+        """Mean wall time per lockstep period in each part [ms] (empty in real-time mode)."""
+        timing = self.lockstep_timing
+        steps = timing['steps']
+        if not steps:
+            return {}
+        return {key[:-2] + '_ms': 1e3 * value / steps for key, value in timing.items()
+                if key.endswith('_s')}
 
     def write_report(self) -> None:
         path = self._p.get('report_path')

@@ -41,6 +41,21 @@ WRENCH_TOPIC = '/force_torque_sensor_broadcaster/wrench'
 ACCEPTED_WRENCH_FRAMES = ('world', 'base_link', 'base', '')
 
 
+_STATUS_ARRAYS = ('tau', 'ddq', 'predicted_dq_jump', 'predicted_dtau', 'f_qp', 'f_measured')
+_FLOAT_TEMPLATES: Dict[int, str] = {}
+
+
+def _json_floats(values: List[float]) -> str:
+    """A JSON array of floats to 9 significant digits (2-3x cheaper than json's shortest
+    round-trip repr; far below the precision of anything plotted). Non-finite: null."""
+    if not all(math.isfinite(v) for v in values):
+        return json.dumps([v if math.isfinite(v) else None for v in values])
+    template = _FLOAT_TEMPLATES.get(len(values))
+    if template is None:
+        template = _FLOAT_TEMPLATES[len(values)] = '[' + ', '.join(['%.9g'] * len(values)) + ']'
+    return template % tuple(values)
+
+
 def _stamp_s(stamp) -> float:
     return float(stamp.sec) + 1e-9 * float(stamp.nanosec)
 
@@ -75,6 +90,9 @@ class ControllerNode(Node):
                                           clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.create_service(Trigger, '~/reset', self.on_reset)
 
+        self._state_names: Optional[List[str]] = None   # names of the last valid state ...
+        self._state_order = np.zeros(0, dtype=np.intp)    # ... and their model order
+        self._status_constant = ('', None)                # (JSON fragment, its key)
         self.force = np.zeros(3)
         self.force_stamp = -math.inf
         self.last_state_stamp = -math.inf
@@ -103,7 +121,7 @@ class ControllerNode(Node):
     def _array(self, values: np.ndarray, label: str) -> Float64MultiArray:
         msg = Float64MultiArray()
         msg.layout.dim = [MultiArrayDimension(label=label, size=len(values), stride=len(values))]
-        msg.data = [float(v) for v in values]
+        msg.data = values.tolist()
         return msg
 
     def publish_command(self, tau_model: np.ndarray, ddq_model: np.ndarray) -> None:
@@ -161,16 +179,21 @@ class ControllerNode(Node):
         if len(msg.name) != len(msg.position) or len(msg.name) != len(msg.velocity):
             raise ImpactQPError(f'joint state arrays differ in length: {len(msg.name)} names, '
                                 f'{len(msg.position)} positions, {len(msg.velocity)} velocities')
-        index = {name: i for i, name in enumerate(msg.name)}
-        missing = [j for j in model_names if j not in index]
-        if missing:
-            self.counters['unknown_joint_names'] += 1
-            unknown = [j for j in msg.name if j not in model_names]
-            raise ImpactQPError(f'joint state lacks {missing}' +
-                                (f' (unknown names: {unknown})' if unknown else ''))
-        order = [index[j] for j in model_names]
-        q = np.array([msg.position[i] for i in order], dtype=float)
-        dq = np.array([msg.velocity[i] for i in order], dtype=float)
+        names = list(msg.name)
+        if names == self._state_names:
+            order = self._state_order              # the usual case: the same names every step
+        else:
+            index = {name: i for i, name in enumerate(names)}
+            missing = [j for j in model_names if j not in index]
+            if missing:
+                self.counters['unknown_joint_names'] += 1
+                unknown = [j for j in names if j not in model_names]
+                raise ImpactQPError(f'joint state lacks {missing}' +
+                                    (f' (unknown names: {unknown})' if unknown else ''))
+            order = np.array([index[j] for j in model_names], dtype=np.intp)
+            self._state_names, self._state_order = names, order
+        q = np.asarray(msg.position, dtype=float)[order]
+        dq = np.asarray(msg.velocity, dtype=float)[order]
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(dq))):
             raise ImpactQPError('joint state is not finite')
         return q, dq
@@ -218,28 +241,55 @@ class ControllerNode(Node):
         if not out.ok:
             self.warn_limited('qp', f'step at t={t:.3f} s: {out.status}')
         self.step_times.add(out.step_time_s)
+        # The effort command first: the bridge steps on it while the status is encoded.
         self.publish_command(out.tau, out.ddq)
-        self.status_pub.publish(String(data=json.dumps(self.status_dict(out))))
+        self.status_pub.publish(String(data=self.status_json(out)))
         self.published['status'] += 1
 
     def status_dict(self, out: StepOutput) -> dict:
         """The per-step status message (layout documented in the README)."""
+        out_dict = self._status_constant_dict()
+        out_dict.update(self._status_dynamic(out))
+        return out_dict
+
+    def status_json(self, out: StepOutput) -> str:
+        """:meth:`status_dict` as JSON, with the fields that only change with the parameters
+        encoded once per change (the per-step encoding is a measurable share of a 1 kHz
+        period)."""
+        cfg, core = self.core.config, self.core
+        key = (cfg.formulation, cfg.task_set, cfg.desired_force, core.dtau_max.tobytes(),
+               core.model.limits.tau_max.tobytes(), core.normal.tobytes())
+        fragment, cached_key = self._status_constant
+        if key != cached_key:
+            fragment = json.dumps(self._status_constant_dict())[1:-1]
+            self._status_constant = (fragment, key)
+        dynamic = self._status_dynamic(out)
+        arrays = ', '.join(f'"{name}": {_json_floats(dynamic.pop(name))}'
+                           for name in _STATUS_ARRAYS)
+        return '{' + fragment + ', ' + arrays + ', ' + json.dumps(dynamic)[1:]
+
+    def _status_constant_dict(self) -> dict:
         idx = self._model_index
         cfg = self.core.config
         return {
-            't': out.t, 'status': out.status, 'qp_status': out.qp_status, 'phase': out.phase,
-            'formulation': out.formulation, 'task_set': out.task_set,
+            'formulation': cfg.formulation, 'task_set': cfg.task_set,
             'joints': self.joint_names,
-            'tau': [float(v) for v in out.tau[idx]],
-            'ddq': [float(v) for v in out.ddq[idx]],
-            'predicted_dq_jump': [float(v) for v in out.predicted_dq_jump[idx]],
-            'predicted_dtau': [float(v) for v in out.predicted_dtau[idx]],
-            'dtau_bound': [float(v) for v in self.core.dtau_max[idx]],
-            'tau_limit': [float(v) for v in self.core.model.limits.tau_max[idx]],
-            'f_qp': [float(v) for v in out.f_qp],
-            'f_measured': [float(v) for v in out.f_measured],
+            'dtau_bound': self.core.dtau_max[idx].tolist(),
+            'tau_limit': self.core.model.limits.tau_max[idx].tolist(),
             'f_desired': float(cfg.desired_force),
-            'wall_normal': [float(v) for v in self.core.normal],
+            'wall_normal': self.core.normal.tolist(),
+        }
+
+    def _status_dynamic(self, out: StepOutput) -> dict:
+        idx = self._model_index
+        return {
+            't': out.t, 'status': out.status, 'qp_status': out.qp_status, 'phase': out.phase,
+            'tau': out.tau[idx].tolist(),
+            'ddq': out.ddq[idx].tolist(),
+            'predicted_dq_jump': out.predicted_dq_jump[idx].tolist(),
+            'predicted_dtau': out.predicted_dtau[idx].tolist(),
+            'f_qp': out.f_qp.tolist(),
+            'f_measured': out.f_measured.tolist(),
             'normal_velocity': out.normal_velocity,
             'impact_detected': out.impact_detected,
             'impacts_detected': self.core.impacts_detected,
