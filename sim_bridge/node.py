@@ -50,6 +50,7 @@ TIMINGS = ('lockstep', 'realtime')
 COMMAND_INTERFACES = ('effort', 'acceleration')
 SAFE_MODES = ('gravity_damping', 'zero')
 REPUBLISH_PERIOD_S = 0.05
+PUBLISHER_DEPTH = 1000   # samples kept for reliable redelivery per topic
 SETTLE_S = 0.03
 # While waiting for commands on the fast path, services and parameters are served this often.
 SERVICE_POLL_PERIOD_S = 0.02
@@ -256,8 +257,9 @@ class SimBridgeNode(Node):
         self.add_on_set_parameters_callback(self._on_set)
         self.add_post_set_parameters_callback(self._post_set)
 
+        # Deep enough that a recorder acknowledging late never loses a sample.
         reliable = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
-                              history=HistoryPolicy.KEEP_LAST, depth=10)
+                              history=HistoryPolicy.KEEP_LAST, depth=PUBLISHER_DEPTH)
         latched = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
                              history=HistoryPolicy.KEEP_LAST, depth=100,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)

@@ -77,9 +77,11 @@ class ControllerNode(Node):
         install_callbacks(self, CONTROLLER_PARAMS, lambda changes: self.core.configure(**changes))
 
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        self.effort_pub = self.create_publisher(Float64MultiArray, EFFORT_TOPIC, qos)
-        self.accel_pub = self.create_publisher(Float64MultiArray, ACCEL_TOPIC, qos)
-        self.status_pub = self.create_publisher(String, STATUS_TOPIC, qos)
+        # Outputs keep a deep history so a recorder acknowledging late loses nothing.
+        out_qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        self.effort_pub = self.create_publisher(Float64MultiArray, EFFORT_TOPIC, out_qos)
+        self.accel_pub = self.create_publisher(Float64MultiArray, ACCEL_TOPIC, out_qos)
+        self.status_pub = self.create_publisher(String, STATUS_TOPIC, out_qos)
         self.state_sub = self.create_subscription(JointState, '/joint_states',
                                                   self.on_joint_state, qos)
         self.wrench_sub = self.create_subscription(WrenchStamped, WRENCH_TOPIC, self.on_wrench,
@@ -156,12 +158,13 @@ class ControllerNode(Node):
 
     # --------------------------------------------------------------- callbacks
     def on_wrench(self, msg: WrenchStamped) -> None:
-        f = np.array([msg.wrench.force.x, msg.wrench.force.y, msg.wrench.force.z])
+        force = msg.wrench.force
+        fx, fy, fz = force.x, force.y, force.z
         reason = None
-        if not np.all(np.isfinite(f)):
+        if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
             reason = 'non-finite force'
-        elif np.linalg.norm(f) > self.core.config.max_force_magnitude:
-            reason = f'absurd force magnitude {np.linalg.norm(f):.3g} N'
+        elif (magnitude := math.hypot(fx, fy, fz)) > self.core.config.max_force_magnitude:
+            reason = f'absurd force magnitude {magnitude:.3g} N'
         elif msg.header.frame_id not in ACCEPTED_WRENCH_FRAMES:
             reason = (f'frame {msg.header.frame_id!r} is not world-aligned (accepted: '
                       f'{", ".join(repr(f) for f in ACCEPTED_WRENCH_FRAMES if f)})')
@@ -170,7 +173,7 @@ class ControllerNode(Node):
             self.warn_limited('wrench', f'wrench rejected: {reason}; using zero force')
             self.force = np.zeros(3)
             return
-        self.force = f
+        self.force = np.array((fx, fy, fz))
         self.force_stamp = _stamp_s(msg.header.stamp)
 
     def _parse_state(self, msg: JointState):
