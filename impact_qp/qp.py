@@ -60,10 +60,12 @@ class QPProblem:
         return np.minimum(y - self.l, self.u - y)
 
     def margins(self, x: np.ndarray, Cx: Optional[np.ndarray] = None,
-                slack: Optional[np.ndarray] = None) -> dict:
+                slack: Optional[np.ndarray] = None,
+                eq_residual: Optional[float] = None) -> dict:
         """Smallest slack per constraint group (inf when inactive) and equality residuals.
 
-        ``Cx`` or ``slack`` may pass what the solver already computed.
+        ``Cx``, ``slack`` or ``eq_residual`` (the largest |A x − b| when there is one equality
+        group) may pass what the solver already computed.
         """
         if slack is None:
             slack = self.slack(x, Cx)
@@ -74,6 +76,9 @@ class QPProblem:
         big = 0.5 * INF
         out = {rows.name: (v if v < big else math.inf)
                for rows, v in zip(self.inequalities, mins)}
+        if eq_residual is not None and len(self.equalities) == 1:
+            out[self.equalities[0].name + '_residual'] = eq_residual
+            return out
         for eq in self.equalities:
             out[eq.name + '_residual'] = eq.residual(x)
         return out
@@ -164,6 +169,7 @@ class SolveResult:
     max_violation: float
     Cx: Optional[np.ndarray] = None
     slack: Optional[np.ndarray] = None    # QPProblem.slack at x
+    eq_residual: float = math.inf           # max |A x − b|
 
 
 class ProxQPSolver:
@@ -220,13 +226,12 @@ class ProxQPSolver:
         self.solves += 1
         solved = status == _SOLVED
         Cx = slack = None
-        violation = math.inf
+        violation = eq_residual = math.inf
         if math.isfinite(float(x.sum())):
             Cx = prob.C @ x
             slack = prob.slack(x, Cx)
-            violation = max(0.0, -float(slack.min()))
-            if prob.b.size:
-                violation = max(violation, float(np.abs(prob.A @ x - prob.b).max()))
+            eq_residual = float(np.abs(prob.A @ x - prob.b).max()) if prob.b.size else 0.0
+            violation = max(0.0, -float(slack.min()), eq_residual)
         ok = bool(solved and violation <= self.check_tolerance)
         name = _status_name(status)
         if solved and not ok:
@@ -236,7 +241,7 @@ class ProxQPSolver:
         return SolveResult(ok=ok, status=name, x=x if ok else None,
                            iterations=int(res.info.iter), solve_time_s=elapsed,
                            max_violation=float(violation), Cx=Cx if ok else None,
-                           slack=slack if ok else None)
+                           slack=slack if ok else None, eq_residual=eq_residual)
 
 
 _SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
