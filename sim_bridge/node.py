@@ -10,12 +10,13 @@ The bridge publishes ``/clock`` and never uses sim time itself: every wait is on
 
 from __future__ import annotations
 
+import collections
 import json
 import math
 import os
 import sys
 import time
-from typing import Callable, Dict, List, Optional, Sequence
+from typing import Callable, Deque, Dict, List, Optional, Sequence
 
 import numpy as np
 import rclpy
@@ -50,6 +51,7 @@ TIMINGS = ('lockstep', 'realtime')
 COMMAND_INTERFACES = ('effort', 'acceleration')
 SAFE_MODES = ('gravity_damping', 'zero')
 REPUBLISH_PERIOD_S = 0.05
+MAX_REPORTED_IMPACTS = 10000   # impacts kept for the exit report (all are published)
 PUBLISHER_DEPTH = 1000   # samples kept for reliable redelivery per topic
 SETTLE_S = 0.03
 # While waiting for commands on the fast path, services and parameters are served this often.
@@ -308,7 +310,10 @@ class SimBridgeNode(Node):
         self._start_time_ns: Optional[int] = None
         self.last_reject_reason = ''
         self.clipped_per_joint = np.zeros(self.dof, dtype=int)
-        self.impacts_log: List[dict] = []
+        # The last MAX_REPORTED_IMPACTS impacts (a bridge left running for days must not grow
+        # without bound); impact_total counts them all.
+        self.impacts_log: Deque[dict] = collections.deque(maxlen=MAX_REPORTED_IMPACTS)
+        self.impact_total = 0
         self.episode = 0
         self.paused = False
         self._state_dirty = False  # a reset happened: republish before stepping
@@ -537,7 +542,7 @@ class SimBridgeNode(Node):
             **{k: int(v) for k, v in self.counters.items()},
             'reject_reasons': dict(self.reject_reasons),
             'last_reject_reason': self.last_reject_reason,
-            'impact_count': len(self.impacts_log), 'wall_distance_m': self.world.wall_distance,
+            'impact_count': self.impact_total, 'wall_distance_m': self.world.wall_distance,
             'wall_time_s': wall, 'real_time_factor': sim / wall if wall > 0 else None,
             'in_contact': self.world.in_contact,
         }
@@ -553,7 +558,8 @@ class SimBridgeNode(Node):
         for event in result.new_impacts:
             record = event.to_dict()
             record['episode'] = self.episode
-            record['index'] = len(self.impacts_log)
+            record['index'] = self.impact_total
+            self.impact_total += 1
             record['joint_names'] = list(self.world.joint_names)
             self.impacts_log.append(record)
             self.pub_impacts.publish(String(data=json.dumps(record)))
@@ -813,7 +819,8 @@ class SimBridgeNode(Node):
             'other_link_contact_steps': int(stats['other_contact_steps']),
             'parameters': {k: (list(v) if isinstance(v, (list, tuple)) else v)
                            for k, v in self._p.items()},
-            'impacts': self.impacts_log,
+            'impacts': list(self.impacts_log),
+            'impacts_left_out_of_report': self.impact_total - len(self.impacts_log),
             'published_after_subscribers_ready': dict(self.published),
             'published_before_first_step': dict(self.published_phase['before_first_step']),
             'published_after_first_step': dict(self.published_phase['after_first_step']),

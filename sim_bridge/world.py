@@ -21,12 +21,13 @@ damping, inertia from the URDF, velocity motors off, torque re-applied before ev
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 import os
 import tempfile
 import xml.etree.ElementTree as ET
-from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
+from typing import Callable, Deque, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -43,6 +44,7 @@ WALL_RESTITUTION = 1.0
 WALL_FRICTION = 1.0
 # A contact counts as "in contact" once its normal force is above this [N].
 CONTACT_FORCE_EPS = 1e-9
+MAX_KEPT_IMPACTS = 10000   # impacts SimWorld.impacts keeps per episode
 _ZERO3 = np.zeros(3)
 _ZERO3.flags.writeable = False
 
@@ -406,7 +408,8 @@ class SimWorld:
             self.close()
             raise
         self._steps_total = 0
-        self.impacts: List[ImpactEvent] = []
+        # The last MAX_KEPT_IMPACTS impacts of the episode (bounded memory however long it runs).
+        self.impacts: Deque[ImpactEvent] = collections.deque(maxlen=MAX_KEPT_IMPACTS)
         self.wall_distance = 0.0
         self.warnings: List[str] = []
         self.reset_stats()
@@ -610,7 +613,7 @@ class SimWorld:
         self._p.resetBasePositionAndOrientation(self.wall, centre.tolist(), self._wall_quat,
                                                 physicsClientId=self._cid)
         self.wall_distance = wall_distance
-        self.impacts = []
+        self.impacts.clear()
         self._reset_contact_tracking()
         return wall_distance
 

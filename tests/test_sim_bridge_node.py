@@ -396,3 +396,33 @@ def test_acceleration_interface_realtime(ros, tmp_dir, ur5):
     finally:
         driver.close()
         bridge.stop()
+
+
+def test_impact_records_are_bounded_in_memory(ros, monkeypatch):
+    """A bridge left running keeps only the last MAX_REPORTED_IMPACTS records; counts stay exact."""
+    import sim_bridge.node as bridge_node
+    from sim_bridge.world import StepResult
+
+    class Event:
+        def __init__(self, k):
+            self.k = k
+
+        def to_dict(self):
+            return {'t_s': 0.01 * self.k}
+
+    monkeypatch.setattr(bridge_node, 'MAX_REPORTED_IMPACTS', 3)
+    node = bridge_node.SimBridgeNode()
+    try:
+        result = StepResult(time=0.0, n_steps=1, tau_applied=np.zeros(node.dof),
+                            clipped_joints=(), clipped_steps=0,
+                            new_impacts=[Event(k) for k in range(5)], contact_steps=0,
+                            other_contact_steps=0)
+        node._publish_impacts(result)
+        report = node.report()
+        assert [r['index'] for r in report['impacts']] == [2, 3, 4]
+        assert report['impacts_left_out_of_report'] == 2
+        assert report['impact_count'] == 5
+        assert node.published_phase['before_first_step']['/sim_bridge/impacts'] == 5
+    finally:
+        node.world.close()
+        node.destroy_node()
