@@ -81,6 +81,12 @@ CONTROLLER_PARAMS: Tuple[ParamSpec, ...] = (
        'for all joints or one per joint'),
     _p('impact_band', 'double_array', [], 'optional [s_min, s_max] [m]: impact constraints only '
        'while the approach coordinate s = -nᵀp lies inside; empty = always'),
+    _p('separation_gate', 'bool', True, 'when the QP fails while the contact point moves away '
+       'from the surface faster than separation_velocity, solve again with (16), (17), (20) '
+       'replaced by "no approach at the next step" (no impact can happen then); false = the '
+       'paper only'),
+    _p('separation_velocity', 'double', 0.01, 'speed away from the surface [m/s] above which '
+       'the separation gate applies', low=0.0, high=10.0),
     # --- limit overrides (live) ---
     _p('torque_limit', 'double_array', [], 'override |τ| limits per joint [Nm]; empty = URDF'),
     _p('velocity_limit', 'double_array', [], 'override |q̇| limits per joint [rad/s]; empty = '
@@ -152,6 +158,9 @@ CONTROLLER_PARAMS: Tuple[ParamSpec, ...] = (
     _p('min_subscribers', 'int', 0, 'answer joint states only once every command and status '
        'publisher has this many matched subscriptions (1 when a recorder must miss nothing)',
        live=False, low=0, high=100),
+    _p('wait_for_subscriber', 'string', '', 'with min_subscribers: also wait until this node '
+       '(e.g. impact_qp_recorder) subscribes to every output topic and every subscription in '
+       'view is matched; empty = no such wait', live=False),
     _p('report_path', 'string', '', 'write a JSON run report here at shutdown (empty: none)'),
 )
 

@@ -203,3 +203,20 @@ def impulsive_torque_limits_eq20(layout: Layout, st: DynamicsState, n, c_max: fl
     bias = T @ st.dq
     return Rows('eq20_impulsive_torque', C, np.asarray(dtau_min) - bias,
                 np.asarray(dtau_max) - bias)
+
+
+def no_approach_next_step(layout: Layout, st: DynamicsState, n, dt: float) -> Rows:
+    """Separation gate (not in the paper): the contact point does not approach at t_{k+1}.
+
+    v_n⁻(t_{k+1}) = −nᵀ J (q̇ + q̈ Δt) ≤ 0, with the same one-step prediction q̇⁻ as (22). While
+    the contact point moves away from the surface, an impact at t_{k+1} needs this to fail, so
+    with the row active (16), (17) and (20) have nothing to guard and are dropped. The paper
+    applies them at every step; for a separating velocity its (22) then predicts a jump that
+    cannot happen (the rebound reflected back), and (20) or (17) can conflict with the torque
+    limits: measured at 1 kHz after rebounds, 245 of 1601 steps were infeasible. The
+    controller uses this row only on steps where the paper's QP fails while receding.
+    """
+    n = unit_normal(n)
+    J_n = n @ st.J                        # nᵀ J (1 × n)
+    C = layout.block_rows(1, ddq=(-dt * J_n)[None, :])
+    return Rows('separating_no_approach', C, np.array([-INF]), np.array([float(J_n @ st.dq)]))

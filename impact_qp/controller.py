@@ -68,9 +68,10 @@ class ImpactController:
             cfg.robot, cfg.contact_frame or None, cfg.contact_offset or None)
         self.n = self.model.n
         self.layout = Layout(self.n, cfg.friction_generators)
-        # Rows: (7), (8), torque, (16), (17), (20) (n each) and λ ≥ 0 (N_c); equality (22) (n).
+        # Rows: (7), (8), torque, (16), (17), (20) (n each), λ ≥ 0 (N_c) and the separation
+        # gate (1); equality (22) (n).
         self.solver = ProxQPSolver(self.layout.size, self.n,
-                                   6 * self.n + self.layout.n_generators,
+                                   6 * self.n + self.layout.n_generators + 1,
                                    eps_abs=cfg.solver_eps_abs, max_iter=cfg.solver_max_iter,
                                    max_iter_in=cfg.solver_max_iter_in)
         self._apply_limits()
@@ -137,7 +138,8 @@ class ImpactController:
         self.solver.reset()
         if counters or not self.counters:
             self.impacts_detected = 0
-            self.counters = {'steps': 0, 'qp_failures': 0, 'fallback_steps': 0,
+            self.counters = {'steps': 0, 'qp_failures': 0, 'qp_cold_retries': 0,
+                             'separation_gate_steps': 0, 'fallback_steps': 0,
                              'tau_clipped_steps': 0, 'bad_input': 0}
 
     # ----------------------------------------------------------------- helpers
@@ -290,6 +292,18 @@ class ImpactController:
                                 self._imp, cfg.formulation, contact, f_meas, band_ok, self._K)
         t_assemble = time.perf_counter()
         res = self.solver.solve(prob)
+        if res.retried:
+            self.counters['qp_cold_retries'] += 1
+        if (not res.ok and cfg.separation_gate and cfg.formulation == 'impact-aware' and
+                T.approach_velocity(st, self._n) < -cfg.separation_velocity):
+            # Departure from the paper, only where its QP fails: the contact point recedes,
+            # so no impact can happen at the next step if it keeps receding; solve again with
+            # (16), (17), (20) replaced by that condition (constraints.no_approach_next_step).
+            self.counters['separation_gate_steps'] += 1
+            prob = assemble_problem(self.layout, st, self.model.limits, cfg.dt, tasks,
+                                    self._reg, self._imp, cfg.formulation, contact, f_meas,
+                                    band_ok, self._K, separating=True)
+            res = self.solver.solve(prob)
         if not res.ok:
             self.counters['qp_failures'] += 1
             out = self._fallback(t, st, f'qp:{res.status}', t_start, res.status)

@@ -98,6 +98,8 @@ def build_parameters(scenario: str, mode: str, *, params_file: Optional[str] = N
     ctl['use_sim_time'] = True
     ctl.setdefault('min_subscribers', 0)
     brg.setdefault('min_subscribers', 0)
+    ctl.setdefault('wait_for_subscriber', '')
+    brg.setdefault('wait_for_subscriber', '')
     # The bridge publishes /clock and must not wait on sim time itself.
     brg['use_sim_time'] = False
     if brg.get('wall_normal') != ctl.get('wall_normal'):
@@ -231,6 +233,8 @@ def run_experiment(scenario: str, mode: str, out: str, *, record: bool = True,
         # starts until the recorder has matched its topics, so the bag misses nothing.
         params[CONTROLLER]['min_subscribers'] = 1
         params[BRIDGE]['min_subscribers'] = 1
+        params[CONTROLLER]['wait_for_subscriber'] = RECORDER
+        params[BRIDGE]['wait_for_subscriber'] = RECORDER
     for stale in ('controller_report.json', 'bridge_report.json', 'summary.json'):
         (out_dir / stale).unlink(missing_ok=True)
     params_yaml = out_dir / 'params.yaml'

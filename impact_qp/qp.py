@@ -88,13 +88,15 @@ def assemble_problem(layout: Layout, st: DynamicsState, lim: JointLimits, dt: fl
                      tasks: Sequence[Task], reg: Regularization, imp: ImpactParameters,
                      formulation: str, contact_active: bool, f_measured: np.ndarray,
                      impact_constraints_active: bool = True,
-                     K: Optional[np.ndarray] = None) -> QPProblem:
+                     K: Optional[np.ndarray] = None, separating: bool = False) -> QPProblem:
     """Build H, g, A, b, C, l, u for the generic (10) or the impact-aware (23) QP.
 
-    Row order is fixed: (7), (8), torque ((9) or (21)), (16), (17), (20), λ ≥ 0; equality (22).
+    Row order is fixed: (7), (8), torque ((9) or (21)), (16), (17), (20), λ ≥ 0, the separation
+    gate's row; equality (22).
     Generic: (9) with the measured force, (16)/(17)/(20) inactive; (22) still predicts δq̇.
     Impact-aware: (21) with K λ; (16)/(17)/(20) active unless ``impact_constraints_active`` is
-    false (the paper's "remove these constraints when far from contact").
+    false (the paper's "remove these constraints when far from contact") or ``separating``
+    is true: then :func:`~impact_qp.constraints.no_approach_next_step` replaces them.
     """
     if formulation not in FORMULATIONS:
         raise ConfigurationError(f'formulation {formulation!r} unknown; choose {FORMULATIONS}')
@@ -113,15 +115,19 @@ def assemble_problem(layout: Layout, st: DynamicsState, lim: JointLimits, dt: fl
     eq20 = cons.impulsive_torque_limits_eq20(layout, st, imp.normal, imp.restitution_max,
                                              imp.impact_duration, dt, -dtau_max, dtau_max,
                                              imp.jump_model, G, T=T19)
-    if generic or not impact_constraints_active:
+    gate = cons.no_approach_next_step(layout, st, imp.normal, dt)
+    gated = not generic and impact_constraints_active and separating
+    if generic or not impact_constraints_active or gated:
         eq16, eq17, eq20 = eq16.deactivated(), eq17.deactivated(), eq20.deactivated()
+    if not gated:
+        gate = gate.deactivated()
     torque = (cons.torque_limits_eq9(layout, st, lim, f_measured if contact_active
                                      else np.zeros(3)) if generic
               else cons.torque_limits_eq21(layout, st, lim, K))
     ineq = [cons.joint_position_limits_eq7(layout, st, lim, dt),
             cons.joint_velocity_limits_eq8(layout, st, lim, dt),
             torque, eq16, eq17, eq20,
-            cons.friction_cone_weights(layout, contact_active)]
+            cons.friction_cone_weights(layout, contact_active), gate]
     eqs = [cons.jump_prediction_eq22(layout, st, B, dt)]
 
     # Objective: sum_i w_i ||A_i x - b_i||^2 + x'Qx + sum_j w_j g_j'x, as 1/2 x'Hx + g'x.
@@ -170,6 +176,7 @@ class SolveResult:
     Cx: Optional[np.ndarray] = None
     slack: Optional[np.ndarray] = None    # QPProblem.slack at x
     eq_residual: float = math.inf           # max |A x − b|
+    retried: bool = False                   # a failed warm solve was retried cold
 
 
 class ProxQPSolver:
@@ -186,6 +193,7 @@ class ProxQPSolver:
         self._qp = None
         self._settings = None
         self.solves = 0
+        self.retries = 0          # failed warm solves retried cold
 
     def _new_qp(self):
         qp = proxsuite.proxqp.dense.QP(*self.dims)
@@ -201,6 +209,24 @@ class ProxQPSolver:
         self._qp = None
 
     def solve(self, prob: QPProblem) -> SolveResult:
+        """Solve warm-started; a failed warm solve is retried once from a cold start.
+
+        A warm start far from the new solution (the first step after an impact, say) can end in
+        a premature PRIMAL_INFEASIBLE or MAX_ITER within the iteration budget where a cold start
+        solves; the retry costs a second budget only on such steps.
+        """
+        warm = self._qp is not None
+        res = self._solve_once(prob)
+        if res.ok or not warm:
+            return res
+        retry = self._solve_once(prob)           # _solve_once reset the solver: cold now
+        self.retries += 1
+        return dataclasses.replace(retry, solve_time_s=res.solve_time_s + retry.solve_time_s,
+                                   iterations=res.iterations + retry.iterations, retried=True,
+                                   status=retry.status if retry.ok else
+                                   f'{retry.status} (warm: {res.status})')
+
+    def _solve_once(self, prob: QPProblem) -> SolveResult:
         t0 = time.perf_counter()
         if prob.H.shape[0] != self.dims[0] or prob.C.shape[0] != self.dims[2]:
             raise ConfigurationError(f'QP dimensions changed: expected {self.dims}, got '

@@ -37,6 +37,7 @@ from std_srvs.srv import SetBool, Trigger
 
 from impact_qp.errors import ConfigurationError, ImpactQPError
 from impact_qp.nodes.fastwait import SubscriptionWaiter
+from impact_qp.nodes.graph import outputs_ready
 from impact_qp.nodes.params import init_rclpy
 from sim_bridge.world import (TIP_SHAPES, WALL_COLLISION_MODES, SimWorld, StepResult,
                               WorldConfig)
@@ -156,6 +157,10 @@ _PARAMS = {
     'min_subscribers': (T.INTEGER, 0, 'before the first step, wait (republishing) until every '
                         'published topic has this many matched subscriptions, e.g. 1 so a '
                         'recorder started first misses nothing', True, None, (0, 100), ''),
+    'wait_for_subscriber': (T.STRING, '', 'with min_subscribers: also wait until this node '
+                            '(e.g. impact_qp_recorder) subscribes to every published topic and '
+                            'every subscription in view is matched; empty = no such wait', True,
+                            None, None, ''),
     'status_period_s': (T.DOUBLE, 0.1, 'wall-time period of /sim_bridge/status [s]', False,
                         (0.001, 3600.0), None, ''),
 }
@@ -701,12 +706,13 @@ class SimBridgeNode(Node):
         phase[topic] = phase.get(topic, 0) + 1
 
     def _subscribers_ready(self) -> bool:
-        """Every publisher has min_subscribers matched subscriptions (DDS discovery done)."""
-        need = self._p['min_subscribers']
-        return need <= 0 or all(
-            pub.get_subscription_count() >= need
-            for pub in (self.pub_clock, self.pub_joints, self.pub_wrench, self.pub_impacts,
-                        self.pub_status))
+        """Every publisher has min_subscribers matched subscriptions (DDS discovery done) and,
+        with wait_for_subscriber, that node is subscribed and matched on each."""
+        need, node = self._p['min_subscribers'], self._p['wait_for_subscriber']
+        if need <= 0 and not node:
+            return True
+        return outputs_ready(self, (self.pub_clock, self.pub_joints, self.pub_wrench,
+                                    self.pub_impacts, self.pub_status), need, node)
 
     def _run_lockstep(self, executor: SingleThreadedExecutor) -> None:
         self._wall_start = time.monotonic()

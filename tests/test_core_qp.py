@@ -4,6 +4,8 @@ Nothing here reuses the constraint rows: each limit is recomputed from its meani
 position and velocity, torque of (1), the impulse of a rigid point impact).
 """
 
+import math
+
 import numpy as np
 import pytest
 
@@ -23,6 +25,14 @@ def make(robot, formulation, contact=False, **kw):
                            contact_tasks=(['orientation', 'plane', 'admittance', 'force']
                                           if contact else []), **kw)
     return ImpactController(cfg)
+
+
+def separating(ctl, q, dq):
+    """The contact point moves away from the surface faster than separation_velocity."""
+    cfg = ctl.config
+    n = np.asarray(cfg.wall_normal) / np.linalg.norm(cfg.wall_normal)
+    v_away = n @ ctl.model.update(q, dq).J @ dq
+    return cfg.separation_gate and v_away > cfg.separation_velocity
 
 
 def independent_violations(ctl, q, dq, out, f_meas, contact):
@@ -52,10 +62,15 @@ def independent_violations(ctl, q, dq, out, f_meas, contact):
             viol['lambda=0 in free motion'] = float(np.linalg.norm(f))
         tau = st.M @ ddq + st.N - st.J.T @ f
         box('(21) torque', tau, -lim.tau_max, lim.tau_max)
-        box('(20) impulsive torque', st.M @ jump / DELTA_T, -ctl.dtau_max, ctl.dtau_max)
-        dq_post = dq + ddq * DT + jump
-        box('(17) velocity after jump', dq_post, -lim.dq_max, lim.dq_max)
-        box('(16) position after jump', q + dq * DT + dq_post * DT, lim.q_min, lim.q_max)
+        if math.isfinite(out.margins.get('separating_no_approach', math.inf)):
+            assert separating(ctl, q, dq)             # the gate is used only while receding
+            # no impact possible at the next step: the contact point must not approach then
+            box('separation gate', -n @ st.J @ (dq + ddq * DT), -np.inf, 0.0)
+        else:
+            box('(20) impulsive torque', st.M @ jump / DELTA_T, -ctl.dtau_max, ctl.dtau_max)
+            dq_post = dq + ddq * DT + jump
+            box('(17) velocity after jump', dq_post, -lim.dq_max, lim.dq_max)
+            box('(16) position after jump', q + dq * DT + dq_post * DT, lim.q_min, lim.q_max)
     # (22) rigid point impact: M δq̇ = Jᵀ Π for some impulse Π, and J δq̇ = −(1+c) P_n J q̇⁻.
     dq_minus = dq + ddq * DT
     impulse = np.linalg.lstsq(st.J.T, st.M @ jump, rcond=None)[0]
@@ -236,3 +251,20 @@ def test_repeated_state_at_the_same_time_is_not_an_impact():
     jump = np.linalg.pinv(st.J) @ (ctl.normal * 0.3)
     out = ctl.step(DT, q, dq + jump)
     assert out.impact_detected and ctl.phase == 'contact'
+
+
+@pytest.mark.parametrize('speed', [0.6, 1.0])
+def test_separation_gate_keeps_a_receding_arm_feasible(speed):
+    """Moving away from the wall: the paper's (22) reflects the receding velocity into a rebound
+    that cannot happen, and its (20) then conflicts with the torque limits; the gate replaces
+    (16), (17), (20) by "no approach at the next step", which the solution keeps."""
+    paper = make('ur5', 'impact-aware', separation_gate=False)
+    q, dq = approaching_state(paper, -speed)
+    assert not paper.step(0.0, q, dq).ok
+    gated = make('ur5', 'impact-aware')
+    out = gated.step(0.0, q, dq)
+    assert out.ok and gated.counters['separation_gate_steps'] == 1
+    st = gated.model.update(q, dq)
+    assert -gated.normal @ st.J @ (dq + out.ddq * DT) <= TOL       # still receding at t+1
+    assert out.margins['separating_no_approach'] >= -TOL
+    assert out.margins['eq20_impulsive_torque'] == float('inf')    # dropped while receding

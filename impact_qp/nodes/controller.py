@@ -30,6 +30,7 @@ from impact_qp.config import CONTROLLER_PARAMS, ControllerConfig
 from impact_qp.controller import ImpactController, StepOutput
 from impact_qp.errors import ConfigurationError, ImpactQPError
 from impact_qp.nodes.fastwait import SubscriptionWaiter, spin_with_fast_path, take_latest
+from impact_qp.nodes.graph import outputs_ready
 from impact_qp.nodes.params import declare_all, init_rclpy, install_callbacks
 from impact_qp.stats import DurationHistogram
 
@@ -95,6 +96,7 @@ class ControllerNode(Node):
         self._state_names: Optional[List[str]] = None   # names of the last valid state ...
         self._state_order = np.zeros(0, dtype=np.intp)    # ... and their model order
         self._status_constant = ('', None)                # (JSON fragment, its key)
+        self._outputs_ready = False
         self.force = np.zeros(3)
         self.force_stamp = -math.inf
         self.last_state_stamp = -math.inf
@@ -221,14 +223,15 @@ class ControllerNode(Node):
             self.warn_limited('stamp', f'joint state stamp went backwards ({t:.6f} s < '
                               f'{self.last_state_stamp:.6f} s); controller reset')
             self.core.reset()
-        need = self.core.config.min_subscribers
-        if need and not all(p.get_subscription_count() >= need for p in
-                            (self.effort_pub, self.accel_pub, self.status_pub)):
+        need, wait_for = self.core.config.min_subscribers, self.core.config.wait_for_subscriber
+        if not self._outputs_ready and (need or wait_for) and not outputs_ready(
+                self, (self.effort_pub, self.accel_pub, self.status_pub), need, wait_for):
             self.counters['waiting_for_subscribers'] += 1
             self.last_state_wall = time.monotonic()   # states arrive: not stale, just waiting
             self.warn_limited('subs', f'waiting for {need} subscriber(s) on every output topic '
                               'before answering (min_subscribers)')
             return
+        self._outputs_ready = True           # matched once: never waits again
         self.last_state_stamp = t
         self.last_state_wall = time.monotonic()
         if self.stale:
