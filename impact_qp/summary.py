@@ -126,6 +126,8 @@ def summarize(out_dir: Path, params: Dict[str, Dict[str, Any]], scenario: str, m
         'max_torque_ratio': ctl_report.get('max_torque_ratio'),
         'qp_failures': counters.get('qp_failures', 0),
         'fallback_steps': counters.get('fallback_steps', 0),
+        'separation_gate_steps': counters.get('separation_gate_steps', 0),
+        'qp_cold_retries': counters.get('qp_cold_retries', 0),
         'controller_steps': counters.get('steps', 0),
         'impacts_detected_by_controller': ctl_report.get('impacts_detected', 0),
         'jump_prediction_error_median': float(np.median(errors)) if errors else None,

@@ -81,3 +81,20 @@ def test_max_impulse_exceeds_what_statics_allows():
     print(f'average impulsive force {ev["average_force_N"]:.1f} N vs static {f_static:.1f} N')
     assert ev['average_force_N'] > f_static
     assert worst_ratio(run) <= 1.05
+
+
+def test_separation_gate_keeps_the_1khz_bouncing_arm_feasible():
+    """feasibility at 1 kHz: the arm keeps driving into the wall and bounces. The paper's QP
+    alone fails on receding steps (measured: 244 of 1600); with the gate none fails and the
+    impulsive-torque bounds hold."""
+    runs = {}
+    for gate in (False, True):
+        cfg = scenario_config('feasibility.yaml', formulation='impact-aware',
+                              control_rate_hz=1000.0, separation_gate=gate)
+        runs[gate] = run_direct(cfg, 1.6, world_options=dict(seed=3))
+    paper, gated = runs[False].controller.counters, runs[True].controller.counters
+    print(f'1 kHz feasibility: QP failures {paper["qp_failures"]} (paper) vs '
+          f'{gated["qp_failures"]} (gate, {gated["separation_gate_steps"]} gated steps)')
+    assert paper['qp_failures'] >= 50
+    assert gated['qp_failures'] == 0 and gated['separation_gate_steps'] > 0
+    assert worst_ratio(runs[True]) <= 1.05
