@@ -134,10 +134,8 @@ def friction_cone_weights(layout: Layout, contact_active: bool) -> Rows:
     """λ ≥ 0 of (23); out of contact λ = 0, so no contact force is assumed in free motion."""
     nc = layout.n_generators
     C = layout.constant('lambda_rows', lambda: layout.block_rows(nc, lam=np.eye(nc)))
-    ub = layout.constant(('lambda_ub', contact_active), lambda: np.full(nc, INF if contact_active
-                                                                       else 0.0))
-    return Rows('friction_cone_lambda', C, layout.constant('lambda_lb', lambda: np.zeros(nc)),
-                ub)
+    zeros = layout.constant('lambda_zeros', lambda: np.zeros(nc))
+    return Rows('friction_cone_lambda', C, zeros, _unbounded(nc) if contact_active else zeros)
 
 
 def jump_prediction_eq22(layout: Layout, st: DynamicsState, B: np.ndarray, dt: float) -> Equality:
@@ -178,8 +176,11 @@ def velocity_limits_under_jump_eq17(layout: Layout, st: DynamicsState, lim: Join
     printed q̇_min − q̇ ≤ δq̇ ≤ q̇_max − q̇, independent of q̈.
     """
     eye = layout.eye
-    C = layout.constant(('eq17', literal, dt), lambda: layout.block_rows(
-        layout.n, dq_jump=eye, **({} if literal else {'ddq': eye * dt})))
+    if literal:
+        C = layout.constant('eq17_literal', lambda: layout.block_rows(layout.n, dq_jump=eye))
+    else:
+        C = layout.constant(('eq17', dt), lambda: layout.block_rows(layout.n, ddq=eye * dt,
+                                                                    dq_jump=eye))
     name = 'eq17_velocity_under_jump' + ('_literal' if literal else '')
     return Rows(name, C, lim.dq_min - st.dq, lim.dq_max - st.dq)
 
@@ -205,6 +206,9 @@ def impulsive_torque_limits_eq20(layout: Layout, st: DynamicsState, n, c_max: fl
                 np.asarray(dtau_max) - bias)
 
 
+NO_APPROACH = 'separating_no_approach'    # name of the separation gate's row
+
+
 def no_approach_next_step(layout: Layout, st: DynamicsState, n, dt: float) -> Rows:
     """Separation gate (not in the paper): the contact point does not approach at t_{k+1}.
 
@@ -219,4 +223,12 @@ def no_approach_next_step(layout: Layout, st: DynamicsState, n, dt: float) -> Ro
     n = unit_normal(n)
     J_n = n @ st.J                        # nᵀ J (1 × n)
     C = layout.block_rows(1, ddq=(-dt * J_n)[None, :])
-    return Rows('separating_no_approach', C, np.array([-INF]), np.array([float(J_n @ st.dq)]))
+    return Rows(NO_APPROACH, C, _unbounded(-1), np.array([float(J_n @ st.dq)]))
+
+
+def no_approach_next_step_inactive(layout: Layout) -> Rows:
+    """The row of :func:`no_approach_next_step` when the gate is off: zero, unbounded (the QP
+    keeps its dimensions without evaluating the row every step)."""
+    C = layout.constant('no_approach_inactive', lambda: layout.block_rows(1))
+    return Rows(NO_APPROACH, C, _unbounded(-1), _unbounded(1))
+

@@ -115,12 +115,11 @@ def assemble_problem(layout: Layout, st: DynamicsState, lim: JointLimits, dt: fl
     eq20 = cons.impulsive_torque_limits_eq20(layout, st, imp.normal, imp.restitution_max,
                                              imp.impact_duration, dt, -dtau_max, dtau_max,
                                              imp.jump_model, G, T=T19)
-    gate = cons.no_approach_next_step(layout, st, imp.normal, dt)
     gated = not generic and impact_constraints_active and separating
     if generic or not impact_constraints_active or gated:
         eq16, eq17, eq20 = eq16.deactivated(), eq17.deactivated(), eq20.deactivated()
-    if not gated:
-        gate = gate.deactivated()
+    gate = (cons.no_approach_next_step(layout, st, imp.normal, dt) if gated
+            else cons.no_approach_next_step_inactive(layout))
     torque = (cons.torque_limits_eq9(layout, st, lim, f_measured if contact_active
                                      else np.zeros(3)) if generic
               else cons.torque_limits_eq21(layout, st, lim, K))
@@ -132,8 +131,7 @@ def assemble_problem(layout: Layout, st: DynamicsState, lim: JointLimits, dt: fl
 
     # Objective: sum_i w_i ||A_i x - b_i||^2 + x'Qx + sum_j w_j g_j'x, as 1/2 x'Hx + g'x.
     # The least-squares rows are stacked, scaled by sqrt(2 w_i), so H and g take one product.
-    H = layout.constant(('H_regularization', reg.ddq, reg.dq_jump, reg.lam),
-                        lambda: np.diag(2.0 * reg.diagonal(layout)))
+    H = reg.hessian(layout)
     g = np.zeros(layout.size)
     rows, rhs = [], []
     for task in tasks:

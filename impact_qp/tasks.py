@@ -171,11 +171,13 @@ class ContactForceTask(Task):
         super().__init__(weight)
         self.K = np.asarray(K, dtype=float)
         self.f_desired = np.asarray(f_desired, dtype=float)
+        self._A: Optional[np.ndarray] = None      # [0 0 K], built at the first call
 
     def least_squares(self, layout, st):
-        A = layout.constant(('force_task', self.K.tobytes()),
-                            lambda: layout.block_rows(3, lam=self.K))
-        return A, self.f_desired
+        if self._A is None or self._A.shape[1] != layout.size:
+            self._A = layout.block_rows(3, lam=self.K)
+            self._A.setflags(write=False)
+        return self._A, self.f_desired
 
 
 class AdmittanceTask(Task):
@@ -249,9 +251,22 @@ class Regularization:
     dq_jump: float = 1e-6
     lam: float = 1e-6
 
+    _hessian: Optional[tuple] = dataclasses.field(default=None, init=False, repr=False,
+                                                  compare=False)
+
     def diagonal(self, layout: Layout) -> np.ndarray:
         q = np.zeros(layout.size)
         q[layout.ddq] = self.ddq
         q[layout.dq_jump] = self.dq_jump
         q[layout.lam] = self.lam
         return q
+
+    def hessian(self, layout: Layout) -> np.ndarray:
+        """2 diag(Q), the regularisation's share of H (read-only; rebuilt when a weight or the
+        layout changes)."""
+        key = (layout.n, layout.n_generators, self.ddq, self.dq_jump, self.lam)
+        if self._hessian is None or self._hessian[0] != key:
+            H = np.diag(2.0 * self.diagonal(layout))
+            H.setflags(write=False)
+            self._hessian = (key, H)
+        return self._hessian[1]

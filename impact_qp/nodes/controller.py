@@ -228,8 +228,10 @@ class ControllerNode(Node):
                 self, (self.effort_pub, self.accel_pub, self.status_pub), need, wait_for):
             self.counters['waiting_for_subscribers'] += 1
             self.last_state_wall = time.monotonic()   # states arrive: not stale, just waiting
-            self.warn_limited('subs', f'waiting for {need} subscriber(s) on every output topic '
-                              'before answering (min_subscribers)')
+            self.warn_limited('subs', f'waiting for {need} subscriber(s)' +
+                              (f' including {wait_for}' if wait_for else '') +
+                              ' on every output topic before answering (min_subscribers, '
+                              'wait_for_subscriber)')
             return
         self._outputs_ready = True           # matched once: never waits again
         self.last_state_stamp = t
@@ -252,16 +254,11 @@ class ControllerNode(Node):
         self.status_pub.publish(String(data=self.status_json(out)))
         self.published['status'] += 1
 
-    def status_dict(self, out: StepOutput) -> dict:
-        """The per-step status message (layout documented in the README)."""
-        out_dict = self._status_constant_dict()
-        out_dict.update(self._status_dynamic(out))
-        return out_dict
-
     def status_json(self, out: StepOutput) -> str:
-        """:meth:`status_dict` as JSON, with the fields that only change with the parameters
-        encoded once per change (the per-step encoding is a measurable share of a 1 kHz
-        period)."""
+        """The per-step status message as JSON (layout documented in the README).
+
+        The fields that only change with the parameters are encoded once per change (the
+        per-step encoding is a measurable share of a 1 kHz period)."""
         cfg, core = self.core.config, self.core
         key = (cfg.formulation, cfg.task_set, cfg.desired_force, core.dtau_max.tobytes(),
                core.model.limits.tau_max.tobytes(), core.normal.tobytes())
