@@ -217,7 +217,7 @@ def no_approach_next_step(layout: Layout, st: DynamicsState, n, dt: float) -> Ro
     with the row active (16), (17) and (20) have nothing to guard and are dropped. The paper
     applies them at every step; for a separating velocity its (22) then predicts a jump that
     cannot happen (the rebound reflected back), and (20) or (17) can conflict with the torque
-    limits: measured at 1 kHz after rebounds, 245 of 1601 steps were infeasible. The
+    limits: measured at 1 kHz after rebounds, 244 of 1600 steps were infeasible. The
     controller uses this row only on steps where the paper's QP fails while receding.
     """
     n = unit_normal(n)
