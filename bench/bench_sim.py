@@ -3,11 +3,24 @@
 1. Physics steps per second of :class:`sim_bridge.world.SimWorld` (UR5, free motion and while
    pressed on the wall).
 2. Closed-loop real-time factor of the lockstep ``sim_bridge`` node at 200 Hz and 1 kHz control,
-   with a trivial controller process (Pinocchio gravity compensation) on the other side of DDS.
+   with a trivial controller process (Pinocchio gravity compensation, no QP) on the other side
+   of DDS. These are floors: the same loop with the impact-aware QP can only be slower. Three
+   interfaces, each row in the same run (``--interfaces``):
+   - ``minimal``: the controller reads /joint_states and writes the effort command, nothing
+     else, and no recorder runs;
+   - ``node``: the controller node's own DDS interface without its QP: it runs on sim time
+     (subscribes to /clock), takes the wrench with each state, and writes the effort, the
+     acceleration and a per-step status string as long as the real one (~1.9 kB), each with the
+     real node's QoS;
+   - ``node+bag``: ``node`` with the recorder writing every experiment topic to a bag, as
+     ``impact_qp experiment`` runs it (the bridge waits for the recorder before stepping).
+   ``--with-experiment`` adds the real thing for comparison (``impact_qp experiment --scenario
+   stabilization --mode impact-aware``, same duration and rate).
 3. ``--calibrate``: the restitution-velocity-threshold calibration of docs/sim_bridge.md (rebound
    ratio at 0.1/0.3/0.7 m/s and force steadiness of a steady push for a set of thresholds).
 
 Run from the repository root: ``python bench/bench_sim.py [--sim-seconds 10] [--calibrate]``.
+``--floor`` runs only the closed-loop rows (all three interfaces and the experiment).
 """
 
 from __future__ import annotations
@@ -63,25 +76,52 @@ def bench_physics(seconds: float = 3.0) -> Dict[str, float]:
 
 
 # ---------------------------------------------------------------------- trivial controller
-def run_controller(robot: str, idle_exit_s: float = 3.0) -> None:
-    """Gravity compensation from every /joint_states message (the bench's other side)."""
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.node import Node
-    from sensor_msgs.msg import JointState
-    from std_msgs.msg import Float64MultiArray
+STATUS_PAD = 1900    # bytes of a typical /impact_qp_controller/status message
 
+
+def run_controller(robot: str, interface: str = 'minimal', idle_exit_s: float = 3.0) -> None:
+    """Gravity compensation from every /joint_states message (the bench's other side).
+
+    ``interface`` is ``minimal`` (state in, effort out) or ``node`` (the controller node's
+    topics, QoS and sim time, without its QP); see the module docstring.
+    """
+    import rclpy
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray, String
+    from geometry_msgs.msg import WrenchStamped
+
+    from impact_qp.nodes.controller import (ACCEL_TOPIC, EFFORT_TOPIC, NODE_NAME, STATUS_TOPIC,
+                                            WRENCH_TOPIC)
+    from impact_qp.nodes.fastwait import take_latest
     from impact_qp.robot_model import RobotModel
 
     import pinocchio as pin
 
+    full = interface == 'node'
     rclpy.init()
-    node = Node('bench_controller', start_parameter_services=False, enable_rosout=False)
+    if full:
+        node = Node(NODE_NAME, parameter_overrides=[Parameter('use_sim_time', value=True)])
+        out_qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    else:
+        node = Node('bench_controller', start_parameter_services=False, enable_rosout=False)
+        out_qos = QoSProfile(depth=10)
     model = RobotModel.from_name(robot)
-    pub = node.create_publisher(Float64MultiArray, '/effort_controller/commands', 10)
-    state = {'last': time.monotonic() + 30.0, 'order': None}
+    pub = node.create_publisher(Float64MultiArray, EFFORT_TOPIC, out_qos)
+    accel_pub = node.create_publisher(Float64MultiArray, ACCEL_TOPIC, out_qos) if full else None
+    status_pub = node.create_publisher(String, STATUS_TOPIC, out_qos) if full else None
+    wrench_sub = (node.create_subscription(WrenchStamped, WRENCH_TOPIC, lambda m: None, 10)
+                  if full else None)
+    state = {'last': time.monotonic() + 30.0, 'order': None, 'force': 0.0}
+    pad = 'x' * STATUS_PAD
 
     def on_state(msg: JointState) -> None:
+        if wrench_sub is not None:
+            wrench = take_latest(wrench_sub)
+            if wrench is not None:
+                state['force'] = wrench.wrench.force.z
         if state['order'] is None:
             state['order'] = [list(msg.name).index(j) for j in model.joint_names]
         order = state['order']
@@ -90,13 +130,17 @@ def run_controller(robot: str, idle_exit_s: float = 3.0) -> None:
         tau = np.empty(len(order))
         tau[order] = g
         pub.publish(Float64MultiArray(data=tau.tolist()))
+        if full:
+            accel_pub.publish(Float64MultiArray(data=[0.0] * len(order)))
+            stamp = msg.header.stamp
+            status_pub.publish(String(data=f'{{"t": {stamp.sec}.{stamp.nanosec:09d}, '
+                                      f'"f": {state["force"]:.9g}, "pad": "{pad}"}}'))
         state['last'] = time.monotonic()
 
     sub = node.create_subscription(JointState, '/joint_states', on_state, 10)
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
     # Lean loop: a wait set with the state subscription only (executor.spin_once costs ~0.2 ms
-    # per call); see sim_bridge.node._CommandWaiter.
+    # per call); see impact_qp.nodes.fastwait. /clock, the wrench and the parameter services
+    # are left to queue, as the real node serves them every 20 ms.
     from rclpy.impl.implementation_singleton import rclpy_implementation as impl
     wait_set = impl.WaitSet(1, 0, 0, 0, 0, 0, node.context.handle)
     try:
@@ -140,29 +184,73 @@ def _stop(proc: subprocess.Popen) -> None:
             proc.wait()
 
 
-def bench_lockstep(control_rate_hz: float, sim_seconds: float, robot: str = 'ur5'
-                   ) -> Optional[dict]:
-    """Run bridge + controller for ``sim_seconds`` of sim time; return the bridge report."""
+def bench_lockstep(control_rate_hz: float, sim_seconds: float, robot: str = 'ur5',
+                   interface: str = 'minimal') -> Optional[dict]:
+    """Run bridge + trivial controller (+ recorder for ``node+bag``) for ``sim_seconds`` of sim
+    time; return the bridge report."""
     domain = random.randint(101, 200)
     env = _env(domain)
+    record = interface == 'node+bag'
     with tempfile.TemporaryDirectory() as tmp:
         report = Path(tmp) / 'report.json'
-        ctrl = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), '--controller',
-                                 '--robot', robot], env=env, start_new_session=True,
-                                cwd=str(ROOT))
+        procs = []
+        bridge_args = []
+        if record:
+            from impact_qp.experiment import RECORDED_TOPICS, RECORDER
+            topics = [f'{name}:{typ}' for name, typ in RECORDED_TOPICS]
+            procs.append(subprocess.Popen(
+                [sys.executable, '-m', 'impact_qp.nodes.recorder', '--ros-args', '-p',
+                 f'output:={Path(tmp) / "bag"}', '-p', 'use_sim_time:=true', '-p',
+                 f'topics:={json.dumps(topics)}', '--log-level', 'warn'],
+                env=env, start_new_session=True, cwd=str(ROOT)))
+            bridge_args = ['-p', 'min_subscribers:=1', '-p', f'wait_for_subscriber:={RECORDER}']
+        procs.append(subprocess.Popen(
+            [sys.executable, str(Path(__file__).resolve()), '--controller', '--robot', robot,
+             '--interface', 'minimal' if interface == 'minimal' else 'node'],
+            env=env, start_new_session=True, cwd=str(ROOT)))
         bridge = subprocess.Popen(
             [sys.executable, '-m', 'sim_bridge.node', '--ros-args', '-p', f'robot:={robot}',
              '-p', f'control_rate_hz:={control_rate_hz}', '-p', f'duration_s:={sim_seconds}',
-             '-p', f'report_path:={report}', '-p', 'wall_distance:=0.3', '--log-level',
-             'warn'], env=env, start_new_session=True, cwd=str(ROOT))
+             '-p', f'report_path:={report}', '-p', 'wall_distance:=0.3', *bridge_args,
+             '--log-level', 'warn'], env=env, start_new_session=True, cwd=str(ROOT))
         try:
             bridge.wait(timeout=120 + 10 * sim_seconds)
         finally:
             _stop(bridge)
-            _stop(ctrl)
+            for proc in procs:
+                _stop(proc)
         if not report.exists():
             return None
         return json.loads(report.read_text())
+
+
+def bench_experiment(control_rate_hz: float, sim_seconds: float, robot: str = 'ur5'
+                     ) -> Optional[dict]:
+    """The real thing: ``impact_qp experiment`` (stabilization, impact-aware, with its bag)."""
+    from impact_qp.experiment import ExperimentError, run_experiment
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            run_experiment('stabilization', 'impact-aware', tmp, quiet=True, robot=robot,
+                           duration=sim_seconds, control_rate=control_rate_hz)
+        except ExperimentError as exc:
+            print(f'experiment failed: {exc}', file=sys.stderr)
+            return None
+        return json.loads((Path(tmp) / 'bridge_report.json').read_text())
+
+
+def print_lockstep(label: str, rate: float, rep: Optional[dict]) -> None:
+    """One line per closed-loop run: real-time factor and where a period goes."""
+    if rep is None:
+        print(f'lockstep {rate:6g} Hz {label:>10}: no report (a process failed)', flush=True)
+        return
+    split = rep.get('lockstep_ms_per_step') or {}
+    parts = ', '.join(f'{k[:-3]} {v:.3f}' for k, v in split.items())
+    print(f'lockstep {rate:6g} Hz {label:>10}: real-time factor '
+          f'{rep["real_time_factor"]:.2f} ({rep["control_steps"]} control steps, '
+          f'{rep["sim_time_s"]:.1f} s sim in {rep["wall_time_s"]:.2f} s wall, '
+          f'{1e3 * rep["wall_time_s"] / max(rep["control_steps"], 1):.3f} ms per '
+          f'period: {parts} ms; missed {rep["missed_commands"]}, rejected '
+          f'{rep["commands_rejected"]})', flush=True)
 
 
 # ---------------------------------------------------------------------- calibration
@@ -236,35 +324,46 @@ def main(argv: Optional[List[str]] = None) -> int:
     """Parse the options and print the figures."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--controller', action='store_true', help=argparse.SUPPRESS)
+    parser.add_argument('--interface', default='minimal', help=argparse.SUPPRESS)
     parser.add_argument('--robot', default='ur5')
     parser.add_argument('--sim-seconds', type=float, default=10.0,
                         help='sim time per closed-loop run [s]')
     parser.add_argument('--rates', default='200,1000', help='control rates [Hz]')
+    parser.add_argument('--interfaces', default='minimal',
+                        help='comma-separated trivial-controller interfaces: minimal, node, '
+                             'node+bag (see the module docstring)')
+    parser.add_argument('--with-experiment', action='store_true',
+                        help='also run impact_qp experiment at each rate')
+    parser.add_argument('--floor', action='store_true',
+                        help='closed loop only, every interface and the experiment')
     parser.add_argument('--calibrate', action='store_true',
                         help='also run the restitution threshold calibration')
     parser.add_argument('--skip-closed-loop', action='store_true')
     args = parser.parse_args(argv)
     if args.controller:
-        run_controller(args.robot)
+        run_controller(args.robot, args.interface)
         return 0
-    phys = bench_physics()
-    print(f'SimWorld (ur5, {phys["dof"]} joints, 1 kHz physics): '
-          f'{phys["free_steps_per_s"]:.0f} physics steps/s free, '
-          f'{phys["pressed_steps_per_s"]:.0f} steps/s pressed on the wall '
-          f'(contact in {phys["pressed_contact_fraction"] * 100:.0f} % of the steps, '
-          f'{phys["pressed_force_N"]:.2f} N)', flush=True)
+    interfaces = [i.strip() for i in args.interfaces.split(',') if i.strip()]
+    if args.floor:
+        interfaces, args.with_experiment = ['minimal', 'node', 'node+bag'], True
+    unknown = sorted(set(interfaces) - {'minimal', 'node', 'node+bag'})
+    if unknown:
+        parser.error(f'unknown interface(s) {unknown}: use minimal, node or node+bag')
+    if not args.floor:
+        phys = bench_physics()
+        print(f'SimWorld (ur5, {phys["dof"]} joints, 1 kHz physics): '
+              f'{phys["free_steps_per_s"]:.0f} physics steps/s free, '
+              f'{phys["pressed_steps_per_s"]:.0f} steps/s pressed on the wall '
+              f'(contact in {phys["pressed_contact_fraction"] * 100:.0f} % of the steps, '
+              f'{phys["pressed_force_N"]:.2f} N)', flush=True)
     if not args.skip_closed_loop:
         for rate in (float(r) for r in args.rates.split(',')):
-            rep = bench_lockstep(rate, args.sim_seconds, args.robot)
-            if rep is None:
-                print(f'lockstep {rate:g} Hz: no report (bridge failed)')
-                continue
-            print(f'lockstep {rate:6g} Hz control: real-time factor '
-                  f'{rep["real_time_factor"]:.2f} ({rep["control_steps"]} control steps, '
-                  f'{rep["sim_time_s"]:.1f} s sim in {rep["wall_time_s"]:.2f} s wall, '
-                  f'{1e3 * rep["wall_time_s"] / max(rep["control_steps"], 1):.3f} ms per '
-                  f'round trip; missed {rep["missed_commands"]}, rejected '
-                  f'{rep["commands_rejected"]})', flush=True)
+            for interface in interfaces:
+                print_lockstep(interface, rate,
+                               bench_lockstep(rate, args.sim_seconds, args.robot, interface))
+            if args.with_experiment:
+                print_lockstep('experiment', rate,
+                               bench_experiment(rate, args.sim_seconds, args.robot))
     if args.calibrate:
         calibrate([0.0, 0.02, 0.04, 0.06, 0.08, 0.1, 0.15], [20.0, 57.0, 100.0, 150.0],
                   args.robot)
