@@ -14,12 +14,28 @@ import numpy as np
 import pytest
 
 from impact_qp.plot import plot_bag
+from impact_qp.report import format_summary
 from impact_qp.summary import read_bag_topics
 
 TOPIC_OF_BRIDGE_COUNT = {'/clock': '/clock', '/joint_states': '/joint_states',
                          '/force_torque_sensor_broadcaster/wrench': 'wrench',
                          '/sim_bridge/impacts': '/sim_bridge/impacts',
                          '/sim_bridge/status': '/sim_bridge/status'}
+
+
+def test_the_results_table_does_not_round_a_ratio_to_its_threshold():
+    # %g-style rounding printed 1.0004 (a broken bound) and 0.9996 alike as "1".
+    rows = dict(line.strip().split('  ', 1) for line in format_summary({
+        'scenario': 'stabilization', 'mode': 'impact-aware', 'robot': 'ur5', 'impact_count': 2,
+        'max_impulsive_torque_ratio': 1.0004, 'max_torque_ratio': 0.9996,
+        'post_impact_force_mean_N': 56.99951, 'post_impact_force_std_N': 0.000167,
+        'real_time_factor': 1.996, 'controller_step_ms': {}}).splitlines())
+    rows = {k.strip(): v.strip() for k, v in rows.items()}
+    assert rows['max |impulsive torque| / bound'] == '1.0004'
+    assert rows['max |torque| / limit'] == '0.9996'
+    assert rows['force mean / std (last 0.5 s)'] == '57.000 N / 0.000167 N'
+    assert rows['real-time factor'] == '2.00'
+    assert rows['first contact velocity'] == '-'
 
 
 def experiment(tmp_path_factory, scenario, mode, duration, seed, *extra):
