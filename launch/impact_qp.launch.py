@@ -3,6 +3,11 @@
 ros2 launch impact_qp impact_qp.launch.py scenario:=stabilization formulation:=impact-aware
 Arguments: scenario (feasibility | stabilization | max_impulse: a file of share/impact_qp/config),
 params_file (overrides the scenario file), formulation, record (true/false), bag (output dir).
+
+With record:=true the recorder records every topic it discovers, and the bridge and the
+controller wait until it is subscribed and matched on each of their outputs before they step or
+answer (min_subscribers, wait_for_subscriber), as ``impact_qp experiment`` does: the bag then
+starts with the first control step.
 """
 
 import os
@@ -10,9 +15,27 @@ import os
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument
-from launch.conditions import IfCondition
+from launch.conditions import IfCondition, UnlessCondition
 from launch.substitutions import LaunchConfiguration, PythonExpression
 from launch_ros.actions import Node
+
+from impact_qp.experiment import RECORDER
+
+# What the bridge and the controller get when a recorder runs: hold until it has matched.
+WAIT_FOR_RECORDER = {'min_subscribers': 1, 'wait_for_subscriber': RECORDER}
+
+
+def _bridge_and_controller(params_file, condition, extra):
+    """The two nodes, started under ``condition``, with the parameters ``extra`` added."""
+    return [
+        Node(package='impact_qp', executable='sim_bridge', name='sim_bridge', output='screen',
+             condition=condition, parameters=[params_file, {'use_sim_time': False, **extra}]),
+        Node(package='impact_qp', executable='controller', name='impact_qp_controller',
+             output='screen', condition=condition,
+             parameters=[params_file, {'use_sim_time': True,
+                                       'formulation': LaunchConfiguration('formulation'),
+                                       **extra}]),
+    ]
 
 
 def generate_launch_description():
@@ -22,6 +45,7 @@ def generate_launch_description():
         "'", os.path.join(share, 'config', ''), "' + '", scenario, "'.replace('-', '_') + "
         "'.yaml'"])
     params_file = LaunchConfiguration('params_file')
+    record = LaunchConfiguration('record')
     return LaunchDescription([
         DeclareLaunchArgument('scenario', default_value='stabilization',
                               description='feasibility | stabilization | max_impulse'),
@@ -32,13 +56,9 @@ def generate_launch_description():
         DeclareLaunchArgument('record', default_value='true', description='record a bag'),
         DeclareLaunchArgument('bag', default_value='impact_qp_bag',
                               description='bag output directory'),
-        Node(package='impact_qp', executable='sim_bridge', name='sim_bridge', output='screen',
-             parameters=[params_file, {'use_sim_time': False}]),
-        Node(package='impact_qp', executable='controller', name='impact_qp_controller',
-             output='screen',
-             parameters=[params_file, {'use_sim_time': True,
-                                       'formulation': LaunchConfiguration('formulation')}]),
-        Node(package='impact_qp', executable='recorder', name='impact_qp_recorder',
-             output='screen', condition=IfCondition(LaunchConfiguration('record')),
+        *_bridge_and_controller(params_file, IfCondition(record), WAIT_FOR_RECORDER),
+        *_bridge_and_controller(params_file, UnlessCondition(record), {}),
+        Node(package='impact_qp', executable='recorder', name=RECORDER, output='screen',
+             condition=IfCondition(record),
              parameters=[{'use_sim_time': True, 'output': LaunchConfiguration('bag')}]),
     ])

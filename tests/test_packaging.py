@@ -1,13 +1,18 @@
 """The package installs the way ROS tools expect (colcon layout, ros2 run/launch lookups)."""
 
 import importlib.util
+import json
 import os
+import runpy
 import shutil
 import subprocess
 import sys
+import types
 from pathlib import Path
 
 import pytest
+
+from ros_helpers import isolate_domain, node_process, stop
 
 ROOT = Path(__file__).resolve().parent.parent
 EXECUTABLES = ('controller', 'sim_bridge', 'recorder', 'impact_qp')
@@ -69,3 +74,147 @@ def test_launch_file_parses_and_resolves_its_nodes():
     names = [getattr(e, 'node_name', None) or getattr(e, '_Node__node_name', None)
              for e in description.entities]
     assert {'sim_bridge', 'impact_qp_controller', 'impact_qp_recorder'} <= set(names)
+
+
+# ------------------------------------------------------------------ launch file without launch
+class _Kept:
+    """Stand-in for a launch action, condition or substitution: keeps its arguments."""
+
+    def __init__(self, *args, **kwargs):
+        self.args, self.kwargs = args, kwargs
+
+
+class _LaunchDescription:
+    def __init__(self, entities):
+        self.entities = list(entities)
+
+
+_STANDINS = {name: type(name, (_Kept,), {}) for name in (
+    'DeclareLaunchArgument', 'IfCondition', 'UnlessCondition', 'LaunchConfiguration',
+    'PythonExpression', 'Node')}
+# console_scripts of setup.py: what `ros2 run`/`ros2 launch` start for each executable
+EXECUTABLE_MODULES = {'sim_bridge': 'sim_bridge.node', 'controller': 'impact_qp.nodes.controller',
+                      'recorder': 'impact_qp.nodes.recorder'}
+
+
+def _launch_description(monkeypatch):
+    """The launch file's description, built with stand-ins for launch, launch_ros and ament."""
+    def module(name, **attrs):
+        mod = types.ModuleType(name)
+        mod.__dict__.update(attrs)
+        monkeypatch.setitem(sys.modules, name, mod)
+    c = _STANDINS
+    module('launch', LaunchDescription=_LaunchDescription)
+    module('launch.actions', DeclareLaunchArgument=c['DeclareLaunchArgument'])
+    module('launch.conditions', IfCondition=c['IfCondition'],
+           UnlessCondition=c['UnlessCondition'])
+    module('launch.substitutions', LaunchConfiguration=c['LaunchConfiguration'],
+           PythonExpression=c['PythonExpression'])
+    module('launch_ros')
+    module('launch_ros.actions', Node=c['Node'])
+    module('ament_index_python')
+    module('ament_index_python.packages', get_package_share_directory=lambda pkg: str(ROOT))
+    namespace = runpy.run_path(str(ROOT / 'launch' / 'impact_qp.launch.py'))
+    return namespace['generate_launch_description']()
+
+
+def _resolve(value, args):
+    if isinstance(value, _STANDINS['LaunchConfiguration']):
+        return args[value.args[0]]
+    if isinstance(value, dict):
+        return {k: _resolve(v, args) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_resolve(v, args) for v in value]
+    return value
+
+
+def _started_nodes(description, args):
+    """{node name: (executable, parameters)} of the Node actions these arguments start."""
+    out = {}
+    for entity in description.entities:
+        if not isinstance(entity, _STANDINS['Node']):
+            continue
+        condition = entity.kwargs.get('condition')
+        if condition is not None:
+            truth = str(_resolve(condition.args[0], args)).lower() == 'true'
+            if isinstance(condition, _STANDINS['UnlessCondition']):
+                truth = not truth
+            if not truth:
+                continue
+        name = entity.kwargs['name']
+        assert name not in out, f'{name} would start twice'
+        out[name] = (entity.kwargs['executable'], _resolve(entity.kwargs['parameters'], args))
+    return out
+
+
+def _overrides(parameters):
+    merged = {}
+    for item in parameters:
+        if isinstance(item, dict):
+            merged.update(item)
+    return merged
+
+
+LAUNCH_ARGS = {'params_file': str(ROOT / 'config' / 'stabilization.yaml'),
+               'formulation': 'impact-aware', 'bag': 'impact_qp_bag'}
+
+
+def test_launch_with_a_recorder_makes_the_nodes_wait_for_it(monkeypatch):
+    from impact_qp.config import CONTROLLER_PARAMS
+    from sim_bridge.node import _PARAMS as BRIDGE_PARAMS
+    description = _launch_description(monkeypatch)
+    with_bag = _started_nodes(description, dict(LAUNCH_ARGS, record='true'))
+    without = _started_nodes(description, dict(LAUNCH_ARGS, record='false'))
+    assert set(with_bag) == {'sim_bridge', 'impact_qp_controller', 'impact_qp_recorder'}
+    assert set(without) == {'sim_bridge', 'impact_qp_controller'}
+    declared = {'sim_bridge': set(BRIDGE_PARAMS),
+                'impact_qp_controller': {p.name for p in CONTROLLER_PARAMS}}
+    for name in ('sim_bridge', 'impact_qp_controller'):
+        waits = _overrides(with_bag[name][1])
+        assert waits['wait_for_subscriber'] == 'impact_qp_recorder', name
+        assert waits['min_subscribers'] == 1, name
+        assert 'wait_for_subscriber' not in _overrides(without[name][1]), name
+        unknown = set(waits) - declared[name] - {'use_sim_time'}
+        assert not unknown, f'{name} has no parameter(s) {unknown}'
+    assert _overrides(with_bag['impact_qp_controller'][1])['use_sim_time'] is True
+
+
+def _ros_args(name, parameters):
+    args = ['--ros-args', '-r', f'__node:={name}']
+    for item in parameters:
+        if isinstance(item, dict):
+            for key, value in item.items():
+                text = value if isinstance(value, str) else json.dumps(value)
+                args += ['-p', f'{key}:={text}']
+        else:
+            args += ['--params-file', str(item)]
+    return args
+
+
+def test_launch_with_a_recorder_records_from_the_first_step(monkeypatch, tmp_path):
+    """The node set of `ros2 launch ... record:=true`, started as launch would: a bag with
+    every message from the first control step on (the recorder discovers the topics itself)."""
+    from test_experiment import assert_nothing_lost
+    isolate_domain()
+    nodes = _started_nodes(_launch_description(monkeypatch),
+                           dict(LAUNCH_ARGS, record='true', bag=str(tmp_path / 'bag')))
+    extra = {'sim_bridge': {'duration_s': 1.0,
+                            'report_path': str(tmp_path / 'bridge_report.json')},
+             'impact_qp_controller': {'report_path': str(tmp_path / 'controller_report.json')},
+             'impact_qp_recorder': {}}
+    procs = {}
+    with node_process(EXECUTABLE_MODULES[nodes['impact_qp_recorder'][0]],
+                      _ros_args('impact_qp_recorder', nodes['impact_qp_recorder'][1]),
+                      tmp_path / 'recorder.log') as procs['recorder'], \
+            node_process(EXECUTABLE_MODULES[nodes['impact_qp_controller'][0]],
+                         _ros_args('impact_qp_controller', nodes['impact_qp_controller'][1] +
+                                   [extra['impact_qp_controller']]),
+                         tmp_path / 'controller.log') as procs['controller'], \
+            node_process(EXECUTABLE_MODULES[nodes['sim_bridge'][0]],
+                         _ros_args('sim_bridge', nodes['sim_bridge'][1] + [extra['sim_bridge']]),
+                         tmp_path / 'bridge.log') as procs['bridge']:
+        assert procs['bridge'].wait(timeout=180) == 0, (tmp_path / 'bridge.log').read_text()
+        assert stop(procs['controller']) in (0, -2), (tmp_path / 'controller.log').read_text()
+        assert stop(procs['recorder']) in (0, -2), (tmp_path / 'recorder.log').read_text()
+    data = assert_nothing_lost(tmp_path)
+    assert len(data['/joint_states']) >= 200        # 1 s at 200 Hz
