@@ -186,8 +186,11 @@ def test_desired_force_set_live_moves_the_regulated_force(tmp_path):
     """`ros2 param set impact_qp_controller desired_force 80` during a run, over the service."""
     domain = 100 - os.getpid() % 10
     out = tmp_path / 'live'
+    # The run must outlast this node's DDS discovery: on a quick host 4.5 s of sim time ended
+    # (in 1.7 s of stepping) before the first status reached it. Any moment after t = 1.5 s
+    # with 1.5 s left does for the change.
     run = subprocess.Popen([sys.executable, '-m', 'impact_qp.cli', 'experiment', '--scenario',
-                            'stabilization', '--out', str(out), '--duration', '4.5', '--seed',
+                            'stabilization', '--out', str(out), '--duration', '12', '--seed',
                             '1', '--quiet', '--no-plots', '--domain-id', str(domain)],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     env_before = dict(os.environ)
@@ -208,7 +211,10 @@ def test_desired_force_set_live_moves_the_regulated_force(tmp_path):
             rclpy.spin_once(node, timeout_sec=0.05)
             if status and status[-1].get('phase') == 'contact' and status[-1]['t'] > 1.5:
                 break
-        assert run.poll() is None, run.communicate()
+        assert run.poll() is None, (
+            f'the run ended before a contact status past t = 1.5 s reached this node '
+            f'({len(status)} seen, the first at t = {status[0]["t"] if status else None})',
+            run.communicate())
         client = node.create_client(SetParameters, '/impact_qp_controller/set_parameters')
         assert client.wait_for_service(10.0)
         bad = client.call_async(SetParameters.Request(parameters=[
