@@ -320,6 +320,17 @@ def _press(robot: str, offset, thr: float, fstar: float, rate: int = 200) -> str
                 f'{last:.3f} s')
 
 
+def print_period_ratios(rate: float, reports: Dict[str, Optional[dict]]) -> None:
+    """Wall time per period of each row relative to the first, from this run only."""
+    periods = {k: r['wall_time_s'] / max(r['control_steps'], 1) for k, r in reports.items()
+               if r is not None}
+    if len(periods) < 2:
+        return
+    base, base_period = next(iter(periods.items()))
+    print(f'lockstep {rate:6g} Hz period relative to {base}: ' + ', '.join(
+        f'{k} {p / base_period:.2f}x' for k, p in periods.items() if k != base), flush=True)
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     """Parse the options and print the figures."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -358,12 +369,15 @@ def main(argv: Optional[List[str]] = None) -> int:
               f'{phys["pressed_force_N"]:.2f} N)', flush=True)
     if not args.skip_closed_loop:
         for rate in (float(r) for r in args.rates.split(',')):
+            reports = {}
             for interface in interfaces:
-                print_lockstep(interface, rate,
-                               bench_lockstep(rate, args.sim_seconds, args.robot, interface))
+                reports[interface] = bench_lockstep(rate, args.sim_seconds, args.robot,
+                                                    interface)
+                print_lockstep(interface, rate, reports[interface])
             if args.with_experiment:
-                print_lockstep('experiment', rate,
-                               bench_experiment(rate, args.sim_seconds, args.robot))
+                reports['experiment'] = bench_experiment(rate, args.sim_seconds, args.robot)
+                print_lockstep('experiment', rate, reports['experiment'])
+            print_period_ratios(rate, reports)
     if args.calibrate:
         calibrate([0.0, 0.02, 0.04, 0.06, 0.08, 0.1, 0.15], [20.0, 57.0, 100.0, 150.0],
                   args.robot)
