@@ -196,12 +196,9 @@ def bench_lockstep(control_rate_hz: float, sim_seconds: float, robot: str = 'ur5
         procs = []
         bridge_args = []
         if record:
-            from impact_qp.experiment import RECORDED_TOPICS, RECORDER
-            topics = [f'{name}:{typ}' for name, typ in RECORDED_TOPICS]
+            from impact_qp.experiment import RECORDER, recorder_command
             procs.append(subprocess.Popen(
-                [sys.executable, '-m', 'impact_qp.nodes.recorder', '--ros-args', '-p',
-                 f'output:={Path(tmp) / "bag"}', '-p', 'use_sim_time:=true', '-p',
-                 f'topics:={json.dumps(topics)}', '--log-level', 'warn'],
+                recorder_command(sys.executable, Path(tmp) / 'bag') + ['--log-level', 'warn'],
                 env=env, start_new_session=True, cwd=str(ROOT)))
             bridge_args = ['-p', 'min_subscribers:=1', '-p', f'wait_for_subscriber:={RECORDER}']
         procs.append(subprocess.Popen(

@@ -329,7 +329,8 @@ class ImpactController:
             formulation=cfg.formulation, task_set=cfg.task_set,
             predicted_dq_jump=dq_jump,          # views of res.x, a fresh array every solve
             predicted_dtau=st.M @ dq_jump / cfg.impact_duration_s, f_qp=f_qp,
-            f_measured=f_meas, normal_velocity=v_n, margins=prob.margins(res.x, slack=res.slack, eq_residual=res.eq_residual),
+            f_measured=f_meas, normal_velocity=v_n,
+            margins=prob.margins(res.x, slack=res.slack, eq_residual=res.eq_residual),
             solve_time_s=res.solve_time_s, step_time_s=time.perf_counter() - t_start,
             iterations=res.iterations, tau_clipped=clipped, impact_detected=impact,
             update_time_s=t_update - t_start, assemble_time_s=t_assemble - t_update)

@@ -2,9 +2,10 @@
 
 The runner writes one merged parameter file, starts the recorder (explicit topic list, so
 nothing published is missed), then the simulation bridge and the controller, each in its own
-process group with its own log. It shows progress from /sim_bridge/status and /sim_bridge/impacts, waits
-for the bridge to finish its ``duration_s``, stops the others with SIGINT (SIGKILL after a grace
-period), and writes ``summary.json`` from the bridge's and the controller's reports and the bag.
+process group with its own log. It shows progress from /sim_bridge/status and
+/sim_bridge/impacts, waits for the bridge to finish its ``duration_s``, stops the others with
+SIGINT (SIGKILL after a grace period), and writes ``summary.json`` from the bridge's and the
+controller's reports and the bag.
 """
 
 from __future__ import annotations
@@ -158,11 +159,23 @@ class Processes:
                 proc.wait(5)
 
 
-def _ros_args(params_yaml: Path, extra: Dict[str, Any]) -> List[str]:
-    args = ['--ros-args', '--params-file', str(params_yaml)]
-    for key, value in extra.items():
+def param_args(values: Dict[str, Any]) -> List[str]:
+    """``-p name:=value`` for each entry (strings as they are, anything else as JSON/YAML)."""
+    args: List[str] = []
+    for key, value in values.items():
         args += ['-p', f'{key}:={json.dumps(value) if not isinstance(value, str) else value}']
     return args
+
+
+def _ros_args(params_yaml: Path, extra: Dict[str, Any]) -> List[str]:
+    return ['--ros-args', '--params-file', str(params_yaml)] + param_args(extra)
+
+
+def recorder_command(python: str, bag_dir: Path) -> List[str]:
+    """The recorder process of an experiment: every topic of RECORDED_TOPICS into bag_dir."""
+    topics = [f'{name}:{typ}' for name, typ in RECORDED_TOPICS]
+    return [python, '-m', 'impact_qp.nodes.recorder', '--ros-args'] + param_args(
+        {'output': str(bag_dir), 'use_sim_time': True, 'topics': topics})
 
 
 class _Monitor:
@@ -259,10 +272,7 @@ def run_experiment(scenario: str, mode: str, out: str, *, record: bool = True,
     monitor = _Monitor()
     try:
         if record:
-            topics = [f'{name}:{typ}' for name, typ in RECORDED_TOPICS]
-            procs.start('recorder', [py, '-m', 'impact_qp.nodes.recorder', '--ros-args',
-                                     '-p', f'output:={bag_dir}', '-p', 'use_sim_time:=true',
-                                     '-p', f'topics:={json.dumps(topics)}'])
+            procs.start('recorder', recorder_command(py, bag_dir))
             deadline = time.monotonic() + 60.0
             while not monitor.recorder_ready([t for t, _ in RECORDED_TOPICS]):
                 _check_alive(procs, ['recorder'])

@@ -225,10 +225,6 @@ def _finite_list(values: np.ndarray) -> List[float]:
     return np.where(np.isfinite(arr), arr, 0.0).tolist()
 
 
-# Commands are waited for on a wait set of their own (see impact_qp.nodes.fastwait).
-_CommandWaiter = SubscriptionWaiter
-
-
 class SimBridgeNode(Node):
     """The ``sim_bridge`` node; :meth:`run` is its (blocking) main loop."""
 
@@ -282,7 +278,8 @@ class SimBridgeNode(Node):
         self._wrench_msg = WrenchStamped()
         self._joint_msg = JointState()
         self._joint_msg.name = list(self.joints)
-        self._waiter = _CommandWaiter(self, self.sub_cmd, self._on_command)
+        # Commands are waited for on a wait set of their own (impact_qp.nodes.fastwait).
+        self._waiter = SubscriptionWaiter(self, self.sub_cmd, self._on_command)
         self._last_service_poll = -math.inf
         self.srv_reset = self.create_service(Trigger, '~/reset', self._on_reset)
         self.srv_pause = self.create_service(SetBool, '~/pause', self._on_pause)
@@ -616,7 +613,7 @@ class SimBridgeNode(Node):
                     stop: Callable[[], bool]) -> bool:
         """Serve callbacks until ``stop()`` or the wall-clock deadline; True if ``stop()``.
 
-        Commands are taken on the fast path (:class:`_CommandWaiter`); the executor serves
+        Commands are taken on the fast path (:class:`SubscriptionWaiter`); the executor serves
         services and parameters at least every ``SERVICE_POLL_PERIOD_S``.
         """
         waiter = self._waiter

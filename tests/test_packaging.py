@@ -1,7 +1,6 @@
 """The package installs the way ROS tools expect (colcon layout, ros2 run/launch lookups)."""
 
 import importlib.util
-import json
 import os
 import runpy
 import shutil
@@ -180,14 +179,10 @@ def test_launch_with_a_recorder_makes_the_nodes_wait_for_it(monkeypatch):
 
 
 def _ros_args(name, parameters):
+    from impact_qp.experiment import param_args
     args = ['--ros-args', '-r', f'__node:={name}']
     for item in parameters:
-        if isinstance(item, dict):
-            for key, value in item.items():
-                text = value if isinstance(value, str) else json.dumps(value)
-                args += ['-p', f'{key}:={text}']
-        else:
-            args += ['--params-file', str(item)]
+        args += param_args(item) if isinstance(item, dict) else ['--params-file', str(item)]
     return args
 
 

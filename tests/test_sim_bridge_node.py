@@ -399,7 +399,8 @@ def test_acceleration_interface_realtime(ros, tmp_dir, ur5):
 
 
 def test_impact_records_are_bounded_in_memory(ros, monkeypatch):
-    """A bridge left running keeps only the last MAX_REPORTED_IMPACTS records; counts stay exact."""
+    """A bridge left running keeps only the last MAX_REPORTED_IMPACTS records; counts stay
+    exact."""
     import sim_bridge.node as bridge_node
     from sim_bridge.world import StepResult
 
