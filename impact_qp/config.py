@@ -87,6 +87,20 @@ CONTROLLER_PARAMS: Tuple[ParamSpec, ...] = (
        'paper only'),
     _p('separation_velocity', 'double', 0.01, 'speed away from the surface [m/s] above which '
        'the separation gate applies', low=0.0, high=10.0),
+    _p('link_clearance', 'bool', True, 'keep every link but the tool off the wall (not in the '
+       'paper, impact-aware only): before the wall is seen no link may lead the contact point '
+       'towards it; once the measured force has shown where it is, every link keeps '
+       'clearance_margin from it and, in the approach phase, the contact point does not push '
+       'into it; false = the paper only', live=False),
+    _p('clearance_margin', 'double', 0.005, 'clearance d_s kept between every other link and '
+       'the wall (or the contact point plane before contact) [m]', low=0.0, high=0.5),
+    _p('clearance_time_constant_s', 'double', 0.05, 'T_c of the clearance velocity damper: a '
+       'link approaches the wall at most (d - d_s)/T_c [s]', low=1e-3, high=10.0),
+    _p('clearance_influence', 'double', 0.1, 'clearance rows apply to links closer than this '
+       'to the wall [m]', low=0.0, high=10.0),
+    _p('restitution_velocity_threshold', 'double', 0.08, 'impacts slower than this [m/s] are '
+       'predicted inelastic (c = 0) by the reported jump prediction, as the simulator makes '
+       'them; the constraints keep c̄ (the conservative bound)', low=0.0, high=10.0),
     # --- limit overrides (live) ---
     _p('torque_limit', 'double_array', [], 'override |τ| limits per joint [Nm]; empty = URDF'),
     _p('velocity_limit', 'double_array', [], 'override |q̇| limits per joint [rad/s]; empty = '

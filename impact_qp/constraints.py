@@ -232,3 +232,49 @@ def no_approach_next_step_inactive(layout: Layout) -> Rows:
     C = layout.constant('no_approach_inactive', lambda: layout.block_rows(1))
     return Rows(NO_APPROACH, C, _unbounded(-1), _unbounded(1))
 
+
+
+CLEARANCE = 'link_clearance'    # name of the clearance rows
+
+
+def link_clearance_velocity_damper(layout: Layout, s: np.ndarray, s_rows: np.ndarray,
+                                   s_drift: np.ndarray, dq: np.ndarray, s_ref: float,
+                                   ref_rows: Optional[np.ndarray], ref_drift: float,
+                                   margin: np.ndarray, time_constant: float, influence: float,
+                                   dt: float, active: np.ndarray) -> Rows:
+    """Clearance of bodies to a wall plane (not in the paper): a discrete velocity damper.
+
+    Each row guards one point: its reach s_i = −nᵀp_i (s grows towards the wall) and the
+    reference s_ref, the wall's reach, give the clearance d_i = s_ref − s_i. With the one-step
+    prediction ḋ_i(t_{k+1}) = ḋ_i + d̈_i Δt of (22)'s kind, the row is
+
+        ḋ_i(t_{k+1}) ≥ −(d_i − d_s,i) / T_c        while d_i < d_influence,
+
+    so a point approaches the wall no faster than its clearance beyond the margin d_s divided
+    by T_c; in the discrete loop d_{k+1} − d_s ≥ (1 − Δt/T_c)(d_k − d_s), it never reaches the
+    margin. ``ref_rows`` None is a fixed reference (an estimated wall: ṡ_ref = 0); otherwise
+    the reference moves as ṡ_ref = ref_rows q̇ (the tip: "only the tool may lead" before the
+    wall has been seen). ``s_rows``/``s_drift`` are the points' ṡ = rows q̇ and s̈ at q̈ = 0,
+    ``active`` masks rows that apply at all. Rows on q̈: Δt (ref_rows − s_rows_i) q̈ ≥ ...
+    """
+    m = s.shape[0]
+    d = s_ref - s
+    if ref_rows is None:
+        rel_rows = -s_rows
+        rel_drift = -s_drift
+    else:
+        rel_rows = ref_rows[None, :] - s_rows
+        rel_drift = ref_drift - s_drift
+    d_dot = rel_rows @ dq
+    lb = -(d - margin) / time_constant - d_dot - dt * rel_drift
+    C = layout.zeros(m)
+    C[:, layout.ddq] = dt * rel_rows
+    on = active & (d < influence)
+    lb = np.where(on, lb, -INF)
+    return Rows(CLEARANCE, C, lb, _unbounded(m))
+
+
+def link_clearance_inactive(layout: Layout, m: int) -> Rows:
+    """The clearance rows when no clearance applies (the QP keeps its dimensions)."""
+    C = layout.constant(('clearance_inactive', m), lambda: layout.block_rows(m))
+    return Rows(CLEARANCE, C, _unbounded(-m), _unbounded(m))

@@ -18,10 +18,12 @@ import numpy as np
 
 from impact_qp import tasks as T
 from impact_qp.config import ControllerConfig
-from impact_qp.constraints import friction_cone_generators
+from impact_qp.constraints import (friction_cone_generators, link_clearance_inactive,
+                                   link_clearance_velocity_damper)
 from impact_qp.errors import ConfigurationError, InputError
 from impact_qp.impact_model import unit_normal
 from impact_qp.layout import Layout
+from impact_qp.link_geometry import LinkGeometry
 from impact_qp.qp import ImpactParameters, ProxQPSolver, assemble_problem
 from impact_qp.robot_model import DynamicsState, RobotModel
 
@@ -68,10 +70,13 @@ class ImpactController:
             cfg.robot, cfg.contact_frame or None, cfg.contact_offset or None)
         self.n = self.model.n
         self.layout = Layout(self.n, cfg.friction_generators)
-        # Rows: (7), (8), torque, (16), (17), (20) (n each), λ ≥ 0 (N_c) and the separation
-        # gate (1); equality (22) (n).
+        self.geometry = self._link_geometry() if cfg.link_clearance else None
+        self._n_clearance = 1 + (len(self.geometry.bodies) if self.geometry else 0)
+        # Rows: (7), (8), torque, (16), (17), (20) (n each), λ ≥ 0 (N_c), the separation
+        # gate (1), the clearance rows (one per body and the tip's); equality (22) (n).
         self.solver = ProxQPSolver(self.layout.size, self.n,
-                                   6 * self.n + self.layout.n_generators + 1,
+                                   6 * self.n + self.layout.n_generators + 1 +
+                                   self._n_clearance,
                                    eps_abs=cfg.solver_eps_abs, max_iter=cfg.solver_max_iter,
                                    max_iter_in=cfg.solver_max_iter_in)
         self._apply_limits()
@@ -83,7 +88,7 @@ class ImpactController:
     def configure(self, **values) -> None:
         """Change parameters live (validated; nothing changes if any value is invalid)."""
         read_only = {'robot', 'contact_frame', 'contact_offset', 'joints', 'control_rate_hz',
-                     'friction_generators'}
+                     'friction_generators', 'link_clearance'}
         bad = read_only.intersection(values)
         if bad:
             raise ConfigurationError(f'{", ".join(sorted(bad))} cannot change while running')
@@ -129,6 +134,10 @@ class ImpactController:
         """
         self.phase = 'approach'
         self.t_impact: Optional[float] = None
+        # Reach s = −nᵀp of the wall, estimated from where the tip was while the measured force
+        # said it touched (the largest such reach: the tip cannot pass the wall); None until
+        # the force has risen once.
+        self.wall_reach: Optional[float] = None
         self.reference: Optional[DynamicsState] = None
         self._prev: Optional[dict] = None
         self._f_qp = np.zeros(3)
@@ -141,6 +150,50 @@ class ImpactController:
             self.counters = {'steps': 0, 'qp_failures': 0, 'qp_cold_retries': 0,
                              'separation_gate_steps': 0, 'fallback_steps': 0,
                              'tau_clipped_steps': 0, 'bad_input': 0}
+
+    def _link_geometry(self) -> LinkGeometry:
+        """Collision points of the links, less the tool shapes at the contact point."""
+        model = self.model
+        frame = model.model.frames[model.contact_frame_id]
+        from impact_qp.robots import prepared_urdf_text
+        return LinkGeometry(model.model, prepared_urdf_text(model.spec),
+                            exclude_joint=frame.parentJoint,
+                            exclude_ahead_of=(frame.placement, self.config.clearance_margin))
+
+    def _clearance_rows(self, st: DynamicsState, touching: bool):
+        """Link-clearance rows (departure, see constraints.link_clearance_velocity_damper).
+
+        Before the wall has been seen the reference is the contact point itself (no link may
+        lead it towards the wall); afterwards it is the wall estimate, and in the approach
+        phase the contact point gets a row too (margin 0), so the arm stops pushing into a
+        wall it knows and re-contacts arrive slowly.
+        """
+        cfg = self.config
+        if self.geometry is None or cfg.formulation != 'impact-aware':
+            return link_clearance_inactive(self.layout, self._n_clearance)
+        n = self._n
+        s_tip = float(-n @ st.p)
+        if touching:
+            self.wall_reach = s_tip if self.wall_reach is None else max(self.wall_reach, s_tip)
+        sup = self.geometry.support(self.model.model, self.model.data, n)
+        tip_rows = -(n @ st.J)
+        tip_drift = float(-n @ st.dJ_dq)
+        s = np.append(sup.advance, s_tip)
+        rows = np.vstack([sup.rows, tip_rows])
+        drift = np.append(sup.drift, tip_drift)
+        m = self._n_clearance
+        margin = np.full(m, cfg.clearance_margin)
+        margin[-1] = 0.0
+        active = np.ones(m, dtype=bool)
+        if self.wall_reach is None:
+            active[-1] = False
+            ref, ref_rows, ref_drift = s_tip, tip_rows, tip_drift
+        else:
+            active[-1] = self.phase == 'approach'
+            ref, ref_rows, ref_drift = self.wall_reach, None, 0.0
+        return link_clearance_velocity_damper(
+            self.layout, s, rows, drift, st.dq, ref, ref_rows, ref_drift, margin,
+            cfg.clearance_time_constant_s, cfg.clearance_influence, cfg.dt, active)
 
     # ----------------------------------------------------------------- helpers
     @property
@@ -288,8 +341,10 @@ class ImpactController:
         if cfg.impact_band:
             s = float(-self._n @ st.p)
             band_ok = cfg.impact_band[0] <= s <= cfg.impact_band[1]
+        clearance = self._clearance_rows(st, touching)
         prob = assemble_problem(self.layout, st, self.model.limits, cfg.dt, tasks, self._reg,
-                                self._imp, cfg.formulation, contact, f_meas, band_ok, self._K)
+                                self._imp, cfg.formulation, contact, f_meas, band_ok, self._K,
+                                clearance=clearance)
         t_assemble = time.perf_counter()
         res = self.solver.solve(prob)
         if res.retried:
@@ -302,7 +357,7 @@ class ImpactController:
             self.counters['separation_gate_steps'] += 1
             prob = assemble_problem(self.layout, st, self.model.limits, cfg.dt, tasks,
                                     self._reg, self._imp, cfg.formulation, contact, f_meas,
-                                    band_ok, self._K, separating=True)
+                                    band_ok, self._K, separating=True, clearance=clearance)
             res = self.solver.solve(prob)
         if not res.ok:
             self.counters['qp_failures'] += 1

@@ -31,6 +31,7 @@ class DirectRun:
     impacts: List[dict]
     wall_distance: float
     controller: ImpactController
+    world_stats: Dict[str, object] = dataclasses.field(default_factory=dict)
 
 
 def run_direct(config: ControllerConfig, duration: float = 3.0, physics_rate: float = 1000.0,
@@ -66,6 +67,7 @@ def run_direct(config: ControllerConfig, duration: float = 3.0, physics_rate: fl
                          normal_force=np.array(rows['f']), f_qp_normal=np.array(rows['fqp']),
                          tau=np.array(rows['tau']), predicted_dtau=np.array(rows['pdtau']),
                          status=status, phase=phase, impacts=impacts,
-                         wall_distance=world.wall_distance, controller=ctl)
+                         wall_distance=world.wall_distance, controller=ctl,
+                         world_stats=world.stats_dict())
     finally:
         world.close()

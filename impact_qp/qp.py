@@ -88,11 +88,14 @@ def assemble_problem(layout: Layout, st: DynamicsState, lim: JointLimits, dt: fl
                      tasks: Sequence[Task], reg: Regularization, imp: ImpactParameters,
                      formulation: str, contact_active: bool, f_measured: np.ndarray,
                      impact_constraints_active: bool = True,
-                     K: Optional[np.ndarray] = None, separating: bool = False) -> QPProblem:
+                     K: Optional[np.ndarray] = None, separating: bool = False,
+                     clearance: Optional[cons.Rows] = None) -> QPProblem:
     """Build H, g, A, b, C, l, u for the generic (10) or the impact-aware (23) QP.
 
     Row order is fixed: (7), (8), torque ((9) or (21)), (16), (17), (20), λ ≥ 0, the separation
-    gate's row; equality (22).
+    gate's row, then ``clearance`` when given (the link-clearance rows of
+    :func:`~impact_qp.constraints.link_clearance_velocity_damper`, built by the caller, which
+    keeps their number fixed); equality (22).
     Generic: (9) with the measured force, (16)/(17)/(20) inactive; (22) still predicts δq̇.
     Impact-aware: (21) with K λ; (16)/(17)/(20) active unless ``impact_constraints_active`` is
     false (the paper's "remove these constraints when far from contact") or ``separating``
@@ -127,6 +130,8 @@ def assemble_problem(layout: Layout, st: DynamicsState, lim: JointLimits, dt: fl
             cons.joint_velocity_limits_eq8(layout, st, lim, dt),
             torque, eq16, eq17, eq20,
             cons.friction_cone_weights(layout, contact_active), gate]
+    if clearance is not None:
+        ineq.append(clearance)
     eqs = [cons.jump_prediction_eq22(layout, st, B, dt)]
 
     # Objective: sum_i w_i ||A_i x - b_i||^2 + x'Qx + sum_j w_j g_j'x, as 1/2 x'Hx + g'x.

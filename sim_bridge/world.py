@@ -173,11 +173,13 @@ class WorldConfig:
 class ImpactEvent:
     """Ground truth of one impact (for evaluation; the controller never sees it).
 
-    An impact is a tip-wall contact that starts after at least one physics step without contact.
-    Its window is the first contact step plus the following ones, while the contact lasts, up to
-    ``impact_window_steps`` steps in total (default 1: Bullet resolves a rigid impact in the
-    first contact step). Pre-impact values are those of the last physics step without contact
-    (the state before the window), post-impact values those after the window.
+    An impact starts in a physics step where a robot link (the tip or any other) touches the
+    wall after at least one physics step in which it did not. Its window is that step plus the
+    following ones, while some contact lasts, up to ``impact_window_steps`` steps in total
+    (default 1: Bullet resolves a rigid impact in the first contact step). Pre-impact values are
+    those of the state before the window, post-impact values those after it. The tip fields
+    (velocities, ``impulse_Ns``, ``measured_impulsive_torque_Nm``) describe the tip's contact
+    point whichever link struck; the whole-arm fields sum every contacting link.
 
     Attributes:
         t_s: sim time at the start of the first contact step [s].
@@ -197,9 +199,18 @@ class ImpactEvent:
             Jacobian of the contact point at q [Nm].
         impulsive_torque_from_jump_Nm: M(q) · jump / δt, the generalised impulse the robot
             actually felt (includes lever arms of off-axis contact points) [Nm].
-        contact_point: force-weighted contact position on the wall in the first step [m].
+        contact_point: force-weighted contact position of the tip in the first step [m]
+            (None when the tip did not touch in the window).
         other_links_in_contact: some robot link other than the tip touched the wall in the
             window (the jump then includes that contact).
+        links: the links whose contact started this impact (URDF link names, the tip is
+            ``impact_qp_tip``).
+        tip_impact: the tip is one of ``links``.
+        generalized_impulse_Ns: Σ_l J_lᵀ Π_l over every robot contact point of the window, J_l
+            pybullet's world-aligned translation Jacobian of the contact point on link l and
+            Π_l the wall's impulse on it [N m s per joint].
+        whole_arm_impulsive_torque_Nm: generalized_impulse_Ns / δt, the impulsive torque every
+            joint felt from the wall, whichever links touched [Nm].
 
     """
 
@@ -218,8 +229,12 @@ class ImpactEvent:
     measured_joint_velocity_jump: np.ndarray
     measured_impulsive_torque_Nm: np.ndarray
     impulsive_torque_from_jump_Nm: np.ndarray
-    contact_point: np.ndarray
+    contact_point: Optional[np.ndarray]
     other_links_in_contact: bool
+    links: Tuple[str, ...] = ()
+    tip_impact: bool = True
+    generalized_impulse_Ns: Optional[np.ndarray] = None
+    whole_arm_impulsive_torque_Nm: Optional[np.ndarray] = None
 
     @property
     def restitution_ratio(self) -> float:
@@ -264,6 +279,8 @@ class StepResult:
         new_impacts: impact events completed during the call.
         contact_steps: physics steps of the call with tip-wall contact.
         other_contact_steps: physics steps with a contact of another robot link.
+        generalized_contact_impulse: Σ over the call's physics steps of Σ_l J_lᵀ f_l dt, the
+            generalised impulse the wall gave the arm through every link [N m s per joint].
 
     """
 
@@ -275,6 +292,7 @@ class StepResult:
     new_impacts: List[ImpactEvent]
     contact_steps: int
     other_contact_steps: int
+    generalized_contact_impulse: Optional[np.ndarray] = None
 
 
 @dataclasses.dataclass
@@ -287,7 +305,10 @@ class _Pending:
     v_pre: np.ndarray
     impulse: np.ndarray
     drift: np.ndarray
-    contact_point: np.ndarray
+    contact_point: Optional[np.ndarray]
+    links: Tuple[str, ...]
+    tip: bool
+    generalized: np.ndarray
     steps: int = 0
     other: bool = False
 
@@ -659,12 +680,17 @@ class SimWorld:
     def _reset_contact_tracking(self) -> None:
         self._store(*self._read_state())
         self._in_contact = self._tip_contacts_now()
+        self._links_in_contact = self._links_touching()
         self._pending: Optional[_Pending] = None
         self._last_force = np.zeros(3)
         self._last_torque = np.zeros(3)
         self._avg_force = np.zeros(3)
         self._avg_torque = np.zeros(3)
         self._tau_last = np.zeros(self.dof)
+
+    def _links_touching(self) -> frozenset:
+        pts = self._p.getContactPoints(self.robot, self.wall, physicsClientId=self._cid)
+        return frozenset(pt[3] for pt in pts if pt[9] > CONTACT_FORCE_EPS)
 
     def _tip_contacts_now(self) -> bool:
         pts = self._p.getContactPoints(self.robot, self.wall, self._tip_link, -1,
@@ -682,6 +708,7 @@ class SimWorld:
         if hasattr(self, '_pending'):
             self._pending = None
             self._in_contact = False
+            self._links_in_contact = frozenset()
 
     def _read_state(self) -> Tuple[np.ndarray, np.ndarray]:
         states = self._p.getJointStates(self.robot, self._joint_idx, physicsClientId=self._cid)
@@ -804,6 +831,7 @@ class SimWorld:
         new_impacts: List[ImpactEvent] = []
         f_sum = np.zeros(3)
         m_sum = np.zeros(3)
+        gen_sum = np.zeros(self.dof)
         applied = forces = mask = None
         if not callable(tau):
             applied, mask = self.clip_torque(self._vector(tau, 'tau'))
@@ -826,32 +854,39 @@ class SimWorld:
             self._raw = get_states(robot, joint_idx, physicsClientId=cid)
             self._qdq = None
             pts = get_contacts(robot, wall, physicsClientId=cid)
-            if not pts and self._pending is None and not self._in_contact:
+            if not pts and self._pending is None and not self._links_in_contact:
                 self._last_force = self._last_torque = _ZERO3
                 continue
             # Slow path: contacts now, or a contact just ended, or an impact window is open.
-            force, torque, point, other = self._contact_forces(pts)
+            force, torque, point, other, links, gen = self._contact_forces(pts)
             in_contact = point is not None
             contact_steps += in_contact
             other_steps += other
             f_sum += force
             m_sum += torque
+            gen_sum += gen * self.dt
             self._last_force, self._last_torque = force, torque
-            if self._pending is None and in_contact and not self._in_contact:
+            started = links - self._links_in_contact
+            if self._pending is None and started:
                 q_pre, dq_pre = qdq_pre if qdq_pre is not None else self._convert(raw_pre)
                 self._pending = _Pending(
                     t_s=t_start, q=q_pre.copy(), dq_pre=dq_pre.copy(),
                     v_pre=self.contact_jacobian(q_pre) @ dq_pre, impulse=np.zeros(3),
-                    drift=np.zeros(self.dof), contact_point=point)
+                    drift=np.zeros(self.dof), contact_point=point,
+                    links=tuple(sorted(self._link_names[i] for i in started)),
+                    tip=self._tip_link in started, generalized=np.zeros(self.dof))
             pend = self._pending
             if pend is not None:
-                if in_contact:
+                if links:
                     q_pre, dq_pre = qdq_pre if qdq_pre is not None else self._convert(raw_pre)
                     pend.impulse += force * self.dt
+                    pend.generalized += gen * self.dt
                     pend.drift += self._free_acceleration(q_pre, dq_pre, applied) * self.dt
                     pend.steps += 1
                     pend.other = pend.other or other
-                if not in_contact:  # the window closed at the end of the previous step
+                    if pend.contact_point is None:
+                        pend.contact_point = point
+                if not links:  # the window closed at the end of the previous step
                     post = qdq_pre if qdq_pre is not None else self._convert(raw_pre)
                     new_impacts.append(self._finish_impact(pend, *post))
                     self._pending = None
@@ -859,6 +894,7 @@ class SimWorld:
                     new_impacts.append(self._finish_impact(pend, self._q, self._dq))
                     self._pending = None
             self._in_contact = in_contact
+            self._links_in_contact = links
         self._tau_last = applied
         self._sample_limits()
         stats['physics_steps'] += n_steps
@@ -872,7 +908,7 @@ class SimWorld:
             time=self.time, n_steps=n_steps, tau_applied=self._tau_last.copy(),
             clipped_joints=tuple(nm for nm, c in zip(self.joint_names, clipped_any) if c),
             clipped_steps=clipped_steps, new_impacts=new_impacts, contact_steps=contact_steps,
-            other_contact_steps=other_steps)
+            other_contact_steps=other_steps, generalized_contact_impulse=gen_sum)
 
     def _sample_limits(self) -> None:
         """Update the max |q̇|/limit and position-limit violation statistics."""
@@ -884,28 +920,42 @@ class SimWorld:
             stats['q_limit_violation_samples'] += viol > 0
             np.maximum(stats['max_q_limit_violation'], viol, out=stats['max_q_limit_violation'])
 
-    def _contact_forces(self, pts) -> Tuple[np.ndarray, np.ndarray, Optional[np.ndarray], bool]:
-        """Wall force on the tip, its torque about the contact point, force-weighted contact
-        position (None without tip contact) and whether other links touch the wall."""
+    def _contact_forces(self, pts) -> Tuple[np.ndarray, np.ndarray, Optional[np.ndarray], bool,
+                                            frozenset, np.ndarray]:
+        """The wall's action on the robot in the last physics step.
+
+        Returns the force on the tip, its torque about the contact point, the force-weighted tip
+        contact position (None without tip contact), whether other links touch, the set of
+        links touching (pybullet link indices, tip included) and the generalised force
+        Σ_l J_lᵀ f_l over every robot contact point [N m per joint].
+        """
         force = np.zeros(3)
         torque = np.zeros(3)
+        gen = np.zeros(self.dof)
         if not pts:
-            return force, torque, None, False
+            return force, torque, None, False, frozenset(), gen
         other = False
         tip_pts = []
+        links = set()
+        per_link: Dict[int, List[Tuple[np.ndarray, np.ndarray]]] = {}
         for pt in pts:
-            if pt[3] != self._tip_link:
-                other = other or pt[9] > CONTACT_FORCE_EPS
-                continue
             if pt[9] <= CONTACT_FORCE_EPS:
                 continue
+            link = pt[3]
             # contactNormalOnB points from the wall (B) towards the robot (A); the friction
             # directions are the ones Bullet applies to A with the reported magnitudes.
             f = (pt[9] * np.asarray(pt[7]) + pt[10] * np.asarray(pt[11])
                  + pt[12] * np.asarray(pt[13]))
+            links.add(link)
+            per_link.setdefault(link, []).append((np.asarray(pt[5]), f))
+            if link != self._tip_link:
+                other = True
+                continue
             tip_pts.append((np.asarray(pt[6]), f, pt[9]))
+        for link, forces in per_link.items():
+            gen += self._generalized_force(link, forces)
         if not tip_pts:
-            return force, torque, None, other
+            return force, torque, None, other, frozenset(links), gen
         p_c = self.contact_point()
         weight = 0.0
         point = np.zeros(3)
@@ -914,7 +964,24 @@ class SimWorld:
             torque += _cross(pos - p_c, f)
             point += fn * pos
             weight += fn
-        return force, torque, point / weight, other
+        return force, torque, point / weight, other, frozenset(links), gen
+
+    def _generalized_force(self, link: int, forces) -> np.ndarray:
+        """Σ Jᵀ f for world forces f at world points p on one link: with the Jacobians of the
+        link's centre of mass, Jᵀ f = J_vᵀ f + J_ωᵀ ((p − c) × f) [N m per joint]."""
+        if link < 0:
+            return np.zeros(self.dof)       # the fixed base transmits nothing to the joints
+        p, cid = self._p, self._cid
+        com = np.asarray(p.getLinkState(self.robot, link, physicsClientId=cid)[0])
+        zeros = [0.0] * self.dof
+        lin, ang = p.calculateJacobian(self.robot, link, [0.0, 0.0, 0.0], self._q.tolist(),
+                                       zeros, zeros, physicsClientId=cid)
+        f_sum = np.zeros(3)
+        m_sum = np.zeros(3)
+        for pos, f in forces:
+            f_sum += f
+            m_sum += _cross(pos - com, f)
+        return np.asarray(lin).T @ f_sum + np.asarray(ang).T @ m_sum
 
     def _free_acceleration(self, q: np.ndarray, dq: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """M⁻¹(τ - h(q, q̇)): the acceleration without contact [rad/s²]."""
@@ -946,8 +1013,10 @@ class SimWorld:
             measured_joint_velocity_jump=jump,
             measured_impulsive_torque_Nm=J.T @ pend.impulse / delta_t,
             impulsive_torque_from_jump_Nm=self.mass_matrix(pend.q) @ jump / delta_t,
-            contact_point=pend.contact_point.copy(),
-            other_links_in_contact=pend.other)
+            contact_point=None if pend.contact_point is None else pend.contact_point.copy(),
+            other_links_in_contact=pend.other, links=pend.links, tip_impact=pend.tip,
+            generalized_impulse_Ns=pend.generalized.copy(),
+            whole_arm_impulsive_torque_Nm=pend.generalized / delta_t)
 
     # ------------------------------------------------------------------ outputs
     def contact_wrench(self, last_physics_step: bool = False) -> Tuple[np.ndarray, np.ndarray]:

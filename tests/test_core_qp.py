@@ -159,13 +159,15 @@ def test_largest_admitted_normal_velocity_matches_closed_form_and_scales_linearl
 
 
 def test_infeasible_state_gives_bounded_fallback_then_recovers():
-    ctl = make('ur5', 'impact-aware', solver_max_iter=5, solver_max_iter_in=10)
+    # A budget of 10 x 10 iterations: a 5-outer-iteration budget no longer solves the cold
+    # start at rest once the link-clearance rows are in (10 proxsuite iterations, 9 without).
+    ctl = make('ur5', 'impact-aware', solver_max_iter=10, solver_max_iter_in=10)
     q = ctl.model.neutral()
     dq = 1.5 * ctl.model.limits.dq_max          # beyond the velocity limits: (8) infeasible
     out = ctl.step(0.0, q, dq)
     assert not out.ok and out.status.startswith('fallback:qp')
     assert np.all(np.isfinite(out.tau)) and np.all(np.abs(out.tau) <= ctl.model.limits.tau_max)
-    assert out.iterations <= 50
+    assert out.iterations <= 100
     assert ctl.counters['qp_failures'] == 1
     out = ctl.step(0.005, q, np.zeros(ctl.n))
     assert out.ok

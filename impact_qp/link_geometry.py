@@ -1,0 +1,164 @@
+"""Collision geometry of the arm's links, as the controller's model knows it (no ROS, no I/O
+beyond reading the URDF's meshes).
+
+The paper's impact model has one contact point. An arm that keeps moving after an impact can
+strike the wall with other links too (the wrist, say), and nothing in (16)-(22) bounds those
+impacts. The controller therefore carries the URDF's collision geometry, reduced to what the
+distance to a plane needs: the convex hull's vertices of every collision shape (pybullet
+collides a moving link's mesh as its convex hull, so this is the simulator's shape too), grouped
+by the joint that moves them. For a plane of unit normal n, a convex set's support point along
+−n is its closest point to the plane, so :meth:`LinkGeometry.support` is exact for boxes and
+meshes and for spheres and cylinders up to the sampling stated there.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import List, Optional, Sequence, Tuple
+
+import numpy as np
+import pinocchio as pin
+
+from impact_qp.errors import ConfigurationError
+
+_CYLINDER_SAMPLES = 24     # points on each rim of a cylinder
+
+
+@dataclasses.dataclass
+class Body:
+    """The collision shapes moved by one joint.
+
+    Attributes:
+        joint: Pinocchio joint index.
+        name: the URDF links of the shapes, joined with '+'.
+        points: vertices in the joint frame (k×3) [m].
+        radius: sphere-swept radius added to every point (spheres, capsules) [m].
+
+    """
+
+    joint: int
+    name: str
+    points: np.ndarray
+    radius: np.ndarray
+
+
+@dataclasses.dataclass
+class Support:
+    """Support point of each body along −n at one configuration (world frame).
+
+    Attributes:
+        names: body names.
+        advance: s = −nᵀp + radius of the support point, the body's furthest reach towards a
+            wall of outward normal n [m].
+        rows: −nᵀ J_p (bodies × n): ṡ = rows q̇ [m/rad].
+        drift: −nᵀ (J̇_p q̇), the classical acceleration of the point along −n at q̈ = 0 [m/s²].
+
+    """
+
+    names: List[str]
+    advance: np.ndarray
+    rows: np.ndarray
+    drift: np.ndarray
+
+
+def _shape_points(geometry) -> Tuple[np.ndarray, float]:
+    """Vertices (k×3, shape frame) and swept radius of one coal shape."""
+    kind = type(geometry).__name__
+    if hasattr(geometry, 'vertices'):
+        verts = np.array(geometry.vertices(), dtype=float)
+        if verts.shape[0] > 4:
+            from scipy.spatial import ConvexHull
+            try:
+                verts = verts[ConvexHull(verts).vertices]
+            except Exception:           # degenerate (flat) meshes keep every vertex
+                pass
+        return verts, 0.0
+    if kind == 'Box':
+        h = np.asarray(geometry.halfSide, dtype=float)
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+        return signs * h, 0.0
+    if kind == 'Sphere':
+        return np.zeros((1, 3)), float(geometry.radius)
+    if kind == 'Capsule':
+        h = float(geometry.halfLength)
+        return np.array([[0.0, 0.0, -h], [0.0, 0.0, h]]), float(geometry.radius)
+    if kind == 'Cylinder':
+        h, r = float(geometry.halfLength), float(geometry.radius)
+        a = 2.0 * np.pi * np.arange(_CYLINDER_SAMPLES) / _CYLINDER_SAMPLES
+        # Rim points on a circle of radius r / cos(π/N) circumscribe the true cylinder.
+        rr = r / np.cos(np.pi / _CYLINDER_SAMPLES)
+        rim = np.stack([rr * np.cos(a), rr * np.sin(a), np.zeros_like(a)], axis=1)
+        return np.concatenate([rim + [0, 0, -h], rim + [0, 0, h]]), 0.0
+    raise ConfigurationError(f'collision shape {kind} is not supported by the clearance model')
+
+
+class LinkGeometry:
+    """Collision points of every moving link, from the URDF the model was built from."""
+
+    def __init__(self, model: pin.Model, urdf_text: str, exclude_joint: Optional[int] = None,
+                 exclude_ahead_of: Optional[Tuple[pin.SE3, float]] = None) -> None:
+        """Build from the URDF's collision shapes.
+
+        ``exclude_ahead_of`` = (placement of the contact frame in joint ``exclude_joint``,
+        depth): points of that joint's shapes less than ``depth`` behind the contact point
+        along the contact frame's z axis belong to the tool that carries the contact point and
+        are left out (they lead by design).
+        """
+        try:
+            geom = pin.buildGeomFromUrdfString(model, urdf_text, pin.GeometryType.COLLISION)
+        except (RuntimeError, ValueError) as exc:
+            raise ConfigurationError(f'cannot load the collision geometry: {exc}') from exc
+        by_joint = {}
+        for obj in geom.geometryObjects:
+            if obj.parentJoint == 0:
+                continue                  # fixed to the world: no control can move it
+            pts, radius = _shape_points(obj.geometry)
+            scale = np.asarray(obj.meshScale, dtype=float) if hasattr(obj.geometry,
+                                                                       'vertices') else 1.0
+            pts = (obj.placement.rotation @ (pts * scale).T).T + obj.placement.translation
+            link = model.frames[obj.parentFrame].name
+            entry = by_joint.setdefault(obj.parentJoint, ([], [], []))
+            keep = np.ones(len(pts), dtype=bool)
+            if exclude_ahead_of is not None and obj.parentJoint == exclude_joint:
+                placement, depth = exclude_ahead_of
+                local = (placement.rotation.T @ (pts - placement.translation).T).T
+                keep = local[:, 2] + radius < -depth
+            if keep.any():
+                entry[0].append(pts[keep])
+                entry[1].append(np.full(int(keep.sum()), radius))
+                if link not in entry[2]:
+                    entry[2].append(link)
+        self.bodies: List[Body] = [
+            Body(joint=j, name='+'.join(v[2]), points=np.concatenate(v[0]),
+                 radius=np.concatenate(v[1])) for j, v in sorted(by_joint.items())]
+
+    @property
+    def names(self) -> List[str]:
+        return [b.name for b in self.bodies]
+
+    def support(self, model: pin.Model, data: pin.Data, n: np.ndarray) -> Support:
+        """Support points along −n after Pinocchio's kinematics with q̈ = 0 and the joint
+        Jacobians are up to date in ``data`` (computeAllTerms does both)."""
+        d = -np.asarray(n, dtype=float)
+        m = len(self.bodies)
+        advance = np.empty(m)
+        rows = np.empty((m, model.nv))
+        drift = np.empty(m)
+        frame = pin.LOCAL_WORLD_ALIGNED
+        for i, body in enumerate(self.bodies):
+            oMi = data.oMi[body.joint]
+            local_dir = oMi.rotation.T @ d
+            reach = body.points @ local_dir + body.radius
+            k = int(np.argmax(reach))
+            r = oMi.rotation @ body.points[k]              # joint origin → point, world axes
+            advance[i] = float(oMi.translation @ d + reach[k])
+            J = pin.getJointJacobian(model, data, body.joint, frame)
+            # ṗ = v_o + ω × r, so dᵀṗ = dᵀ v_o + (r × d)ᵀ ω.
+            rows[i] = d @ J[:3] + np.cross(r, d) @ J[3:]
+            v = pin.getVelocity(model, data, body.joint, frame)
+            acc = pin.getClassicalAcceleration(model, data, body.joint, frame)
+            w = v.angular
+            a_p = acc.linear + np.cross(acc.angular, r) + np.cross(w, np.cross(w, r))
+            drift[i] = float(d @ a_p)
+        return Support(names=self.names, advance=advance, rows=rows, drift=drift)
+
