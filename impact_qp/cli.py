@@ -62,6 +62,12 @@ def cmd_experiment(args) -> int:
         plot_bag(f'{args.out}/bag', f'{args.out}/plots')
     print(format_summary(summary))
     print(f'summary: {args.out}/summary.json')
+    if summary.get('outcome') in ('no_impact', 'other_link_first'):
+        what = ('the tip never touched the wall' if summary['outcome'] == 'no_impact' else
+                f"{', '.join(summary['first_contact_link'])} struck the wall before the tip")
+        print(f'impact_qp experiment: no result: {what} (outcome {summary["outcome"]})',
+              file=sys.stderr)
+        return 3
     return 0
 
 

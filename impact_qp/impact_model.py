@@ -167,3 +167,14 @@ def max_normal_velocity_closed_form(J: np.ndarray, M_inv: np.ndarray, n: np.ndar
     caps = np.where(lever > 1e-12, np.asarray(dtau_max) * delta_t / ((1.0 + c) *
                     np.maximum(lever, 1e-12)), np.inf)
     return float(np.min(caps))
+
+
+def restitution_for_speed(v_n: float, c_max: float, threshold: float) -> float:
+    """Velocity-dependent restitution (not in the paper): 0 below ``threshold``, else c̄.
+
+    Bullet, like many rigid-contact engines, applies no restitution to contacts approaching
+    slower than its restitution velocity threshold, so slow re-contacts are fully inelastic.
+    The constraints keep c̄ (an upper bound, the conservative choice); this model is for
+    predicting what a simulator with such a threshold does, e.g. to score (22) per impact.
+    """
+    return float(c_max) if v_n >= threshold else 0.0

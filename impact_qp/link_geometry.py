@@ -131,6 +131,7 @@ class LinkGeometry:
         self.bodies: List[Body] = [
             Body(joint=j, name='+'.join(v[2]), points=np.concatenate(v[0]),
                  radius=np.concatenate(v[1])) for j, v in sorted(by_joint.items())]
+        self._masks: Optional[np.ndarray] = None    # per body: the joints that move it
 
     @property
     def names(self) -> List[str]:
@@ -139,26 +140,42 @@ class LinkGeometry:
     def support(self, model: pin.Model, data: pin.Data, n: np.ndarray) -> Support:
         """Support points along −n after Pinocchio's kinematics with q̈ = 0 and the joint
         Jacobians are up to date in ``data`` (computeAllTerms does both)."""
+        if self._masks is None:
+            self._masks = np.array([[1.0 if k in set(model.supports[b.joint]) else 0.0
+                                     for k in range(1, model.njoints)]
+                                    for b in self.bodies])
         d = -np.asarray(n, dtype=float)
         m = len(self.bodies)
         advance = np.empty(m)
-        rows = np.empty((m, model.nv))
         drift = np.empty(m)
-        frame = pin.LOCAL_WORLD_ALIGNED
+        P = np.empty((m, 3))
         for i, body in enumerate(self.bodies):
             oMi = data.oMi[body.joint]
-            local_dir = oMi.rotation.T @ d
+            R = oMi.rotation
+            local_dir = R.T @ d
             reach = body.points @ local_dir + body.radius
             k = int(np.argmax(reach))
-            r = oMi.rotation @ body.points[k]              # joint origin → point, world axes
-            advance[i] = float(oMi.translation @ d + reach[k])
-            J = pin.getJointJacobian(model, data, body.joint, frame)
-            # ṗ = v_o + ω × r, so dᵀṗ = dᵀ v_o + (r × d)ᵀ ω.
-            rows[i] = d @ J[:3] + np.cross(r, d) @ J[3:]
-            v = pin.getVelocity(model, data, body.joint, frame)
-            acc = pin.getClassicalAcceleration(model, data, body.joint, frame)
+            p_local = body.points[k]
+            t = oMi.translation
+            P[i] = R @ p_local + t
+            advance[i] = float(t @ d + reach[k])
+            # Classical acceleration of the point at q̈ = 0, joint frame:
+            # a + α × p + ω × (v + ω × p), with (v, ω), (a, α) Pinocchio's local motions.
+            v, a = data.v[body.joint], data.a[body.joint]
             w = v.angular
-            a_p = acc.linear + np.cross(acc.angular, r) + np.cross(w, np.cross(w, r))
-            drift[i] = float(d @ a_p)
+            wp = _cross(w, p_local)
+            acc = a.linear + _cross(a.angular, p_local) + _cross(w, v.linear + wp)
+            drift[i] = float(acc @ local_dir)
+        # data.J holds the joint Jacobians in the WORLD frame (spatial velocity at the world
+        # origin): ṗ = v₀ + ω × p, so dᵀṗ = dᵀ v₀ + (p × d)ᵀ ω, restricted to each body's chain.
+        J = data.J
+        pxd = np.stack([P[:, 1] * d[2] - P[:, 2] * d[1], P[:, 2] * d[0] - P[:, 0] * d[2],
+                        P[:, 0] * d[1] - P[:, 1] * d[0]], axis=1)
+        rows = (d @ J[:3])[None, :] + pxd @ J[3:]
+        rows *= self._masks
         return Support(names=self.names, advance=advance, rows=rows, drift=drift)
 
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.array((a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                     a[0] * b[1] - a[1] * b[0]))

@@ -465,8 +465,12 @@ def _fig_joint_torques(data: BagData, out_dir: pathlib.Path,
     t_pred, pred = _status_vector(data, 'predicted_dtau')
     t_bound, bound = _status_vector(data, 'dtau_bound')
     t_imp = _impact_times(data)
+    # The whole arm's impulsive torque (every contacting link); the tip's alone from a bridge
+    # that does not report it.
     measured = np.array(
-        [_reorder(rec.get('measured_impulsive_torque_Nm'), rec.get('joint_names'), joints)
+        [_reorder(rec.get('whole_arm_impulsive_torque_Nm',
+                          rec.get('measured_impulsive_torque_Nm')), rec.get('joint_names'),
+                  joints)
          for rec in data.impacts], dtype=float).reshape(len(data.impacts), n)
     impacts = 0
     for i, ax in enumerate(axes):
@@ -484,7 +488,7 @@ def _fig_joint_torques(data: BagData, out_dir: pathlib.Path,
         ax.plot(*bounds, color='tab:red', lw=1.1, ls=':', label=r'$\pm\delta\tau_{max}$ bound')
         ax.plot(bounds[0], -bounds[1], color='tab:red', lw=1.1, ls=':')
         ax.plot(*_column(t_imp, measured, i), 'o', color='tab:green', ms=6, ls='none',
-                label=r'$\delta\tau$ measured at impact (sim)')
+                label=r'$\delta\tau$ measured at impact, whole arm (sim)')
         ax.set_ylabel(f'{joints[i]} [Nm]' if n else 'torque [Nm]')
         ax.grid(True, alpha=0.3)
         ax.set_xlim(*span)

@@ -26,13 +26,19 @@ def format_summary(s: Dict[str, Any]) -> str:
     """A two-column table of the figures that matter for the scenario."""
     rows: List[tuple] = [
         ('scenario / mode', f"{s['scenario']} / {s['mode']}"),
+        ('outcome', _fmt(s.get('outcome'))),
         ('robot, wall distance', f"{s['robot']}, {_fmt(s.get('wall_distance_m'), ' m')}"),
         ('first contact velocity', _fmt(s.get('first_contact_velocity_mps'), ' m/s')),
         ('closed-form max velocity', _fmt(s.get('closed_form_max_normal_velocity_mps'),
                                           ' m/s')),
         ('impacts (bridge / detected)', f"{s['impact_count']} / "
                                         f"{s.get('impacts_detected_by_controller')}"),
-        ('max |impulsive torque| / bound', _fixed(s.get('max_impulsive_torque_ratio'))),
+        ('impacts of other links / steps', f"{s.get('other_link_impacts')} / "
+                                           f"{s.get('other_link_contact_steps')}"),
+        ('max |impulsive torque| / bound', f"{_fixed(s.get('max_impulsive_torque_ratio'))} "
+                                           f"whole arm, "
+                                           f"{_fixed(s.get('max_impulsive_torque_ratio_tip'))} "
+                                           'tip'),
         ('max |torque| / limit', _fixed(s.get('max_torque_ratio'))),
         ('QP failures / fallback steps', f"{s.get('qp_failures')} / {s.get('fallback_steps')}"),
         ('joint vel / pos limit violations', f"{s.get('joint_velocity_limit_violations')} / "

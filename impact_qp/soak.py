@@ -88,7 +88,9 @@ def run_soak(out: str, sim_minutes: float = 30.0, episode_s: float = 3.0,
 
     def on_impact(msg):
         ev = json.loads(msg.data)
-        state['impacts'].append(max(abs(v) for v in ev['measured_impulsive_torque_Nm']) / bound)
+        # Whole arm: every contacting link's impulse (the tip's alone from an older bridge).
+        torque = ev.get('whole_arm_impulsive_torque_Nm') or ev['measured_impulsive_torque_Nm']
+        state['impacts'].append(max(abs(v) for v in torque) / bound)
 
     node.create_subscription(Clock, '/clock', on_clock, QoSProfile(
         depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))

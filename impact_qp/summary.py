@@ -14,7 +14,8 @@ import numpy as np
 
 from impact_qp.config import ControllerConfig, PARAMS_BY_NAME
 from impact_qp.experiment import BRIDGE, CONTROLLER, ExperimentError
-from impact_qp.impact_model import joint_velocity_jump_eq22, unit_normal
+from impact_qp.impact_model import (joint_velocity_jump_eq22, max_normal_velocity_closed_form,
+                                    restitution_for_speed, unit_normal)
 from impact_qp.robot_model import RobotModel
 
 
@@ -61,6 +62,94 @@ def max_static_normal_force(model: RobotModel, q: np.ndarray, n: np.ndarray) -> 
     return float(min(caps)) if caps else float('inf')
 
 
+# Contacts that start slower than this are touch-downs: Bullet closes a contact's remaining gap
+# within the step (a speculative contact), so it neither stops nor reflects such a slow approach
+# and no rigid impact law describes them. They are counted but (22) is not scored on them.
+TOUCHDOWN_SPEED_MPS = 0.01
+
+
+def _closed_form(model: RobotModel, q: np.ndarray, n: np.ndarray, c: float, delta_t: float,
+                 dtau_bound: np.ndarray) -> float:
+    st = model.update(q, np.zeros(model.n))
+    return max_normal_velocity_closed_form(st.J, st.M_inv, n, c, delta_t, dtau_bound)
+
+
+def _closed_form_from_lever(lever: np.ndarray, c: float, delta_t: float,
+                            dtau_bound: np.ndarray) -> float:
+    """The closed form of impact_model.max_normal_velocity_closed_form from J_M† n itself."""
+    lever = np.abs(lever)
+    caps = np.where(lever > 1e-12, dtau_bound * delta_t / ((1.0 + c) * np.maximum(lever, 1e-12)),
+                    np.inf)
+    return float(np.min(caps))
+
+
+def _impact_record(ev: Dict[str, Any], order: List[int], model: RobotModel, n: np.ndarray,
+                   cfg: ControllerConfig, dtau_bound: np.ndarray) -> Dict[str, Any]:
+    """One impact of the bridge's report, in model joint order, with its ratios and the
+    prediction of (22) (tip impacts only: the model has one contact point)."""
+    def vec(key):
+        value = ev.get(key)
+        return None if value is None else np.asarray(value, float)[order]
+
+    q, dq_pre = vec('q'), vec('dq_pre')
+    tip_dtau = vec('measured_impulsive_torque_Nm')
+    whole = vec('whole_arm_impulsive_torque_Nm')
+    if whole is None:                      # a record of a bridge without whole-arm sums
+        whole = tip_dtau
+    from_jump = vec('impulsive_torque_from_jump_Nm')
+    meas_jump = vec('measured_joint_velocity_jump')
+    tip = bool(ev.get('tip_impact', True))
+    v_n = float(ev['normal_velocity_pre_mps'])
+    rec = {
+        't_s': ev['t_s'], 'links': ev.get('links', ['tip']), 'tip_impact': tip,
+        'normal_velocity_pre_mps': v_n,
+        'normal_velocity_post_mps': ev['normal_velocity_post_mps'],
+        'impulse_Ns': ev['impulse_Ns'], 'average_force_N': ev['average_force_N'],
+        'whole_arm_impulsive_torque_Nm': whole.tolist(),
+        'measured_impulsive_torque_Nm': tip_dtau.tolist(),
+        'impulsive_torque_from_jump_Nm': None if from_jump is None else from_jump.tolist(),
+        'impulsive_torque_ratio': float(np.max(np.abs(whole) / dtau_bound)),
+        'impulsive_torque_ratio_tip': float(np.max(np.abs(tip_dtau) / dtau_bound)),
+        'impulsive_torque_ratio_from_jump': (float(np.max(np.abs(from_jump) / dtau_bound))
+                                             if from_jump is not None else None),
+        'measured_joint_velocity_jump': meas_jump.tolist(),
+        'restitution_ratio': ev.get('restitution_ratio'),
+        'other_links_in_contact': ev.get('other_links_in_contact', False),
+        'closed_form_max_normal_velocity_mps': None,
+        'predicted_joint_velocity_jump': None, 'predicted_impulsive_torque_Nm': None,
+        'jump_prediction_error': None, 'touchdown': False,
+    }
+    if rec['impulsive_torque_ratio_from_jump'] is None:
+        rec['impulsive_torque_ratio_from_jump'] = rec['impulsive_torque_ratio']
+    if not tip:
+        return rec
+    st = model.update(q, dq_pre)
+    c = restitution_for_speed(v_n, cfg.restitution_max, cfg.restitution_velocity_threshold)
+    pred_jump = joint_velocity_jump_eq22(st.J, st.M_inv, n, c, dq_pre, cfg.jump_model)
+    rec['predicted_joint_velocity_jump'] = pred_jump.tolist()
+    rec['predicted_impulsive_torque_Nm'] = (st.M @ pred_jump / cfg.impact_duration_s).tolist()
+    rec['closed_form_max_normal_velocity_mps'] = max_normal_velocity_closed_form(
+        st.J, st.M_inv, n, cfg.restitution_max, cfg.impact_duration_s, dtau_bound)
+    rec['touchdown'] = v_n < TOUCHDOWN_SPEED_MPS
+    norm = float(np.linalg.norm(meas_jump))
+    if norm > 1e-9 and not rec['other_links_in_contact'] and not rec['touchdown']:
+        rec['jump_prediction_error'] = float(np.linalg.norm(meas_jump - pred_jump) / norm)
+    return rec
+
+
+def _outcome(summary: Dict[str, Any]) -> str:
+    """What the run did: ok, no_impact (the tip never touched the wall), other_link_first (a
+    link other than the tip struck first) or qp_failure (the controller's QP failed)."""
+    impacts = summary['impacts']
+    if not impacts:
+        return 'no_impact'
+    if not impacts[0]['tip_impact']:
+        return 'other_link_first'
+    if summary['qp_failures']:
+        return 'qp_failure'
+    return 'ok'
+
+
 def summarize(out_dir: Path, params: Dict[str, Dict[str, Any]], scenario: str, mode: str,
               wall_time_s: float, bag_dir: Optional[Path]) -> Dict[str, Any]:
     """Assemble the summary dict (documented field by field in the README)."""
@@ -76,38 +165,26 @@ def summarize(out_dir: Path, params: Dict[str, Dict[str, Any]], scenario: str, m
     joint_names = model.joint_names
 
     impacts = []
-    ratios, errors = [], []
-    first_q = None          # configuration of the first impact, model joint order
+    first_q = None          # configuration of the first tip impact, model joint order
+    first_sim = None        # the simulator's closed form at that impact
     for ev in bridge.get('impacts', []):
         order = [ev['joint_names'].index(j) for j in joint_names] if 'joint_names' in ev \
             else list(range(model.n))
-        q = np.asarray(ev['q'], float)[order]
-        dq_pre = np.asarray(ev['dq_pre'], float)[order]
-        if first_q is None:
-            first_q = q
-        st = model.update(q, dq_pre)
-        pred_jump = joint_velocity_jump_eq22(st.J, st.M_inv, n, cfg.restitution_max, dq_pre,
-                                             cfg.jump_model)
-        pred_dtau = st.M @ pred_jump / cfg.impact_duration_s
-        meas_jump = np.asarray(ev['measured_joint_velocity_jump'], float)[order]
-        meas_dtau = np.asarray(ev['measured_impulsive_torque_Nm'], float)[order]
-        ratios.append(float(np.max(np.abs(meas_dtau) / dtau_bound)))
-        if np.linalg.norm(meas_jump) > 1e-9:
-            errors.append(float(np.linalg.norm(meas_jump - pred_jump) / np.linalg.norm(meas_jump)))
-        impacts.append({
-            't_s': ev['t_s'],
-            'normal_velocity_pre_mps': ev['normal_velocity_pre_mps'],
-            'normal_velocity_post_mps': ev['normal_velocity_post_mps'],
-            'impulse_Ns': ev['impulse_Ns'],
-            'average_force_N': ev['average_force_N'],
-            'measured_impulsive_torque_Nm': meas_dtau.tolist(),
-            'predicted_impulsive_torque_Nm': pred_dtau.tolist(),
-            'measured_joint_velocity_jump': meas_jump.tolist(),
-            'predicted_joint_velocity_jump': pred_jump.tolist(),
-            'impulsive_torque_ratio': ratios[-1],
-            'restitution_ratio': ev.get('restitution_ratio'),
-            'other_links_in_contact': ev.get('other_links_in_contact', False),
-        })
+        rec = _impact_record(ev, order, model, n, cfg, dtau_bound)
+        if rec['tip_impact'] and first_q is None:
+            first_q = np.asarray(ev['q'], float)[order]
+            lever = ev.get('normal_lever')
+            if lever is not None:
+                c_sim = float(params[BRIDGE].get('restitution', cfg.restitution_max))
+                first_sim = _closed_form_from_lever(np.asarray(lever, float)[order], c_sim,
+                                                    cfg.impact_duration_s, dtau_bound)
+        impacts.append(rec)
+    tip_impacts = [r for r in impacts if r['tip_impact']]
+    errors = [r['jump_prediction_error'] for r in tip_impacts
+              if r['jump_prediction_error'] is not None]
+    errors_fast = [r['jump_prediction_error'] for r in tip_impacts
+                   if r['jump_prediction_error'] is not None and
+                   r['normal_velocity_pre_mps'] >= cfg.restitution_velocity_threshold]
 
     counters = ctl_report.get('counters', {})
     sim_duration = float(bridge.get('sim_time_s', 0.0))
@@ -118,11 +195,23 @@ def summarize(out_dir: Path, params: Dict[str, Dict[str, Any]], scenario: str, m
         'control_rate_hz': cfg.control_rate_hz,
         'physics_rate_hz': params[BRIDGE].get('physics_rate_hz', 1000.0),
         'sim_duration_s': sim_duration, 'wall_time_s': wall_time_s,
-        'first_contact_velocity_mps': impacts[0]['normal_velocity_pre_mps'] if impacts else None,
+        'first_contact_velocity_mps': (tip_impacts[0]['normal_velocity_pre_mps']
+                                       if tip_impacts else None),
+        'first_contact_link': impacts[0]['links'] if impacts else None,
         'impact_count': len(impacts),
+        'tip_impacts': len(tip_impacts),
+        'other_link_impacts': len(impacts) - len(tip_impacts),
+        'other_link_contact_steps': bridge.get('other_link_contact_steps'),
         'impacts': impacts,
         'impulsive_torque_bound_Nm': dtau_bound.tolist(),
-        'max_impulsive_torque_ratio': max(ratios) if ratios else 0.0,
+        # Whole arm: every link's contact impulse, Σ_l J_lᵀ Π_l / δt, over every impact.
+        'max_impulsive_torque_ratio': max((r['impulsive_torque_ratio'] for r in impacts),
+                                          default=0.0),
+        'max_impulsive_torque_ratio_from_jump': max(
+            (r['impulsive_torque_ratio_from_jump'] for r in impacts), default=0.0),
+        # The tip's contact impulse alone, J_tipᵀ Π_tip / δt (what the paper's model bounds).
+        'max_impulsive_torque_ratio_tip': max((r['impulsive_torque_ratio_tip'] for r in impacts),
+                                              default=0.0),
         'max_torque_ratio': ctl_report.get('max_torque_ratio'),
         'qp_failures': counters.get('qp_failures', 0),
         'fallback_steps': counters.get('fallback_steps', 0),
@@ -130,9 +219,14 @@ def summarize(out_dir: Path, params: Dict[str, Dict[str, Any]], scenario: str, m
         'qp_cold_retries': counters.get('qp_cold_retries', 0),
         'controller_steps': counters.get('steps', 0),
         'impacts_detected_by_controller': ctl_report.get('impacts_detected', 0),
+        # (22) at each tip impact's measured pre-impact state, with the restitution the
+        # simulator applies at that speed (restitution_for_speed): over all tip impacts, and
+        # over those fast enough to rebound.
         'jump_prediction_error_median': float(np.median(errors)) if errors else None,
-        # The first impact is a free-flight one; later contacts include pushes and sub-threshold
-        # (inelastic) re-contacts, which the rigid rebound model does not describe.
+        'jump_prediction_error_median_above_threshold': (float(np.median(errors_fast))
+                                                         if errors_fast else None),
+        'restitution_velocity_threshold_mps': cfg.restitution_velocity_threshold,
+        'touchdowns': sum(1 for r in tip_impacts if r['touchdown']),
         'first_impact_jump_prediction_error': errors[0] if errors else None,
         'jump_model': cfg.jump_model,
         'controller_step_ms': ctl_report.get('controller_step_ms'),
@@ -140,22 +234,45 @@ def summarize(out_dir: Path, params: Dict[str, Dict[str, Any]], scenario: str, m
         'bridge_missed_commands': bridge.get('missed_commands'),
         'bridge_rejected_commands': bridge.get('rejected_commands'),
     }
-    closed_form = None
-    if impacts:
-        from impact_qp.impact_model import max_normal_velocity_closed_form
-        st = model.update(first_q, np.zeros(model.n))
-        closed_form = max_normal_velocity_closed_form(st.J, st.M_inv, n, cfg.restitution_max,
-                                                      cfg.impact_duration_s, dtau_bound)
-    summary['closed_form_max_normal_velocity_mps'] = closed_form
+    # Consistency check (the controller's model and code, at the first tip impact's
+    # configuration), and the same limit from the simulator's own M, J and restitution.
+    summary['closed_form_max_normal_velocity_mps'] = (
+        _closed_form(model, first_q, n, cfg.restitution_max, cfg.impact_duration_s, dtau_bound)
+        if first_q is not None else None)
+    summary['closed_form_max_normal_velocity_sim_mps'] = first_sim
+    summary['outcome'] = _outcome(summary)
 
     if bag_dir is not None:
         _bag_metrics(summary, bag_dir, model, n, cfg, scenario)
-    if scenario == 'max-impulse' and impacts:
+    if scenario == 'max-impulse' and tip_impacts:
         f_static = max_static_normal_force(model, first_q, n)
-        summary['average_impulsive_force_N'] = impacts[0]['average_force_N']
+        summary['average_impulsive_force_N'] = tip_impacts[0]['average_force_N']
         summary['max_static_normal_force_N'] = f_static
-        summary['impulsive_to_static_force_ratio'] = impacts[0]['average_force_N'] / f_static
+        summary['impulsive_to_static_force_ratio'] = tip_impacts[0]['average_force_N'] / f_static
     return summary
+
+
+def generalized_impulse_between(model: RobotModel, q0: np.ndarray, dq0: np.ndarray,
+                                dq1: np.ndarray, tau: np.ndarray, dt: float) -> np.ndarray:
+    """Generalised impulse the arm received from anything but its motors between two samples
+    Δt apart, p = M(q⁻)(q̇⁺ − q̇⁻) − Δt (τ − N(q⁻, q̇⁻)), τ the torque applied in between
+    [N m s per joint]. It is ~0 in free flight and Σ_l J_lᵀ Π_l across an impact."""
+    st = model.update(q0, dq0)
+    return st.M @ (dq1 - dq0) - dt * (tau - st.N)
+
+
+def _bag_impulse_ratio(model: RobotModel, samples, delta_t: float,
+                       bound: np.ndarray) -> Optional[float]:
+    """Largest |p_i| / δt / bound_i over consecutive joint-state samples (the whole-arm figure
+    from the bag alone; each sample's effort is the torque applied since the previous one)."""
+    worst = None
+    for (t0, q0, dq0, _), (t1, _q1, dq1, tau) in zip(samples, samples[1:]):
+        if tau is None or not t1 > t0:
+            continue
+        p = generalized_impulse_between(model, q0, dq0, dq1, tau, t1 - t0)
+        ratio = float(np.max(np.abs(p) / delta_t / bound))
+        worst = ratio if worst is None else max(worst, ratio)
+    return worst
 
 
 def _bag_metrics(summary: Dict[str, Any], bag_dir: Path, model: RobotModel, n: np.ndarray,
@@ -166,13 +283,19 @@ def _bag_metrics(summary: Dict[str, Any], bag_dir: Path, model: RobotModel, n: n
     lim = model.limits
     v_viol = p_viol = 0
     v_ratio = 0.0
+    samples = []
     for _, msg in data['/joint_states']:
         idx = [list(msg.name).index(j) for j in names]
         q = np.asarray(msg.position, float)[idx]
         dq = np.asarray(msg.velocity, float)[idx]
+        effort = np.asarray(msg.effort, float)[idx] if len(msg.effort) == len(msg.name) \
+            else None
+        samples.append((msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec, q, dq, effort))
         v_viol += int(np.any(np.abs(dq) > lim.dq_max * (1 + 1e-9)))
         v_ratio = max(v_ratio, float(np.max(np.abs(dq) / lim.dq_max)))
         p_viol += int(np.any(q < lim.q_min) or np.any(q > lim.q_max))
+    summary['max_impulsive_torque_ratio_bag'] = _bag_impulse_ratio(
+        model, samples, cfg.impact_duration_s, np.asarray(summary['impulsive_torque_bound_Nm']))
     summary['joint_velocity_limit_violations'] = v_viol
     summary['max_joint_velocity_ratio'] = v_ratio
     summary['joint_position_limit_violations'] = p_viol

@@ -211,6 +211,11 @@ class ImpactEvent:
             Π_l the wall's impulse on it [N m s per joint].
         whole_arm_impulsive_torque_Nm: generalized_impulse_Ns / δt, the impulsive torque every
             joint felt from the wall, whichever links touched [Nm].
+        normal_lever: J_M† n = Jᵀ (J M⁻¹ Jᵀ)⁻¹ n of the tip's contact point at q, with
+            pybullet's M and J (the simulator's own impact geometry; with its restitution c,
+            (19) gives |δτ_i| = (1 + c)/δt · v_n · |lever_i|) [kg m].
+        restitution: the effective restitution the simulator applied to this contact (0 below
+            restitution_velocity_threshold, else the configured one).
 
     """
 
@@ -235,6 +240,8 @@ class ImpactEvent:
     tip_impact: bool = True
     generalized_impulse_Ns: Optional[np.ndarray] = None
     whole_arm_impulsive_torque_Nm: Optional[np.ndarray] = None
+    normal_lever: Optional[np.ndarray] = None
+    restitution: Optional[float] = None
 
     @property
     def restitution_ratio(self) -> float:
@@ -997,6 +1004,11 @@ class SimWorld:
         n = self.n_vec
         v_pre = pend.v_pre
         impulse_n = float(n @ pend.impulse)
+        M = self.mass_matrix(pend.q)
+        lever = J.T @ np.linalg.solve(J @ np.linalg.solve(M, J.T), n)
+        v_n = float(-n @ v_pre)
+        cfg = self.config
+        restitution = cfg.restitution if v_n >= cfg.restitution_velocity_threshold else 0.0
         return ImpactEvent(
             t_s=pend.t_s,
             normal_velocity_pre_mps=float(-n @ v_pre),
@@ -1012,11 +1024,12 @@ class SimWorld:
             dq_post=dq_post.copy(),
             measured_joint_velocity_jump=jump,
             measured_impulsive_torque_Nm=J.T @ pend.impulse / delta_t,
-            impulsive_torque_from_jump_Nm=self.mass_matrix(pend.q) @ jump / delta_t,
+            impulsive_torque_from_jump_Nm=M @ jump / delta_t,
             contact_point=None if pend.contact_point is None else pend.contact_point.copy(),
             other_links_in_contact=pend.other, links=pend.links, tip_impact=pend.tip,
             generalized_impulse_Ns=pend.generalized.copy(),
-            whole_arm_impulsive_torque_Nm=pend.generalized / delta_t)
+            whole_arm_impulsive_torque_Nm=pend.generalized / delta_t, normal_lever=lever,
+            restitution=float(restitution))
 
     # ------------------------------------------------------------------ outputs
     def contact_wrench(self, last_physics_step: bool = False) -> Tuple[np.ndarray, np.ndarray]:
