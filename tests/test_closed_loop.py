@@ -20,7 +20,8 @@ def scenario_config(name, **overrides):
 
 
 def worst_ratio(run, bound=200.0):
-    return max((float(np.max(np.abs(ev['measured_impulsive_torque_Nm']))) / bound
+    """Whole arm: every contacting link's impulse, Σ_l J_lᵀ Π_l / δt, over every impact."""
+    return max((float(np.max(np.abs(ev['whole_arm_impulsive_torque_Nm']))) / bound
                 for ev in run.impacts), default=0.0)
 
 
@@ -39,6 +40,8 @@ def test_impact_aware_keeps_bounds_over_20_wall_positions_at_near_maximal_speed(
         run = run_direct(cfg, 1.6, world_options=dict(seed=seed))
         assert run.impacts, f'seed {seed}: no impact'
         assert run.controller.counters['qp_failures'] == 0, f'seed {seed}'
+        assert run.world_stats['other_contact_steps'] == 0, f'seed {seed}'
+        assert max(run.world_stats['max_dq_ratio']) <= 1.002, f'seed {seed}'
         worst = max(worst, worst_ratio(run))
         ev = run.impacts[0]
         m = run.controller.model
@@ -46,10 +49,11 @@ def test_impact_aware_keeps_bounds_over_20_wall_positions_at_near_maximal_speed(
         v_max = max_normal_velocity_closed_form(st.J, st.M_inv, run.controller.normal, 0.8,
                                                 0.005, run.controller.dtau_max)
         speed_errors.append(abs(ev['normal_velocity_pre_mps'] - v_max) / v_max)
-    print(f'worst impulsive-torque ratio over 20 seeds: {worst:.3f}; first-contact speed vs '
-          f'closed form: max error {max(speed_errors):.3f}')
-    assert worst <= 1.05
-    assert max(speed_errors) <= 0.20
+    print(f'worst whole-arm impulsive-torque ratio over 20 seeds: {worst:.4f}; first-contact '
+          f'speed vs closed form: max error {max(speed_errors):.4f}')
+    assert worst <= 1.02
+    # A consistency check (the closed form uses the controller's own model and code).
+    assert max(speed_errors) <= 0.01
 
 
 def test_stabilization_regulates_the_force_and_keeps_contact():
@@ -61,7 +65,7 @@ def test_stabilization_regulates_the_force_and_keeps_contact():
     assert abs(mean - 57.0) <= 0.05 * 57.0
     assert std <= 0.1 * 57.0
     assert np.all(run.normal_force[run.t > run.t[-1] - 1.0] > 1.0)
-    assert worst_ratio(run) <= 1.05
+    assert worst_ratio(run) <= 1.02
 
 
 @pytest.mark.parametrize('f_star', [30.0, 80.0])
@@ -80,21 +84,25 @@ def test_max_impulse_exceeds_what_statics_allows():
                                        run.controller.normal)
     print(f'average impulsive force {ev["average_force_N"]:.1f} N vs static {f_static:.1f} N')
     assert ev['average_force_N'] > f_static
-    assert worst_ratio(run) <= 1.05
+    assert worst_ratio(run) <= 1.02
 
 
 def test_separation_gate_keeps_the_1khz_bouncing_arm_feasible():
-    """feasibility at 1 kHz: the arm keeps driving into the wall and bounces. The paper's QP
-    alone fails on receding steps (measured: 244 of 1600); with the gate none fails and the
-    impulsive-torque bounds hold."""
+    """feasibility at 1 kHz without link clearance (the paper's constraints only): the arm
+    keeps driving into the wall and bounces. The paper's QP alone fails on receding steps
+    (measured: 244 of 1600); with the gate none fails and the tip's impulsive-torque bounds
+    hold. (The wrist then strikes the wall too: see test_whole_arm.py.)"""
     runs = {}
     for gate in (False, True):
         cfg = scenario_config('feasibility.yaml', formulation='impact-aware',
-                              control_rate_hz=1000.0, separation_gate=gate)
+                              control_rate_hz=1000.0, separation_gate=gate,
+                              link_clearance=False)
         runs[gate] = run_direct(cfg, 1.6, world_options=dict(seed=3))
     paper, gated = runs[False].controller.counters, runs[True].controller.counters
     print(f'1 kHz feasibility: QP failures {paper["qp_failures"]} (paper) vs '
           f'{gated["qp_failures"]} (gate, {gated["separation_gate_steps"]} gated steps)')
     assert paper['qp_failures'] >= 50
     assert gated['qp_failures'] == 0 and gated['separation_gate_steps'] > 0
-    assert worst_ratio(runs[True]) <= 1.05
+    tip = max(float(np.max(np.abs(ev['measured_impulsive_torque_Nm']))) / 200.0
+              for ev in runs[True].impacts if ev['tip_impact'])
+    assert tip <= 1.05

@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ import pytest
 from impact_qp.plot import plot_bag
 from impact_qp.report import format_summary
 from impact_qp.summary import read_bag_topics
+from independent_impulse import impulsive_torques
 
 TOPIC_OF_BRIDGE_COUNT = {'/clock': '/clock', '/joint_states': '/joint_states',
                          '/force_torque_sensor_broadcaster/wrench': 'wrench',
@@ -27,11 +29,12 @@ def test_the_results_table_does_not_round_a_ratio_to_its_threshold():
     # %g-style rounding printed 1.0004 (a broken bound) and 0.9996 alike as "1".
     rows = dict(line.strip().split('  ', 1) for line in format_summary({
         'scenario': 'stabilization', 'mode': 'impact-aware', 'robot': 'ur5', 'impact_count': 2,
-        'max_impulsive_torque_ratio': 1.0004, 'max_torque_ratio': 0.9996,
+        'max_impulsive_torque_ratio': 1.0004, 'max_impulsive_torque_ratio_tip': 0.99996,
+        'max_torque_ratio': 0.9996,
         'post_impact_force_mean_N': 56.99951, 'post_impact_force_std_N': 0.000167,
         'real_time_factor': 1.996, 'controller_step_ms': {}}).splitlines())
     rows = {k.strip(): v.strip() for k, v in rows.items()}
-    assert rows['max |impulsive torque| / bound'] == '1.0004'
+    assert rows['max |impulsive torque| / bound'] == '1.0004 whole arm, 1.0000 tip'
     assert rows['max |torque| / limit'] == '0.9996'
     assert rows['force mean / std (last 0.5 s)'] == '57.000 N / 0.000167 N'
     assert rows['real-time factor'] == '2.00'
@@ -116,25 +119,53 @@ def stabilization(tmp_path_factory):
     return experiment(tmp_path_factory, 'stabilization', 'impact-aware', 3.0, 0)   # README
 
 
+def _ur5_urdf():
+    """example-robot-data's UR5, found without impact_qp's code."""
+    for entry in sys.path:
+        path = (Path(entry) / 'cmeel.prefix' / 'share' / 'example-robot-data' / 'robots' /
+                'ur_description' / 'urdf' / 'ur5_robot.urdf')
+        if path.is_file():
+            return path
+    raise FileNotFoundError('ur5_robot.urdf')
+
+
+def assert_bag_agrees_with_summary(out, s):
+    """The summary's whole-arm figure against rosbags + Pinocchio on /joint_states alone."""
+    _, torques = impulsive_torques(out / 'bag', _ur5_urdf(), 0.005)
+    independent = float(np.max(np.abs(torques))) / 200.0
+    summary = s['max_impulsive_torque_ratio']
+    print(f'whole-arm ratio: summary {summary:.4f}, independent from the bag '
+          f'{independent:.4f}, tip only {s["max_impulsive_torque_ratio_tip"]:.4f}')
+    assert abs(summary - independent) <= 0.02 * independent
+    return independent
+
+
 def test_generic_qp_breaks_the_impulsive_torque_bounds(generic):
     out, s = generic
     assert s['first_contact_velocity_mps'] >= 0.5
-    assert s['max_impulsive_torque_ratio'] > 1.0
+    assert s['max_impulsive_torque_ratio'] > 2.0
+    assert s['qp_failures'] >= 1 and s['outcome'] == 'qp_failure'
     assert s['jump_prediction_error_median'] is not None
+    assert_bag_agrees_with_summary(out, s)
     assert_nothing_lost(out)
 
 
 def test_impact_aware_qp_keeps_them_at_the_fastest_safe_speed(aware):
     out, s = aware
-    assert s['max_impulsive_torque_ratio'] <= 1.05
+    assert s['outcome'] == 'ok'
+    assert s['max_impulsive_torque_ratio'] <= 1.02
+    assert s['other_link_impacts'] == 0 and s['other_link_contact_steps'] == 0
+    assert assert_bag_agrees_with_summary(out, s) <= 1.02
     assert s['qp_failures'] == 0
+    # Consistency check: the closed form uses the controller's own model and code.
     v, v_max = s['first_contact_velocity_mps'], s['closed_form_max_normal_velocity_mps']
-    assert abs(v - v_max) / v_max <= 0.20
-    # (17) holds for the *predicted* jump; the measured one differs by the model error (a few
-    # per cent with the paper's model in Bullet), so the same 5 % tolerance as for (20).
-    assert s['max_joint_velocity_ratio'] <= 1.05
+    assert abs(v - v_max) / v_max <= 0.01
+    # The same limit from the simulator's M, J and restitution.
+    v_sim = s['closed_form_max_normal_velocity_sim_mps']
+    assert abs(v - v_sim) / v_sim <= 0.01
+    assert s['max_joint_velocity_ratio'] <= 1.002
     assert s['joint_position_limit_violations'] == 0
-    assert s['jump_prediction_error_median'] < 0.3
+    assert s['jump_prediction_error_median'] <= 0.15
     assert_nothing_lost(out)
 
 
@@ -144,7 +175,9 @@ def test_stabilization_regulates_the_contact_force(stabilization):
     assert abs(s['post_impact_force_mean_N'] - f_star) <= 0.05 * f_star
     assert s['post_impact_force_std_N'] <= 0.10 * f_star
     assert s['contact_maintained'] is True
-    assert s['max_impulsive_torque_ratio'] <= 1.05
+    assert s['max_impulsive_torque_ratio'] <= 1.02
+    assert assert_bag_agrees_with_summary(out, s) <= 1.02
+    assert s['jump_prediction_error_median'] <= 0.15
     assert s['qp_failures'] == 0
 
 
@@ -170,7 +203,8 @@ def test_max_impulse_beats_statics(tmp_path_factory):
     out, s = experiment(tmp_path_factory, 'max-impulse', 'impact-aware', 1.5, 0, '--no-plots')
     assert s['average_impulsive_force_N'] > s['max_static_normal_force_N']
     assert s['impulsive_to_static_force_ratio'] > 1.0
-    assert s['max_impulsive_torque_ratio'] <= 1.05
+    assert s['max_impulsive_torque_ratio'] <= 1.02
+    assert assert_bag_agrees_with_summary(out, s) <= 1.02
 
 
 def test_a_dead_node_fails_the_experiment_with_a_message(tmp_path):
@@ -249,4 +283,5 @@ def test_nothing_lost_at_1khz_control(tmp_path_factory):
                         '--control-rate', '1000', '--no-plots')
     data = assert_nothing_lost(out)
     assert len(data['/joint_states']) >= 1500
-    assert s['max_impulsive_torque_ratio'] <= 1.05 and s['qp_failures'] == 0
+    assert s['max_impulsive_torque_ratio'] <= 1.02 and s['qp_failures'] == 0
+    assert s['other_link_contact_steps'] == 0

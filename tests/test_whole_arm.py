@@ -1,0 +1,103 @@
+"""The safety claim on the whole arm: every link's impacts, measured in the simulator.
+
+The paper's model has one contact point. Its bound (20) says nothing of other links; these
+tests measure what every link receives (Σ_l J_lᵀ Π_l from pybullet's contact points, and
+M(q) δq̇ from the velocity jump) and check the link-clearance departure that keeps the wrist
+off the wall (docs/departures.md).
+"""
+
+import numpy as np
+import pytest
+
+from impact_qp.config import ControllerConfig, load_param_file
+from impact_qp.controller import ImpactController
+from impact_qp.direct import run_direct
+from impact_qp.paths import config_file
+
+BOUND = 200.0      # |δτ| ≤ 200 Nm in every scenario file
+
+
+def scenario_config(name, **overrides):
+    params = load_param_file(str(config_file(name)), 'impact_qp_controller')
+    params.update(overrides)
+    return ControllerConfig(**params)
+
+
+def ratios(run, key):
+    return [float(np.max(np.abs(ev[key]))) / BOUND for ev in run.impacts]
+
+
+def test_support_point_rows_and_drift_match_finite_differences():
+    ctl = ImpactController(ControllerConfig())
+    model, data, n = ctl.model.model, ctl.model.data, ctl.normal
+    rng = np.random.default_rng(0)
+    q = ctl.model.neutral() + 0.3 * rng.standard_normal(ctl.n)
+    dq, ddq = rng.standard_normal(ctl.n), rng.standard_normal(ctl.n)
+
+    def reach(qq, vv):
+        ctl.model.update(qq, vv)
+        return ctl.geometry.support(model, data, n)
+
+    h = 1e-5
+    s0 = reach(q, dq)
+    sp = reach(q + dq * h + 0.5 * ddq * h * h, dq + ddq * h)
+    sm = reach(q - dq * h + 0.5 * ddq * h * h, dq - ddq * h)
+    velocity = (sp.advance - sm.advance) / (2 * h)
+    acceleration = (sp.advance - 2 * s0.advance + sm.advance) / h ** 2
+    assert len(s0.names) == 6 and 'wrist_1_link' in s0.names
+    assert np.max(np.abs(velocity - s0.rows @ dq)) < 1e-7
+    assert np.max(np.abs(acceleration - (s0.rows @ ddq + s0.drift))) < 1e-3 * (
+        1 + np.max(np.abs(acceleration)))
+
+
+@pytest.fixture(scope='module')
+def without_clearance():
+    """The paper's constraints only: feasibility, seed 3 (the wrist strikes from t ≈ 0.68 s)."""
+    cfg = scenario_config('feasibility.yaml', link_clearance=False)
+    return run_direct(cfg, 1.2, world_options=dict(seed=3))
+
+
+def test_other_links_impacts_are_measured_and_the_two_measures_agree(without_clearance):
+    run = without_clearance
+    other = [ev for ev in run.impacts if not ev['tip_impact']]
+    assert other, 'no impact of another link'
+    assert 'wrist_1_link' in {name for ev in other for name in ev['links']}
+    whole = np.array([ev['whole_arm_impulsive_torque_Nm'] for ev in run.impacts])
+    jump = np.array([ev['impulsive_torque_from_jump_Nm'] for ev in run.impacts])
+    err = np.max(np.abs(whole - jump)) / BOUND
+    worst_whole, worst_tip = max(ratios(run, 'whole_arm_impulsive_torque_Nm')), max(
+        ratios(run, 'measured_impulsive_torque_Nm'))
+    print(f'{len(other)} impacts of other links; whole arm {worst_whole:.3f}, tip only '
+          f'{worst_tip:.3f}; |Σ Jᵀ Π − M δq̇| / δt ≤ {err:.2e} of the bound')
+    assert err <= 0.01
+    assert worst_whole > 2.0 and worst_tip < 1.05      # what the tip-only figure hid
+
+
+def test_link_clearance_keeps_every_link_off_the_wall(without_clearance):
+    run = run_direct(scenario_config('feasibility.yaml'), 1.2, world_options=dict(seed=3))
+    worst = max(ratios(run, 'whole_arm_impulsive_torque_Nm'))
+    before = max(ratios(without_clearance, 'whole_arm_impulsive_torque_Nm'))
+    print(f'whole-arm ratio {worst:.4f} with clearance, {before:.3f} without; other-link '
+          f'contact steps {run.world_stats["other_contact_steps"]} vs '
+          f'{without_clearance.world_stats["other_contact_steps"]}')
+    assert run.world_stats['other_contact_steps'] == 0
+    assert all(ev['tip_impact'] and not ev['other_links_in_contact'] for ev in run.impacts)
+    assert worst <= 1.02
+    assert run.controller.counters['qp_failures'] == 0
+
+
+@pytest.mark.parametrize('scenario', ['feasibility.yaml', 'stabilization.yaml',
+                                      'max_impulse.yaml'])
+def test_whole_arm_bound_holds_at_1khz(scenario):
+    worst, dq_ratio = 0.0, 0.0
+    for seed in (0, 3, 7):
+        run = run_direct(scenario_config(scenario, control_rate_hz=1000.0), 1.6,
+                         world_options=dict(seed=seed))
+        assert run.impacts, f'seed {seed}: no impact'
+        assert run.controller.counters['qp_failures'] == 0, f'seed {seed}'
+        assert run.world_stats['other_contact_steps'] == 0, f'seed {seed}'
+        worst = max(worst, max(ratios(run, 'whole_arm_impulsive_torque_Nm')))
+        dq_ratio = max(dq_ratio, max(run.world_stats['max_dq_ratio']))
+    print(f'{scenario} at 1 kHz: whole-arm ratio {worst:.4f}, |q̇|/limit {dq_ratio:.4f}')
+    assert worst <= 1.02
+    assert dq_ratio <= 1.002
