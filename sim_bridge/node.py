@@ -128,6 +128,9 @@ _PARAMS = {
                         True, (1e-6, 1.0), None, ''),
     'impact_window_steps': (T.INTEGER, 1, 'physics steps summed into one impact impulse', True,
                             None, (1, 1000), ''),
+    'link_mass_scale': (T.DOUBLE, 1.0, 'every link mass and inertia x this in the simulator '
+                        'only (a model error of the controller; 1.1 = model 10 % light)', True,
+                        (0.1, 10.0), None, ''),
     'joints': (T.STRING_ARRAY, [], 'command/state joint order; empty = model order', True,
                None, None, 'a permutation of the model joint names'),
     'control_rate_hz': (T.DOUBLE, 200.0, 'control steps per second', True, (1.0, 100000.0),
@@ -397,7 +400,8 @@ class SimBridgeNode(Node):
             gui=values['gui'], effort_limits=list(values['effort_limits']) or None,
             max_command_ratio=values['max_command_ratio'],
             impact_duration=values['impact_duration'],
-            impact_window_steps=values['impact_window_steps'])
+            impact_window_steps=values['impact_window_steps'],
+            link_mass_scale=values['link_mass_scale'])
 
     def _on_set(self, params: List[Parameter]) -> SetParametersResult:
         values = dict(self._p)
@@ -469,11 +473,16 @@ class SimBridgeNode(Node):
             self._reject('error', f'cannot process the message: {exc!r}')
 
     def _torque_of(self, cmd_model: np.ndarray) -> np.ndarray:
-        """Torque of a command in model order (identity or inverse dynamics)."""
+        """Torque of a command in model order: itself, or for an acceleration command the
+        inverse dynamics τ = M q̈ + h(q, q̇) − J_tipᵀ f with f the wrench the tip sensor
+        measured in the last physics step (a drive with a wrist force/torque sensor; without
+        the term a pressing arm would not get the −Jᵀ K λ of (21) and could not hold f*)."""
         if not self.acceleration:
             return cmd_model
         q, dq = self.world.state()
-        return self.world.inverse_dynamics(q, dq, cmd_model)
+        force, _ = self.world.contact_wrench(last_physics_step=True)
+        return (self.world.inverse_dynamics(q, dq, cmd_model) -
+                self.world.contact_jacobian(q).T @ force)
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response):
         try:

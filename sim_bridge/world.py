@@ -89,6 +89,8 @@ class WorldConfig:
         impact_duration: δt of the paper [s]: ``average_force_N = impulse_Ns / impact_duration``.
         impact_window_steps: physics steps (from the first contact step, while the contact
             lasts) whose contact impulse makes one impact event.
+        link_mass_scale: every link's mass and rotational inertia are multiplied by this in
+            the simulator only (1.1 = the controller's model is 10 % light): a model error.
 
     """
 
@@ -119,6 +121,7 @@ class WorldConfig:
     max_command_ratio: float = 10.0
     impact_duration: float = 0.005
     impact_window_steps: int = 1
+    link_mass_scale: float = 1.0
 
     def validate(self) -> None:
         """Raise :class:`ConfigurationError` naming the first invalid field."""
@@ -128,7 +131,7 @@ class WorldConfig:
                 raise ConfigurationError(f'{name} must be a finite number > 0, got {value!r}')
 
         for name in ('tip_radius', 'tip_mass', 'physics_rate_hz', 'max_command_ratio',
-                     'impact_duration', 'wall_size'):
+                     'impact_duration', 'wall_size', 'link_mass_scale'):
             positive(name)
         if self.tip not in TIP_SHAPES:
             raise ConfigurationError(f'tip must be one of {TIP_SHAPES}, got {self.tip!r}')
@@ -534,6 +537,8 @@ class SimWorld:
                          contactProcessingThreshold=float(cfg.contact_processing_threshold),
                          physicsClientId=cid)
         self._apply_contact_coefficients()
+        if cfg.link_mass_scale != 1.0:
+            self._scale_inertia(float(cfg.link_mass_scale))
         if cfg.wall_collision == 'tip':
             for link in range(-1, p.getNumJoints(self.robot, physicsClientId=cid)):
                 if link != self._tip_link:
@@ -542,6 +547,17 @@ class SimWorld:
         # Velocity motors off, so torque control acts alone.
         p.setJointMotorControlArray(self.robot, self._joint_idx, p.VELOCITY_CONTROL,
                                     forces=[0.0] * self.dof, physicsClientId=cid)
+
+    def _scale_inertia(self, scale: float) -> None:
+        """Multiply every link's mass and principal inertias (the simulator's model error)."""
+        p, cid = self._p, self._cid
+        for link in range(p.getNumJoints(self.robot, physicsClientId=cid)):
+            info = p.getDynamicsInfo(self.robot, link, physicsClientId=cid)
+            mass, inertia = info[0], info[2]
+            if mass > 0:
+                p.changeDynamics(self.robot, link, mass=mass * scale,
+                                 localInertiaDiagonal=[v * scale for v in inertia],
+                                 physicsClientId=cid)
 
     def _apply_contact_coefficients(self) -> None:
         """Give every robot link the configured values (the wall's are 1.0) and no damping."""

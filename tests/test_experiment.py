@@ -285,3 +285,16 @@ def test_nothing_lost_at_1khz_control(tmp_path_factory):
     assert len(data['/joint_states']) >= 1500
     assert s['max_impulsive_torque_ratio'] <= 1.02 and s['qp_failures'] == 0
     assert s['other_link_contact_steps'] == 0
+
+
+def test_acceleration_interface_regulates_force_and_keeps_the_bounds(tmp_path_factory):
+    """The paper's acceleration command: the bridge converts q̈ by inverse dynamics with the
+    tip sensor's measured wrench (docs/sim_bridge.md)."""
+    out, s = experiment(tmp_path_factory, 'stabilization', 'impact-aware', 3.0, 1, '--no-plots',
+                        '-b', 'command_interface:=acceleration')
+    f_star = s['desired_force_N']
+    print(f'acceleration interface: {s["post_impact_force_mean_N"]:.3f} N, whole-arm ratio '
+          f'{s["max_impulsive_torque_ratio"]:.4f}')
+    assert abs(s['post_impact_force_mean_N'] - f_star) <= 0.05 * f_star
+    assert s['contact_maintained'] is True
+    assert s['max_impulsive_torque_ratio'] <= 1.02 and s['qp_failures'] == 0

@@ -101,3 +101,44 @@ def test_whole_arm_bound_holds_at_1khz(scenario):
     print(f'{scenario} at 1 kHz: whole-arm ratio {worst:.4f}, |q̇|/limit {dq_ratio:.4f}')
     assert worst <= 1.02
     assert dq_ratio <= 1.002
+
+
+MODEL_ERRORS = [('link masses and inertias -10 %', dict(link_mass_scale=0.9)),
+                ('link masses and inertias +10 %', dict(link_mass_scale=1.1)),
+                ('restitution 0.7 (c̄ = 0.8)', dict(restitution=0.7)),
+                ('restitution 0.9 (c̄ = 0.8)', dict(restitution=0.9)),
+                ('friction 0.5 (μ = 0.7)', dict(friction=0.5)),
+                ('friction 0.9 (μ = 0.7)', dict(friction=0.9))]
+
+
+def _held_force(run, f_star=57.0):
+    last = run.t > run.t[-1] - 0.5
+    kept = bool(np.all(run.normal_force[run.t > run.t[-1] - 1.0] > 1.0))
+    return float(run.normal_force[last].mean()), kept
+
+
+@pytest.mark.parametrize('label,world', MODEL_ERRORS, ids=[m[0] for m in MODEL_ERRORS])
+def test_force_regulation_survives_a_wrong_model(label, world):
+    """The simulator differs from the controller's model; f* = 57 N within ±2 %, contact
+    kept, over the last 0.5 s of a 3 s stabilization run."""
+    run = run_direct(scenario_config('stabilization.yaml'), 3.0,
+                     world_options=dict(world, seed=1))
+    mean, kept = _held_force(run)
+    print(f'{label}: {mean:.3f} N, contact kept {kept}, whole-arm ratio '
+          f'{max(ratios(run, "whole_arm_impulsive_torque_Nm")):.4f}')
+    assert abs(mean - 57.0) <= 0.02 * 57.0 and kept
+    assert run.controller.counters['qp_failures'] == 0
+
+
+def test_the_admittance_loop_not_the_feed_forward_holds_the_force_under_model_error():
+    """With masses 10 % off, the feed-forward −Jᵀ K λ of (21) alone (no admittance task)
+    misses f* (the controller's gravity compensation is off); the admittance loop closes it."""
+    world = dict(link_mass_scale=0.9, seed=1)
+    ff_only = run_direct(scenario_config('stabilization.yaml', contact_tasks=[
+        'orientation', 'plane', 'force', 'posture']), 3.0, world_options=world)
+    closed = run_direct(scenario_config('stabilization.yaml'), 3.0, world_options=world)
+    (f_ff, _), (f_loop, _) = _held_force(ff_only), _held_force(closed)
+    print(f'masses -10 %: feed-forward alone {f_ff:.3f} N, with the admittance loop '
+          f'{f_loop:.3f} N (f* = 57 N)')
+    assert abs(f_ff - 57.0) > 0.04 * 57.0
+    assert abs(f_loop - 57.0) <= 0.02 * 57.0
