@@ -35,6 +35,8 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help='controller parameter override (repeatable)')
     p.add_argument('-b', '--bridge-param', action='append', default=[], metavar='NAME:=VALUE',
                    help='sim_bridge parameter override (repeatable)')
+    p.add_argument('--allow-unknown', action='store_true', help='run even when a params '
+                   'file, -p or -b names an unknown node or parameter (each node then warns)')
     p.add_argument('--no-record', action='store_true', help='do not record a bag')
     p.add_argument('--no-plots', action='store_true', help='do not write plots')
     p.add_argument('--timeout', type=float, help='wall-clock limit [s]')
@@ -46,7 +48,7 @@ def _param_options(args) -> dict:
     return dict(params_file=args.params_file, controller=parse_overrides(args.param),
                 bridge=parse_overrides(args.bridge_param), duration=args.duration,
                 robot=args.robot, control_rate=args.control_rate,
-                physics_rate=args.physics_rate)
+                physics_rate=args.physics_rate, allow_unknown=args.allow_unknown)
 
 
 def cmd_experiment(args) -> int:
@@ -66,8 +68,10 @@ def cmd_experiment(args) -> int:
 
 
 def cmd_sweep(args) -> int:
+    from impact_qp.experiment import build_parameters
     from impact_qp.sweep import run_sweep
     modes = ['generic', 'impact-aware'] if args.mode == 'both' else [args.mode]
+    build_parameters(args.scenario, modes[0], **_param_options(args))   # bad names: exit 1
     run_sweep(args.scenario, modes, args.seeds, args.out, jobs=args.jobs,
               first_seed=args.first_seed, record=args.record, **_param_options(args))
     return 0

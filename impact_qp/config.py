@@ -18,6 +18,9 @@ from impact_qp.errors import ConfigurationError
 
 TASK_NAMES = ('orientation', 'plane', 'max_normal_velocity', 'normal_velocity', 'impulse',
               'force', 'admittance', 'posture')
+# Longest accepted task list: every task once is 8; a list is checked before its names, so an
+# absurd length (1e5 entries) is rejected at once.
+MAX_TASKS = 16
 
 
 @dataclasses.dataclass(frozen=True)
@@ -215,10 +218,18 @@ def validate(spec: ParamSpec, value: Any) -> Any:
         if spec.name.endswith('_tasks'):
             # [''] is how an empty list is written where the type must be explicit (YAML, -p).
             value = [v for v in value if v]
+            if len(value) > MAX_TASKS:
+                raise ConfigurationError(f'{spec.name}: {len(value)} tasks, at most '
+                                         f'{MAX_TASKS} allowed (each of '
+                                         f'{", ".join(TASK_NAMES)} at most once)')
             unknown = [v for v in value if v not in TASK_NAMES]
             if unknown:
-                raise ConfigurationError(f'{spec.name}: unknown task(s) {unknown}; known: '
+                raise ConfigurationError(f'{spec.name}: unknown task(s) {unknown}; valid: '
                                          f'{", ".join(TASK_NAMES)}')
+            repeated = sorted({v for v in value if value.count(v) > 1})
+            if repeated:
+                raise ConfigurationError(f'{spec.name}: task(s) {repeated} listed more than '
+                                         f'once; each of {", ".join(TASK_NAMES)} at most once')
     else:  # pragma: no cover - a programming error in the table
         raise ConfigurationError(f'{spec.name}: unknown kind {kind}')
     return value

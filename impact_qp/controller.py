@@ -9,6 +9,7 @@ torque limits) and an explicit status; nothing here raises on a bad measurement 
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import time
@@ -80,47 +81,111 @@ class ImpactController:
         self.reset(counters=True)
 
     # ----------------------------------------------------------------- configuration
-    def configure(self, **values) -> None:
-        """Change parameters live (validated; nothing changes if any value is invalid)."""
-        read_only = {'robot', 'contact_frame', 'contact_offset', 'joints', 'control_rate_hz',
-                     'friction_generators'}
-        bad = read_only.intersection(values)
+    READ_ONLY = frozenset({'robot', 'contact_frame', 'contact_offset', 'joints',
+                           'control_rate_hz', 'friction_generators'})
+
+    def check(self, **values) -> ControllerConfig:
+        """Validate a live change as a whole; return the candidate configuration.
+
+        Nothing is changed: every value, the limits they give (capped at the URDF's), the
+        impact model and the task caches are computed from a copy. Raises ConfigurationError
+        naming the first bad parameter, its value and what is valid.
+        """
+        bad = self.READ_ONLY.intersection(values)
         if bad:
             raise ConfigurationError(f'{", ".join(sorted(bad))} cannot change while running')
-        old_limits = {k: getattr(self.config, k) for k in self._limit_names}
-        self.config.update(values)
-        try:
-            self._apply_limits()
-        except ConfigurationError:
-            self.config.update(old_limits)
-            self._apply_limits()
-            raise
+        candidate = copy.deepcopy(self.config)
+        candidate.update(values)
+        _, dtau = self._limits_for(candidate)
+        self._geometry_for(candidate, dtau)
+        return candidate
+
+    def configure(self, **values) -> None:
+        """Change parameters live: all or nothing (nothing changes if any value is invalid)."""
+        candidate = self.check(**values)
+        limits, dtau = self._limits_for(candidate)
+        geometry = self._geometry_for(candidate, dtau)
+        # Commit: nothing below raises.
+        for name, value in candidate.as_dict().items():
+            setattr(self.config, name, value)
+        self._commit_limits(limits, dtau)
         self.solver.max_iter = self.config.solver_max_iter
         self.solver.max_iter_in = self.config.solver_max_iter_in
         self.solver.eps_abs = self.config.solver_eps_abs
-        self._refresh_geometry()
+        self._commit_geometry(geometry)
         if 'wall_normal' in values or 'formulation' in values:
             self.solver.reset()
 
     _limit_names = ('torque_limit', 'velocity_limit', 'position_limit_lower',
                     'position_limit_upper', 'impulsive_torque_max')
 
-    def _apply_limits(self) -> None:
-        cfg, model = self.config, self.model
-        urdf = model.model
-        model.set_limits(tau_max=cfg.torque_limit or urdf.effortLimit,
-                         dq_max=cfg.velocity_limit or urdf.velocityLimit,
-                         q_min=cfg.position_limit_lower or urdf.lowerPositionLimit,
-                         q_max=cfg.position_limit_upper or urdf.upperPositionLimit)
-        if np.any(model.limits.q_min >= model.limits.q_max):
-            raise ConfigurationError('position_limit_lower must be below position_limit_upper')
+    def urdf_limits(self) -> Dict[str, np.ndarray]:
+        """The robot description's limits per parameter name (model joint order)."""
+        urdf = self.model.model
+        return {'torque_limit': np.asarray(urdf.effortLimit, dtype=float).copy(),
+                'velocity_limit': np.asarray(urdf.velocityLimit, dtype=float).copy(),
+                'position_limit_lower': np.asarray(urdf.lowerPositionLimit, float).copy(),
+                'position_limit_upper': np.asarray(urdf.upperPositionLimit, float).copy()}
+
+    def _limits_for(self, cfg: ControllerConfig):
+        """({tau_max, dq_max, q_min, q_max}, δτ bound) of a configuration, or raise.
+
+        An override may only tighten the URDF's limit: a larger |τ| or |q̇| bound, a lower
+        q_min or a higher q_max than the URDF's is rejected with the URDF value in the reason.
+        Where the URDF has no limit (0, missing or infinite), any valid override is accepted.
+        """
+        urdf, names, unit = self.urdf_limits(), self.model.joint_names, {
+            'torque_limit': 'Nm', 'velocity_limit': 'rad/s', 'position_limit_lower': 'rad',
+            'position_limit_upper': 'rad'}
+        out = {}
+        for name, key in (('torque_limit', 'tau_max'), ('velocity_limit', 'dq_max'),
+                          ('position_limit_lower', 'q_min'),
+                          ('position_limit_upper', 'q_max')):
+            value, ref = getattr(cfg, name), urdf[name]
+            if not value:
+                out[key] = ref
+                continue
+            arr = np.asarray(value, dtype=float)
+            if arr.shape != (self.n,):
+                raise ConfigurationError(
+                    f'{name} needs {self.n} values ({", ".join(names)}) or none (= URDF), got '
+                    f'{arr.size}: {list(value)}')
+            if name == 'position_limit_lower':
+                known = np.isfinite(ref) & (np.abs(ref) < 1e300)
+                looser = known & (arr < ref)
+            elif name == 'position_limit_upper':
+                known = np.isfinite(ref) & (np.abs(ref) < 1e300)
+                looser = known & (arr > ref)
+            else:
+                known = np.isfinite(ref) & (ref > 0) & (ref < 1e300)
+                looser = known & (arr > ref)
+            if looser.any():
+                i = int(np.argmax(looser))
+                bound = 'below' if name == 'position_limit_lower' else 'above'
+                raise ConfigurationError(
+                    f'{name}[{i}] ({names[i]}) = {arr[i]:g} {unit[name]} is {bound} the URDF '
+                    f'limit {ref[i]:g} {unit[name]}: an override may only tighten the robot\'s '
+                    f'limits; URDF {name}: [{", ".join(f"{v:g}" for v in ref)}]')
+            out[key] = arr
+        if np.any(out['q_min'] >= out['q_max']):
+            i = int(np.argmax(out['q_min'] >= out['q_max']))
+            raise ConfigurationError(
+                f'position_limit_lower must be below position_limit_upper for every joint; '
+                f'{names[i]}: {out["q_min"][i]:g} >= {out["q_max"][i]:g} rad')
         dtau = np.asarray(cfg.impulsive_torque_max, dtype=float)
         if dtau.size == 1:
             dtau = np.full(self.n, float(dtau[0]))
         if dtau.shape != (self.n,):
             raise ConfigurationError(f'impulsive_torque_max needs 1 or {self.n} values, got '
                                      f'{dtau.size}')
+        return out, dtau
+
+    def _commit_limits(self, limits: Dict[str, np.ndarray], dtau: np.ndarray) -> None:
+        self.model.set_limits(**limits)
         self.dtau_max = dtau
+
+    def _apply_limits(self) -> None:
+        self._commit_limits(*self._limits_for(self.config))
 
     def reset(self, counters: bool = False) -> None:
         """Back to the approach phase; the next state sets the held orientation and plane.
@@ -150,21 +215,29 @@ class ImpactController:
     def impact_parameters(self) -> ImpactParameters:
         return self._imp
 
+    def _geometry_for(self, cfg: ControllerConfig, dtau: np.ndarray) -> dict:
+        """What depends only on parameters (n, K, tangent axes, impact model), computed."""
+        normal = unit_normal(cfg.wall_normal).copy()
+        normal.setflags(write=False)      # shared by the tasks and the impact model
+        return {
+            '_n': normal,
+            '_K': friction_cone_generators(normal, cfg.friction_mu, cfg.friction_generators),
+            '_tangents': T.tangent_axes(normal),
+            '_imp': ImpactParameters(normal=normal, restitution_max=cfg.restitution_max,
+                                     impact_duration=cfg.impact_duration_s, dtau_max=dtau,
+                                     mu=cfg.friction_mu, n_generators=cfg.friction_generators,
+                                     jump_model=cfg.jump_model,
+                                     literal_eq16_17=cfg.literal_eq16_17),
+            '_reg': T.Regularization(cfg.reg_ddq, cfg.reg_dq_jump, cfg.reg_lambda)}
+
+    def _commit_geometry(self, geometry: dict) -> None:
+        for name, value in geometry.items():
+            setattr(self, name, value)
+        self._task_cache = {}
+
     def _refresh_geometry(self) -> None:
         """Cache what depends only on parameters: n, K, the tangent axes."""
-        cfg = self.config
-        self._n = unit_normal(cfg.wall_normal).copy()
-        self._n.setflags(write=False)      # shared by the tasks and the impact model
-        self._K = friction_cone_generators(self._n, cfg.friction_mu, cfg.friction_generators)
-        self._tangents = T.tangent_axes(self._n)
-        self._imp = ImpactParameters(normal=self._n, restitution_max=cfg.restitution_max,
-                                     impact_duration=cfg.impact_duration_s,
-                                     dtau_max=self.dtau_max, mu=cfg.friction_mu,
-                                     n_generators=cfg.friction_generators,
-                                     jump_model=cfg.jump_model,
-                                     literal_eq16_17=cfg.literal_eq16_17)
-        self._reg = T.Regularization(cfg.reg_ddq, cfg.reg_dq_jump, cfg.reg_lambda)
-        self._task_cache = {}
+        self._commit_geometry(self._geometry_for(self.config, self.dtau_max))
 
     def _tasks_for(self, phase: str) -> List[T.Task]:
         """Task objects of a phase, built once per configuration and phase references."""

@@ -10,6 +10,7 @@ controller's reports and the bag.
 
 from __future__ import annotations
 
+import difflib
 import json
 import os
 import random
@@ -18,7 +19,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import yaml
 
@@ -64,13 +65,74 @@ def parse_overrides(items: Sequence[str]) -> Dict[str, Any]:
     return out
 
 
+# Parameters every rclpy node declares itself.
+ROS_NODE_PARAMS = ('use_sim_time', 'start_type_description_service')
+
+
+def valid_names() -> Dict[str, Tuple[str, ...]]:
+    """Parameter names each node of an experiment declares."""
+    from impact_qp.config import CONTROLLER_PARAMS
+    from sim_bridge.node import bridge_param_specs
+    return {CONTROLLER: tuple(p.name for p in CONTROLLER_PARAMS) + ROS_NODE_PARAMS,
+            BRIDGE: tuple(p.name for p in bridge_param_specs()) + ROS_NODE_PARAMS}
+
+
+def _nearest(name: str, valid: Sequence[str]) -> str:
+    match = difflib.get_close_matches(name, list(valid), n=1)
+    return f" (did you mean '{match[0]}'?)" if match else ''
+
+
+def unknown_names(params_file: Optional[str] = None,
+                  controller: Optional[Dict[str, Any]] = None,
+                  bridge: Optional[Dict[str, Any]] = None) -> List[str]:
+    """One message per unknown node key or parameter name, with the nearest valid name.
+
+    Checked: the top-level keys of the user's params file (impact_qp_controller, sim_bridge,
+    their ``/``-prefixed forms and ``/**``), the names under each (a ``/**`` name must be known
+    to one of the nodes), and the ``-p`` (controller) and ``-b`` (bridge) overrides.
+    """
+    valid = valid_names()
+    keys = {CONTROLLER: CONTROLLER, '/' + CONTROLLER: CONTROLLER, BRIDGE: BRIDGE,
+            '/' + BRIDGE: BRIDGE, '/**': None, '**': None}
+    out: List[str] = []
+    if params_file:
+        data = yaml.safe_load(Path(params_file).read_text()) or {}
+        for key, section in data.items():
+            if key not in keys:
+                out.append(f'params file {params_file}: unknown node key {key!r}'
+                           f'{_nearest(str(key), list(keys))}; valid: {CONTROLLER}, '
+                           f'{BRIDGE}, /**')
+                continue
+            node = keys[key]
+            names = valid[node] if node else valid[CONTROLLER] + valid[BRIDGE]
+            params = section.get('ros__parameters') if isinstance(section, dict) else None
+            if not isinstance(params, dict):
+                continue            # load_param_file has reported a malformed section
+            for name in params:
+                if name not in names:
+                    out.append(f'params file {params_file}: unknown parameter {name!r} under '
+                               f'{key}{_nearest(str(name), names)}')
+    for option, node, values in (('-p', CONTROLLER, controller), ('-b', BRIDGE, bridge)):
+        for name in values or {}:
+            if name not in valid[node]:
+                out.append(f'{option} {name}: unknown {node} parameter'
+                           f'{_nearest(name, valid[node])}')
+    return out
+
+
 def build_parameters(scenario: str, mode: str, *, params_file: Optional[str] = None,
                      controller: Optional[Dict[str, Any]] = None,
                      bridge: Optional[Dict[str, Any]] = None, seed: Optional[int] = None,
                      wall_distance: Optional[float] = None, duration: float = 3.0,
                      robot: Optional[str] = None, control_rate: Optional[float] = None,
-                     physics_rate: Optional[float] = None) -> Dict[str, Dict[str, Any]]:
-    """Merged parameters per node: scenario file < user file < options < overrides."""
+                     physics_rate: Optional[float] = None,
+                     allow_unknown: bool = False) -> Dict[str, Dict[str, Any]]:
+    """Merged parameters per node: scenario file < user file < options < overrides.
+
+    An unknown node key or parameter name (see :func:`unknown_names`) raises
+    ConfigurationError listing each with the nearest valid name, unless ``allow_unknown``
+    (then they are passed on, and each node warns about the names it does not declare).
+    """
     if scenario not in SCENARIOS:
         raise ConfigurationError(f'unknown scenario {scenario!r}; choose one of '
                                  f'{", ".join(SCENARIOS)}')
@@ -82,6 +144,9 @@ def build_parameters(scenario: str, mode: str, *, params_file: Optional[str] = N
     if params_file:
         ctl.update(load_param_file(params_file, CONTROLLER))
         brg.update(load_param_file(params_file, BRIDGE))
+    unknown = unknown_names(params_file, controller, bridge)
+    if unknown and not allow_unknown:
+        raise ConfigurationError('; '.join(unknown) + ' (--allow-unknown runs anyway)')
     ctl['formulation'] = mode
     if robot:
         ctl['robot'] = brg['robot'] = robot

@@ -38,7 +38,7 @@ from std_srvs.srv import SetBool, Trigger
 from impact_qp.errors import ConfigurationError, ImpactQPError
 from impact_qp.nodes.fastwait import SubscriptionWaiter
 from impact_qp.nodes.graph import outputs_ready
-from impact_qp.nodes.params import init_rclpy
+from impact_qp.nodes.params import declare_array, init_rclpy, warn_unknown
 from sim_bridge.world import (TIP_SHAPES, WALL_COLLISION_MODES, SimWorld, StepResult,
                               WorldConfig)
 
@@ -339,16 +339,18 @@ class SimBridgeNode(Node):
                 overrides[name] = _coerce(overrides[name], ptype)
             descriptor = _descriptor(desc, read_only, frange, irange, cons)
             try:
-                if isinstance(default, list) and not default:
-                    # An empty default cannot carry its type: declare by type (NOT_SET unless
-                    # overridden); NOT_SET reads as the empty default.
-                    self.declare_parameter(name, ptype, descriptor)
+                if isinstance(default, list):
+                    # Always a value of its type, [] included, so GetParameters (and
+                    # `ros2 param dump`) can answer every name.
+                    descriptor.type = ptype.value
+                    declare_array(self, name, ptype, default, descriptor)
                 else:
                     self.declare_parameter(name, default, descriptor)
             except InvalidParameterTypeException as exc:
                 raise ConfigurationError(f'parameter {name}: {exc}') from exc
             except InvalidParameterValueException as exc:
                 raise ConfigurationError(f'parameter {name}: {exc}') from exc
+        self.unknown_parameters = warn_unknown(self)
 
     def _pre_set(self, params: List[Parameter]) -> List[Parameter]:
         return [_coerce(p, _PARAMS[p.name][0]) if p.name in _PARAMS else p for p in params]

@@ -472,14 +472,23 @@ class SimWorld:
         self.q_min = np.where(bad, -np.inf, lower_a)
         self.q_max = np.where(bad, np.inf, upper_a)
         self.dq_max = np.where(np.array(velocity) > 0, np.array(velocity, float), np.inf)
+        urdf_effort = np.array(effort, float)
         if cfg.effort_limits is not None:
             lim = np.asarray(cfg.effort_limits, dtype=float).reshape(-1)
             if lim.shape != (self.dof,) or not np.all(lim > 0):
                 raise ConfigurationError(f'effort_limits needs {self.dof} positive values '
                                          f'({", ".join(names)}), got {list(lim)}')
+            # Only tighter than the robot's: the URDF effort caps an override (where the URDF
+            # has one; a joint without an effort attribute accepts any positive value).
+            looser = (urdf_effort > 0) & (lim > urdf_effort)
+            if looser.any():
+                i = int(np.argmax(looser))
+                raise ConfigurationError(
+                    f'effort_limits[{i}] ({names[i]}) = {lim[i]:g} Nm is above the URDF limit '
+                    f'{urdf_effort[i]:g} Nm: an override may only tighten the robot\'s limits; '
+                    f'URDF effort: [{", ".join(f"{v:g}" for v in urdf_effort)}]')
         else:
-            lim = np.array(effort, float)
-            lim = np.where(lim > 0, lim, np.inf)  # no effort attribute: unlimited
+            lim = np.where(urdf_effort > 0, urdf_effort, np.inf)  # no effort attribute: none
         self.effort_limits = lim
         q0 = self.spec.q0 if cfg.q0 is None else cfg.q0
         self.q0 = np.zeros(self.dof) if q0 is None else self._vector(q0, 'q0')

@@ -31,7 +31,7 @@ from impact_qp.controller import ImpactController, StepOutput
 from impact_qp.errors import ConfigurationError, ImpactQPError
 from impact_qp.nodes.fastwait import SubscriptionWaiter, spin_with_fast_path, take_latest
 from impact_qp.nodes.graph import outputs_ready
-from impact_qp.nodes.params import declare_all, init_rclpy, install_callbacks
+from impact_qp.nodes.params import declare_all, init_rclpy, install_callbacks, warn_unknown
 from impact_qp.stats import DurationHistogram
 
 NODE_NAME = 'impact_qp_controller'
@@ -75,7 +75,9 @@ class ControllerNode(Node):
                 f'{self.core.model.joint_names}')
         self.joint_names: List[str] = list(names)
         self._model_index = [self.core.model.joint_names.index(j) for j in self.joint_names]
-        install_callbacks(self, CONTROLLER_PARAMS, lambda changes: self.core.configure(**changes))
+        install_callbacks(self, CONTROLLER_PARAMS, lambda changes: self.core.check(**changes),
+                          lambda changes: self.core.configure(**changes))
+        self.unknown_parameters = warn_unknown(self)
 
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         # Outputs keep a deep history so a recorder acknowledging late loses nothing.
@@ -189,6 +191,10 @@ class ControllerNode(Node):
             order = self._state_order              # the usual case: the same names every step
         else:
             index = {name: i for i, name in enumerate(names)}
+            if len(index) != len(names):           # never "the last one wins"
+                repeated = sorted({j for j in names if names.count(j) > 1})
+                raise ImpactQPError(f'joint state names {repeated} more than once; each joint '
+                                    f'must appear once ({", ".join(model_names)})')
             missing = [j for j in model_names if j not in index]
             if missing:
                 self.counters['unknown_joint_names'] += 1

@@ -7,10 +7,15 @@ with a message naming the parameter and the expected type.
 
 from __future__ import annotations
 
+import array
+import copy
+import difflib
 import sys
-from typing import Callable, Dict, List, Sequence
+from pathlib import Path
+from typing import Callable, Dict, Iterable, List, Optional, Sequence
 
 import rclpy
+import yaml
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType, SetParametersResult)
 from rclpy.node import Node
@@ -89,35 +94,73 @@ def declare_all(node: Node, specs: Sequence[ParamSpec]) -> Dict[str, object]:
                     fixed.to_parameter_msg().value.type != _TYPES[spec.kind]:
                 raise ConfigurationError(_type_error(spec, fixed))
             overrides[spec.name] = fixed
-        empty_default = isinstance(spec.default, list) and not spec.default
         try:
-            if empty_default:
-                # rclpy cannot type an empty list (it becomes a byte array): such parameters
-                # are declared by type and stay "not set" until given, which means "empty".
-                param = node.declare_parameter(spec.name, _PTYPES[spec.kind], descriptor(spec))
+            if isinstance(spec.default, list):
+                param = declare_array(node, spec.name, _PTYPES[spec.kind], spec.default,
+                                      descriptor(spec))
             else:
                 param = node.declare_parameter(spec.name, spec.default, descriptor(spec))
         except Exception as exc:  # rclpy raises several exception types here
             raise ConfigurationError(f'parameter {spec.name}: {exc}') from exc
-        value = param.value if param.value is not None else spec.default
-        values[spec.name] = list(value) if isinstance(value, (list, tuple)) else value
+        value = param.value
+        values[spec.name] = list(value) if isinstance(value, (list, tuple, array.array)) \
+            else value
     return values
 
 
-def install_callbacks(node: Node, specs: Sequence[ParamSpec],
-                      apply: Callable[[Dict[str, object]], None]) -> None:
-    """Pre-set coercion and an on-set validator that calls ``apply`` (which may raise).
+def declare_array(node: Node, name: str, ptype: Parameter.Type, default: list,
+                  desc: ParameterDescriptor) -> Parameter:
+    """Declare an array parameter that always has a value of its type, even when empty.
 
-    ``apply`` receives {name: value} of the changed parameters; a ConfigurationError (or
-    ValueError) it raises rejects the whole set with its message as the reason.
+    rclpy cannot infer the type of an empty list (``[]`` reads as a byte array), and an empty
+    list in a params file (``torque_limit: []``, as ``ros2 param dump`` writes it) or ``-p``
+    arrives as "not set". A parameter declared by type alone stays "not set", and a
+    GetParameters request naming it returns no values at all (``ros2 param dump`` then prints
+    ``ros__parameters: {}``). So: declare by type, writable; give it the typed default (or the
+    typed empty list when the override was an explicit empty list); then apply the final
+    descriptor (read-only ones included) with the public ``set_descriptor``.
+    """
+    writable = copy.deepcopy(desc)
+    writable.read_only = False
+    given = name in getattr(node, '_parameter_overrides', {})
+    if default:
+        param = node.declare_parameter(name, default, writable)
+    else:
+        param = node.declare_parameter(name, ptype, writable)
+    if param.type_ == Parameter.Type.NOT_SET:
+        value = [] if given or not default else list(default)
+        result = node.set_parameters([Parameter(name, ptype, value)])[0]
+        if not result.successful:
+            raise ConfigurationError(f'parameter {name}: {result.reason}')
+    if desc.read_only:
+        node.set_descriptor(name, desc)
+    return node.get_parameter(name)
+
+
+def install_callbacks(node: Node, specs: Sequence[ParamSpec],
+                      check: Callable[[Dict[str, object]], None],
+                      apply: Callable[[Dict[str, object]], None]) -> None:
+    """Pre-set coercion, an on-set validator (``check``) and a post-set applier (``apply``).
+
+    Both receive {name: value} of the parameters of one set (one parameter for
+    SetParameters, all of them for SetParametersAtomically). ``check`` must validate the set
+    as a whole without changing anything; a ConfigurationError (or ValueError) it raises
+    rejects the whole set with its message as the reason. ``apply`` runs only after rclpy
+    stored the values (every on-set callback accepted), so the running configuration and the
+    parameters never disagree: all or nothing.
     """
     by_name = {s.name: s for s in specs}
 
     def pre_set(params: List[Parameter]) -> List[Parameter]:
         return [_coerce(by_name[p.name], p) if p.name in by_name else p for p in params]
 
+    def changes_of(params: List[Parameter]) -> Dict[str, object]:
+        return {p.name: (list(p.value) if p.value is not None and not isinstance(
+            p.value, (str, bool, int, float)) else p.value)
+            for p in params if p.name in by_name}
+
     def on_set(params: List[Parameter]) -> SetParametersResult:
-        changes = {p.name: p.value for p in params if p.name in by_name}
+        changes = changes_of(params)
         if not changes:
             return SetParametersResult(successful=True)
         for p in params:
@@ -125,15 +168,96 @@ def install_callbacks(node: Node, specs: Sequence[ParamSpec],
             if spec is not None and p.to_parameter_msg().value.type != _TYPES[spec.kind]:
                 return SetParametersResult(successful=False, reason=_type_error(spec, p))
         try:
-            apply(changes)
+            check(changes)
         except (ConfigurationError, ValueError) as exc:
             return SetParametersResult(successful=False, reason=str(exc))
         except Exception as exc:  # never let a parameter service call kill the node
             return SetParametersResult(successful=False, reason=f'rejected: {exc!r}')
         return SetParametersResult(successful=True)
 
+    def post_set(params: List[Parameter]) -> None:
+        changes = changes_of(params)
+        if not changes:
+            return
+        try:
+            apply(changes)
+        except Exception as exc:  # checked in on_set: a programming error, never a crash
+            node.get_logger().error(f'parameters {sorted(changes)} accepted but not applied: '
+                                    f'{exc!r}')
+
     node.add_pre_set_parameters_callback(pre_set)
     node.add_on_set_parameters_callback(on_set)
+    node.add_post_set_parameters_callback(post_set)
+
+
+# Node names of this package (keys of a params file that configure one of its nodes).
+PACKAGE_NODES = ('impact_qp_controller', 'sim_bridge', 'impact_qp_recorder')
+_WILDCARDS = ('/**', '**')
+_INIT_ARGS: List[str] = []
+
+
+def nearest(name: str, valid: Iterable[str]) -> str:
+    """`` (did you mean 'x'?)`` with the closest valid name, or '' when none is close."""
+    match = difflib.get_close_matches(name, list(valid), n=1)
+    return f" (did you mean '{match[0]}'?)" if match else ''
+
+
+def unknown_overrides(node: Node) -> List[str]:
+    """One message per override (``-p`` or params file) naming no declared parameter.
+
+    rclpy keeps overrides of undeclared names silently (the node is created with
+    ``allow_undeclared_parameters=False`` and without ``automatically_declare_parameters_from_
+    overrides``), so a typo such as ``desird_force`` would otherwise start with the default.
+    Call after every parameter is declared.
+    """
+    declared = sorted(node._parameters)
+    overrides = getattr(node, '_parameter_overrides', {})
+    return [f'unknown parameter {name!r} ignored{nearest(name, declared)}'
+            for name in sorted(overrides) if not node.has_parameter(name)]
+
+
+def params_files(args: Sequence[str]) -> List[str]:
+    """Paths given with ``--params-file`` in a command line."""
+    args = list(args)
+    return [args[i + 1] for i, a in enumerate(args[:-1]) if a == '--params-file']
+
+
+def unknown_node_keys(path: str) -> List[str]:
+    """Messages for top-level keys of a params file close to, but not, a node of this package.
+
+    A key far from every node name is assumed to configure another node and is not reported.
+    """
+    try:
+        data = yaml.safe_load(Path(path).read_text())
+    except (OSError, yaml.YAMLError):
+        return []          # rcl has already reported (or will report) an unreadable file
+    if not isinstance(data, dict):
+        return []
+    out = []
+    for key in data:
+        base = str(key).rsplit('/', 1)[-1]
+        if key in _WILDCARDS or base in PACKAGE_NODES:
+            continue
+        hint = nearest(base, PACKAGE_NODES)
+        if hint:
+            out.append(f'params file {path}: node key {key!r} matches no node of impact_qp, '
+                       f'its parameters are ignored{hint}')
+    return out
+
+
+def warn_unknown(node: Node, args: Optional[Sequence[str]] = None) -> List[str]:
+    """Log a warning per unknown parameter name or node key given to this node; return them.
+
+    ``args``: the node's command line (default: the one :func:`init_rclpy` saw, else
+    ``sys.argv``).
+    """
+    args = list(args if args is not None else (_INIT_ARGS or sys.argv))
+    messages = unknown_overrides(node)
+    for path in params_files(args):
+        messages += unknown_node_keys(path)
+    for message in messages:
+        node.get_logger().warning(message)
+    return messages
 
 
 def init_rclpy(argv, node_name: str, **kwargs) -> bool:
@@ -142,6 +266,7 @@ def init_rclpy(argv, node_name: str, **kwargs) -> bool:
     Returns False after printing ``<node>: invalid arguments: <reason>`` to stderr; the caller
     then exits with code 2 instead of a traceback.
     """
+    _INIT_ARGS[:] = list(argv if argv is not None else sys.argv)
     try:
         rclpy.init(args=argv, **kwargs)
     except Exception as exc:  # rclpy raises RCLError (not exported) for unparsable arguments
