@@ -123,7 +123,7 @@ def test_reordered_joint_names_simply_work(controller):
 
 
 @pytest.mark.parametrize('case', ['nan_position', 'inf_velocity', 'unknown_name',
-                                  'missing_name', 'wrong_length'])
+                                  'missing_name', 'wrong_length', 'duplicate_name'])
 def test_bad_joint_state_is_answered_safely_and_counted(controller, case):
     probe, proc, _ = controller
     before = last_counters(probe)['bad_state']
@@ -138,6 +138,9 @@ def test_bad_joint_state_is_answered_safely_and_counted(controller, case):
         names, pos, vel = names[:5], pos[:5], vel[:5]
     elif case == 'wrong_length':
         pos = pos[:4]
+    elif case == 'duplicate_name':
+        # Every joint present, one of them twice with another value: never "the last wins".
+        names, pos, vel = names + [NAMES[1]], pos + [0.5], vel + [0.0]
     cmd = probe.send_state(names=names, position=pos, velocity=vel)
     assert finite_and_bounded(cmd)
     assert probe.status[-1]['status'].startswith('fallback:')

@@ -64,8 +64,18 @@ _PTYPES = {
 }
 
 
+_ARRAY_TYPES = (Parameter.Type.BYTE_ARRAY, Parameter.Type.BOOL_ARRAY,
+                Parameter.Type.INTEGER_ARRAY, Parameter.Type.DOUBLE_ARRAY,
+                Parameter.Type.STRING_ARRAY)
+
+
 def _coerce(spec: ParamSpec, param: Parameter) -> Parameter:
-    """Integer → double (also in arrays), on purpose; everything else unchanged."""
+    """Integer → double (also in arrays), on purpose; an empty array of any element type to
+    the spec's (a client cannot type ``[]``: rclpy sends a byte array, ``ros2 param set`` a
+    bool array); everything else unchanged."""
+    if spec.kind.endswith('_array') and param.type_ in _ARRAY_TYPES and \
+            len(param.value) == 0:
+        return Parameter(param.name, _PTYPES[spec.kind], [])
     if spec.kind == 'double' and param.type_ == Parameter.Type.INTEGER:
         return Parameter(param.name, Parameter.Type.DOUBLE, float(param.value))
     if spec.kind == 'double_array' and param.type_ == Parameter.Type.INTEGER_ARRAY:
