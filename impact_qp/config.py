@@ -63,9 +63,11 @@ CONTROLLER_PARAMS: Tuple[ParamSpec, ...] = (
        choices=('feasibility', 'stabilization', 'max-impulse', 'custom')),
     _p('approach_tasks', 'string_array', ['orientation', 'plane', 'max_normal_velocity',
                                           'posture'],
-       f'tasks before impact detection; any of {", ".join(TASK_NAMES)}'),
-    _p('contact_tasks', 'string_array', [], 'tasks after impact detection (empty = keep the '
-       'approach tasks, the controller stays unaware of the impact)'),
+       f'tasks before impact detection: each of {", ".join(TASK_NAMES)} at most once '
+       f'(at most {MAX_TASKS} entries)'),
+    _p('contact_tasks', 'string_array', [], 'tasks after impact detection, same names and rules '
+       'as approach_tasks (empty = keep the approach tasks, the controller stays unaware of the '
+       'impact)'),
     # --- impact model (live) ---
     _p('wall_normal', 'double_array', [-1.0, 0.0, 0.0], 'outward unit normal of the surface, '
        'towards the robot (world axes); the wall position is unknown', length=3),
@@ -91,11 +93,15 @@ CONTROLLER_PARAMS: Tuple[ParamSpec, ...] = (
     _p('separation_velocity', 'double', 0.01, 'speed away from the surface [m/s] above which '
        'the separation gate applies', low=0.0, high=10.0),
     # --- limit overrides (live) ---
-    _p('torque_limit', 'double_array', [], 'override |τ| limits per joint [Nm]; empty = URDF'),
-    _p('velocity_limit', 'double_array', [], 'override |q̇| limits per joint [rad/s]; empty = '
-       'URDF'),
-    _p('position_limit_lower', 'double_array', [], 'override lower q limits [rad]; empty = URDF'),
-    _p('position_limit_upper', 'double_array', [], 'override upper q limits [rad]; empty = URDF'),
+    _p('torque_limit', 'double_array', [], 'override |τ| limits per joint [Nm], each at most the '
+       "URDF's (a looser value is rejected; any positive value where the URDF has none); "
+       'empty = URDF'),
+    _p('velocity_limit', 'double_array', [], 'override |q̇| limits per joint [rad/s], each at '
+       "most the URDF's (as torque_limit); empty = URDF"),
+    _p('position_limit_lower', 'double_array', [], 'override lower q limits [rad], each at least '
+       "the URDF's; empty = URDF"),
+    _p('position_limit_upper', 'double_array', [], 'override upper q limits [rad], each at most '
+       "the URDF's; empty = URDF"),
     # --- task weights and gains (live) ---
     _p('w_orientation', 'double', 10.0, 'weight of the orientation task', low=0.0, high=1e6),
     _p('kp_orientation', 'double', 100.0, 'orientation stiffness [1/s²]', low=0.0, high=1e5),

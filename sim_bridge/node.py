@@ -120,8 +120,10 @@ _PARAMS = {
                         None, 'integer multiple of control_rate_hz'),
     'gravity': (T.BOOL, True, 'gravity on (-9.81 m/s^2 along world z)', True, None, None, ''),
     'gui': (T.BOOL, False, 'open the pybullet GUI (needs a display)', True, None, None, ''),
-    'effort_limits': (T.DOUBLE_ARRAY, [], 'torque limits [Nm] in model joint order; empty = '
-                      'URDF effort', True, None, None, 'one positive value per joint or empty'),
+    'effort_limits': (T.DOUBLE_ARRAY, [], 'torque limits [Nm] in model joint order, each at '
+                      "most the URDF effort (any positive value where the URDF has none); "
+                      'empty = URDF effort', True, None, None,
+                      'one positive value per joint, at most the URDF effort, or empty'),
     'max_command_ratio': (T.DOUBLE, 10.0, 'commands with |tau| > ratio x limit are rejected',
                           False, (1.0, 1e6), None, ''),
     'impact_duration': (T.DOUBLE, 0.005, 'impact duration delta_t [s] for average_force_N',
