@@ -18,6 +18,9 @@ from impact_qp.errors import ConfigurationError
 
 TASK_NAMES = ('orientation', 'plane', 'max_normal_velocity', 'normal_velocity', 'impulse',
               'force', 'admittance', 'posture')
+# Longest accepted task list: every task once is 8; a list is checked before its names, so an
+# absurd length (1e5 entries) is rejected at once.
+MAX_TASKS = 16
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,9 +63,11 @@ CONTROLLER_PARAMS: Tuple[ParamSpec, ...] = (
        choices=('feasibility', 'stabilization', 'max-impulse', 'custom')),
     _p('approach_tasks', 'string_array', ['orientation', 'plane', 'max_normal_velocity',
                                           'posture'],
-       f'tasks before impact detection; any of {", ".join(TASK_NAMES)}'),
-    _p('contact_tasks', 'string_array', [], 'tasks after impact detection (empty = keep the '
-       'approach tasks, the controller stays unaware of the impact)'),
+       f'tasks before impact detection: each of {", ".join(TASK_NAMES)} at most once '
+       f'(at most {MAX_TASKS} entries)'),
+    _p('contact_tasks', 'string_array', [], 'tasks after impact detection, same names and rules '
+       'as approach_tasks (empty = keep the approach tasks, the controller stays unaware of the '
+       'impact)'),
     # --- impact model (live) ---
     _p('wall_normal', 'double_array', [-1.0, 0.0, 0.0], 'outward unit normal of the surface, '
        'towards the robot (world axes); the wall position is unknown', length=3),
@@ -102,11 +107,15 @@ CONTROLLER_PARAMS: Tuple[ParamSpec, ...] = (
        'predicted inelastic (c = 0) by the reported jump prediction, as the simulator makes '
        'them; the constraints keep c̄ (the conservative bound)', low=0.0, high=10.0),
     # --- limit overrides (live) ---
-    _p('torque_limit', 'double_array', [], 'override |τ| limits per joint [Nm]; empty = URDF'),
-    _p('velocity_limit', 'double_array', [], 'override |q̇| limits per joint [rad/s]; empty = '
-       'URDF'),
-    _p('position_limit_lower', 'double_array', [], 'override lower q limits [rad]; empty = URDF'),
-    _p('position_limit_upper', 'double_array', [], 'override upper q limits [rad]; empty = URDF'),
+    _p('torque_limit', 'double_array', [], 'override |τ| limits per joint [Nm], each at most the '
+       "URDF's (a looser value is rejected; any positive value where the URDF has none); "
+       'empty = URDF'),
+    _p('velocity_limit', 'double_array', [], 'override |q̇| limits per joint [rad/s], each at '
+       "most the URDF's (as torque_limit); empty = URDF"),
+    _p('position_limit_lower', 'double_array', [], 'override lower q limits [rad], each at least '
+       "the URDF's; empty = URDF"),
+    _p('position_limit_upper', 'double_array', [], 'override upper q limits [rad], each at most '
+       "the URDF's; empty = URDF"),
     # --- task weights and gains (live) ---
     _p('w_orientation', 'double', 10.0, 'weight of the orientation task', low=0.0, high=1e6),
     _p('kp_orientation', 'double', 100.0, 'orientation stiffness [1/s²]', low=0.0, high=1e5),
@@ -229,10 +238,18 @@ def validate(spec: ParamSpec, value: Any) -> Any:
         if spec.name.endswith('_tasks'):
             # [''] is how an empty list is written where the type must be explicit (YAML, -p).
             value = [v for v in value if v]
+            if len(value) > MAX_TASKS:
+                raise ConfigurationError(f'{spec.name}: {len(value)} tasks, at most '
+                                         f'{MAX_TASKS} allowed (each of '
+                                         f'{", ".join(TASK_NAMES)} at most once)')
             unknown = [v for v in value if v not in TASK_NAMES]
             if unknown:
-                raise ConfigurationError(f'{spec.name}: unknown task(s) {unknown}; known: '
+                raise ConfigurationError(f'{spec.name}: unknown task(s) {unknown}; valid: '
                                          f'{", ".join(TASK_NAMES)}')
+            repeated = sorted({v for v in value if value.count(v) > 1})
+            if repeated:
+                raise ConfigurationError(f'{spec.name}: task(s) {repeated} listed more than '
+                                         f'once; each of {", ".join(TASK_NAMES)} at most once')
     else:  # pragma: no cover - a programming error in the table
         raise ConfigurationError(f'{spec.name}: unknown kind {kind}')
     return value

@@ -36,7 +36,7 @@ def test_support_point_rows_and_drift_match_finite_differences():
 
     def reach(qq, vv):
         ctl.model.update(qq, vv)
-        return ctl.geometry.support(model, data, n)
+        return ctl.link_geometry.support(model, data, n)
 
     h = 1e-5
     s0 = reach(q, dq)
