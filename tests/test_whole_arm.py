@@ -142,3 +142,21 @@ def test_the_admittance_loop_not_the_feed_forward_holds_the_force_under_model_er
           f'{f_loop:.3f} N (f* = 57 N)')
     assert abs(f_ff - 57.0) > 0.04 * 57.0
     assert abs(f_loop - 57.0) <= 0.02 * 57.0
+
+
+def test_the_papers_literal_forms_and_what_they_give():
+    """literal_eq16_17: the printed (16)-(17) give the same run here (the joints stay below a
+    third of their velocity limits, so neither form binds); impulse_v_floor = 0: the gradient
+    of (24) vanishes at rest, so the arm never starts and never reaches the wall."""
+    literal = run_direct(scenario_config('feasibility.yaml', literal_eq16_17=True), 1.2,
+                         world_options=dict(seed=3))
+    coupled = run_direct(scenario_config('feasibility.yaml'), 1.2, world_options=dict(seed=3))
+    v_lit, v_cpl = (r.impacts[0]['normal_velocity_pre_mps'] for r in (literal, coupled))
+    print(f'first contact: literal (16)-(17) {v_lit:.4f} m/s, coupled {v_cpl:.4f} m/s; '
+          f'whole-arm ratio {max(ratios(literal, "whole_arm_impulsive_torque_Nm")):.4f}')
+    assert abs(v_lit - v_cpl) <= 1e-3
+    assert max(ratios(literal, 'whole_arm_impulsive_torque_Nm')) <= 1.02
+    still = run_direct(scenario_config('max_impulse.yaml', impulse_v_floor=0.0), 1.2,
+                       world_options=dict(seed=0))
+    assert not still.impacts
+    assert max(still.world_stats['max_dq_ratio']) < 0.01
