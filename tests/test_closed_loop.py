@@ -33,6 +33,23 @@ def test_generic_hits_fast_and_breaks_the_impulsive_bounds():
     assert worst_ratio(run) > 1.0
 
 
+def test_generic_breaks_the_whole_arm_bound_and_fails_after_the_impact_over_20_seeds():
+    """The paper's claim for (10): it crashes into the wall and the QP becomes infeasible."""
+    cfg = scenario_config('feasibility.yaml', formulation='generic')
+    broken, ratio_min = 0, np.inf
+    for seed in range(20):
+        run = run_direct(cfg, 1.6, world_options=dict(seed=seed))
+        t_first = run.impacts[0]['t_s'] if run.impacts else np.inf
+        failed_after = any(not s.startswith('ok') and t > t_first
+                           for t, s in zip(run.t, run.status))
+        ratio = worst_ratio(run)
+        ratio_min = min(ratio_min, ratio)
+        broken += ratio > 2.0 and failed_after
+    print(f'generic: whole-arm ratio > 2 with a QP failure after the impact in {broken}/20 '
+          f'seeds (smallest ratio {ratio_min:.3f})')
+    assert broken >= 18
+
+
 def test_impact_aware_keeps_bounds_over_20_wall_positions_at_near_maximal_speed():
     cfg = scenario_config('feasibility.yaml', formulation='impact-aware')
     worst, speed_errors = 0.0, []
