@@ -137,45 +137,52 @@ class LinkGeometry:
     def names(self) -> List[str]:
         return [b.name for b in self.bodies]
 
+    def _prepare(self, model: pin.Model) -> None:
+        """Which joints move each body (its Jacobian's columns), once."""
+        self._joints = [b.joint for b in self.bodies]
+        self._masks = np.array([[1.0 if k in set(model.supports[j]) else 0.0
+                                 for k in range(1, model.njoints)] for j in self._joints])
+
     def support(self, model: pin.Model, data: pin.Data, n: np.ndarray) -> Support:
         """Support points along −n after Pinocchio's kinematics with q̈ = 0 and the joint
         Jacobians are up to date in ``data`` (computeAllTerms does both)."""
         if self._masks is None:
-            self._masks = np.array([[1.0 if k in set(model.supports[b.joint]) else 0.0
-                                     for k in range(1, model.njoints)]
-                                    for b in self.bodies])
+            self._prepare(model)
         d = -np.asarray(n, dtype=float)
-        m = len(self.bodies)
-        advance = np.empty(m)
-        drift = np.empty(m)
-        P = np.empty((m, 3))
+        m = len(self._joints)
+        R = np.empty((m, 3, 3))
+        t = np.empty((m, 3))
+        v = np.empty((m, 6))
+        a = np.empty((m, 6))
+        for i, j in enumerate(self._joints):
+            oMi = data.oMi[j]
+            R[i] = oMi.rotation
+            t[i] = oMi.translation
+            v[i] = data.v[j].vector             # (linear, angular), joint frame
+            a[i] = data.a[j].vector
+        local_dir = R.transpose(0, 2, 1) @ d              # Rᵀ d per body
+        p_local = np.empty((m, 3))
+        advance = t @ d
         for i, body in enumerate(self.bodies):
-            oMi = data.oMi[body.joint]
-            R = oMi.rotation
-            local_dir = R.T @ d
-            reach = body.points @ local_dir + body.radius
-            k = int(np.argmax(reach))
-            p_local = body.points[k]
-            t = oMi.translation
-            P[i] = R @ p_local + t
-            advance[i] = float(t @ d + reach[k])
-            # Classical acceleration of the point at q̈ = 0, joint frame:
-            # a + α × p + ω × (v + ω × p), with (v, ω), (a, α) Pinocchio's local motions.
-            v, a = data.v[body.joint], data.a[body.joint]
-            w = v.angular
-            wp = _cross(w, p_local)
-            acc = a.linear + _cross(a.angular, p_local) + _cross(w, v.linear + wp)
-            drift[i] = float(acc @ local_dir)
+            reach = body.points @ local_dir[i]
+            k = int(np.argmax(reach + body.radius))
+            p_local[i] = body.points[k]
+            advance[i] += reach[k] + body.radius[k]
+        # Classical acceleration of the point at q̈ = 0, joint frame:
+        # a + α × p + ω × (v + ω × p), with (v, ω), (a, α) Pinocchio's local motions.
+        w = v[:, 3:]
+        acc = a[:, :3] + _cross(a[:, 3:], p_local) + _cross(w, v[:, :3] + _cross(w, p_local))
+        drift = (acc * local_dir).sum(axis=1)
+        P = (R @ p_local[:, :, None])[:, :, 0] + t
         # data.J holds the joint Jacobians in the WORLD frame (spatial velocity at the world
         # origin): ṗ = v₀ + ω × p, so dᵀṗ = dᵀ v₀ + (p × d)ᵀ ω, restricted to each body's chain.
         J = data.J
-        pxd = np.stack([P[:, 1] * d[2] - P[:, 2] * d[1], P[:, 2] * d[0] - P[:, 0] * d[2],
-                        P[:, 0] * d[1] - P[:, 1] * d[0]], axis=1)
-        rows = (d @ J[:3])[None, :] + pxd @ J[3:]
+        rows = (d @ J[:3])[None, :] + _cross(P, d[None, :]) @ J[3:]
         rows *= self._masks
         return Support(names=self.names, advance=advance, rows=rows, drift=drift)
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.array((a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
-                     a[0] * b[1] - a[1] * b[0]))
+    """Row-wise cross products of (m×3) arrays (np.cross is several times slower here)."""
+    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
