@@ -97,8 +97,10 @@ def controller(tmp_path_factory):
                       ['--ros-args', '-p', 'stale_state_periods:=10'], log) as proc:
         probe = Probe()
         try:
-            assert probe.spin_until(lambda: probe.state_pub.get_subscription_count() > 0, 30,
+            assert probe.spin_until(lambda: probe.state_pub.get_subscription_count() > 0 and
+                                    probe.wrench_pub.get_subscription_count() > 0, 30,
                                     proc), log.read_text()
+            probe.send_wrench((0.0, 0.0, 0.0))    # the controller waits for the first wrench
             probe.send_state()
             yield probe, proc, log
         finally:
@@ -163,12 +165,23 @@ def test_bad_wrench_is_rejected_and_counted(controller, force, frame):
 
 
 def test_stamp_going_backwards_is_counted_and_handled(controller):
+    """A state older than the last answered one is dropped (a backlog, a replay); once only
+    older states come (a restarted simulator), they start a new time base."""
     probe, proc, _ = controller
-    before = last_counters(probe)['stamp_backwards']
+    before = last_counters(probe)
     probe.send_state(stamp_ns=10_000_000_000)
-    cmd = probe.send_state(stamp_ns=1_000_000_000)
+    n = len(probe.commands)
+    msg = JointState(name=NAMES, position=Q0, velocity=[0.0] * 6)
+    msg.header.stamp.sec = 1
+    probe.state_pub.publish(msg)                   # right after a newer one: dropped
+    probe.spin_until(lambda: False, 0.3)
+    assert len(probe.commands) == n, 'an older state was answered'
+    cmd = probe.send_state(stamp_ns=1_005_000_000)  # nothing newer for 0.3 s: new time base
     assert finite_and_bounded(cmd)
-    assert last_counters(probe)['stamp_backwards'] == before + 1
+    after = last_counters(probe)
+    assert after['stamp_backwards'] == before['stamp_backwards'] + 2, after
+    assert after['stale_states'] == before['stale_states'] + 1, after
+    assert after['time_base_resets'] == before['time_base_resets'] + 1, after
 
 
 def test_stale_state_gives_fallback_commands_then_resumes(controller):
