@@ -63,6 +63,9 @@ SETTLE_S = 0.03
 # While waiting for commands on the fast path, services and parameters are served this often.
 SERVICE_POLL_PERIOD_S = 0.02
 REJECT_LOG_PERIOD_S = 1.0
+# A second source of stamped commands is taken only once the current one has been silent this
+# long (at least), so that a stalled controller is not replaced by a rogue publisher.
+SOURCE_SILENCE_MIN_S = 2.0
 STAMP_HISTORY = 4096   # published state stamps remembered to tell stale from unknown answers
 # Why a command was ignored (not applied, not a rejection of its content).
 IGNORE_REASONS = ('stale', 'duplicate', 'unknown_stamp', 'unknown_source', 'bare_superseded')
@@ -493,8 +496,9 @@ class SimBridgeNode(Node):
 
     def _source_gone(self, now: float) -> bool:
         """The stamped source applied so far stopped: silent for max_missed_commands x
-        command_timeout_s (the bridge is then in its safe hold), or no longer matched."""
-        silent = max(1, self._p['max_missed_commands']) * self._p['command_timeout_s']
+        command_timeout_s and at least SOURCE_SILENCE_MIN_S, or no longer matched."""
+        silent = max(SOURCE_SILENCE_MIN_S,
+                     self._p['max_missed_commands'] * self._p['command_timeout_s'])
         if now - self._source_wall > silent:
             return True
         return self.sub_joint_cmd.get_publisher_count() <= 1

@@ -174,9 +174,9 @@ def test_stamp_going_backwards_is_counted_and_handled(controller):
     msg = JointState(name=NAMES, position=Q0, velocity=[0.0] * 6)
     msg.header.stamp.sec = 1
     probe.state_pub.publish(msg)                   # right after a newer one: dropped
-    probe.spin_until(lambda: False, 0.3)
+    probe.spin_until(lambda: False, 1.1)
     assert len(probe.commands) == n, 'an older state was answered'
-    cmd = probe.send_state(stamp_ns=1_005_000_000)  # nothing newer for 0.3 s: new time base
+    cmd = probe.send_state(stamp_ns=1_005_000_000)  # nothing newer for 1 s: new time base
     assert finite_and_bounded(cmd)
     after = last_counters(probe)
     assert after['stamp_backwards'] == before['stamp_backwards'] + 2, after

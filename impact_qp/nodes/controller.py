@@ -59,8 +59,8 @@ ACCEPTED_WRENCH_FRAMES = ('world', 'base_link', 'base', '')
 # An identical copy of the last answered state (a republish) is answered again at most this often.
 DUPLICATE_ANSWER_PERIOD_S = 0.04
 # A state older than the last answered one starts a new time base (a restarted simulator) only
-# once no newer-or-equal state has come for this long (wall time), or when the state was stale.
-TIME_BASE_RESET_S = 0.25
+# once no newer-or-equal state has come for this long (wall time).
+TIME_BASE_RESET_S = 1.0
 # Bumpless start: the command moves from the measured effort (then from the previous command)
 # by at most this fraction of each joint's torque limit per second, until it meets the
 # controller's torque or for at most BUMPLESS_MAX_S.
@@ -120,8 +120,11 @@ class ControllerNode(Node):
         self.effort_pub = self.create_publisher(Float64MultiArray, EFFORT_TOPIC, out_qos)
         self.accel_pub = self.create_publisher(Float64MultiArray, ACCEL_TOPIC, out_qos)
         self.status_pub = self.create_publisher(String, STATUS_TOPIC, out_qos)
-        self.state_sub = self.create_subscription(JointState, '/joint_states',
-                                                  self.on_joint_state, qos)
+        # Deep enough that a flood of other states cannot push the bridge's state out of the
+        # queue before the node takes it (the newest queued state is answered).
+        self.state_sub = self.create_subscription(
+            JointState, '/joint_states', self.on_joint_state,
+            QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE))
         self.wrench_sub = self.create_subscription(WrenchStamped, WRENCH_TOPIC, self.on_wrench,
                                                    qos)
         # The watchdog runs on the steady clock: with use_sim_time a sim-time timer would stop
@@ -318,7 +321,7 @@ class ControllerNode(Node):
         if self._answered_ns is not None:
             if t_ns < self._answered_ns:
                 self.counters['stamp_backwards'] += 1
-                if not self.stale and now - self._forward_wall < TIME_BASE_RESET_S:
+                if now - self._forward_wall < TIME_BASE_RESET_S:
                     self.counters['stale_states'] += 1   # older than the last answered one
                     return
                 self.counters['time_base_resets'] += 1
@@ -326,6 +329,11 @@ class ControllerNode(Node):
                                   f's < {self._answered_ns * 1e-9:.6f} s) and stays there: new '
                                   'time base, controller reset')
                 self._restart()
+                if self.force_stamp > t_ns * 1e-9:
+                    # the last wrench is from the old time base: wait for one of the new
+                    self.force = np.zeros(3)
+                    self.force_stamp = -math.inf
+                    self._wrench_seen = False
             else:
                 self._forward_wall = now
                 key = (tuple(msg.name), tuple(msg.position), tuple(msg.velocity))
