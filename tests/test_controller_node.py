@@ -170,12 +170,11 @@ def test_stamp_going_backwards_is_counted_and_handled(controller):
     probe, proc, _ = controller
     before = last_counters(probe)
     probe.send_state(stamp_ns=10_000_000_000)
-    n = len(probe.commands)
     msg = JointState(name=NAMES, position=Q0, velocity=[0.0] * 6)
     msg.header.stamp.sec = 1
     probe.state_pub.publish(msg)                   # right after a newer one: dropped
     probe.spin_until(lambda: False, 1.1)
-    assert len(probe.commands) == n, 'an older state was answered'
+    assert not [s for s in probe.status if s.get('t') == 1.0], 'an older state was answered'
     cmd = probe.send_state(stamp_ns=1_005_000_000)  # nothing newer for 1 s: new time base
     assert finite_and_bounded(cmd)
     after = last_counters(probe)
@@ -187,11 +186,11 @@ def test_stamp_going_backwards_is_counted_and_handled(controller):
 def test_stale_state_gives_fallback_commands_then_resumes(controller):
     probe, proc, _ = controller
     probe.send_state()
-    n = len(probe.commands)
+    n, m = len(probe.commands), len(probe.status)
     # No state for > stale_state_min_s (1 s, the floor of stale_state_periods x dt): the watchdog
     # commands the fallback repeatedly.
     def stale():
-        return [s for s in probe.status if s.get('status') == 'fallback:stale_state']
+        return [s for s in probe.status[m:] if s.get('status') == 'fallback:stale_state']
     assert probe.spin_until(lambda: len(stale()) >= 3, 3.0)
     assert len(probe.commands) >= n + 3
     assert all(finite_and_bounded(np.array(c)) for c in probe.commands[n:])

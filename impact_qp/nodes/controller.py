@@ -411,9 +411,9 @@ class ControllerNode(Node):
             return out.tau, out.ddq
         previous = self._prev_cmd
         if self._ramp_t0 is None:
+            # the first command moves from the torque the arm receives (no effort: no ramp)
             self._ramp_t0 = t
-            effort = self._effort_of(msg)
-            previous = effort if effort is not None else previous
+            previous = self._effort_of(msg)
         if previous is None:
             self._ramp_active = False
             return out.tau, out.ddq
