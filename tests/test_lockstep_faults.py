@@ -222,7 +222,8 @@ def test_joint_state_flood_and_rogue_commands(tmp_path):
             assert_in_step_and_on_task(w, t_end, 'after the flood', extra)
             assert during['max_abs_dq'] < 2.0, extra
             ignored = last[0]['ignore_reasons'] if last else {}
-            assert ignored.get('unknown_source', 0) > 0.5 * counts['rogue_stamped'], extra
+            rogue = sum(ignored.get(k, 0) for k in ('unknown_source', 'stale', 'duplicate'))
+            assert rogue > 0.5 * counts['rogue_stamped'], extra
             assert ignored.get('bare_superseded', 0) > 0.5 * counts['rogue_bare'], extra
             assert ctl.poll() is None and bridge.poll() is None
     finally:

@@ -61,9 +61,9 @@ DUPLICATE_ANSWER_PERIOD_S = 0.04
 # A state older than the last answered one starts a new time base (a restarted simulator) only
 # once no newer-or-equal state has come for this long (wall time).
 TIME_BASE_RESET_S = 1.0
-# Bumpless start: the command moves from the measured effort (then from the previous command)
-# by at most this fraction of each joint's torque limit per second, until it meets the
-# controller's torque or for at most BUMPLESS_MAX_S.
+# Bumpless start: for BUMPLESS_MAX_S of sim time the command moves from the measured effort
+# (then from the previous command) by at most this fraction of each joint's torque limit per
+# second.
 BUMPLESS_RATE_PER_S = 20.0
 BUMPLESS_MAX_S = 1.0
 
@@ -406,7 +406,7 @@ class ControllerNode(Node):
 
     def _bumpless(self, t: float, out: StepOutput, msg: JointState):
         """Rate-limit the command from the measured effort after a start, reset or new time
-        base, until it meets the controller's torque (at most BUMPLESS_MAX_S)."""
+        base, for BUMPLESS_MAX_S of sim time."""
         if not self._ramp_active:
             return out.tau, out.ddq
         previous = self._prev_cmd
@@ -420,7 +420,7 @@ class ControllerNode(Node):
         lim = self.core.model.limits.tau_max
         step = BUMPLESS_RATE_PER_S * self.core.config.dt * lim
         tau = np.clip(out.tau, previous - step, previous + step)
-        if np.allclose(tau, out.tau, rtol=0.0, atol=1e-9) or t - self._ramp_t0 > BUMPLESS_MAX_S:
+        if t - self._ramp_t0 > BUMPLESS_MAX_S:
             self._ramp_active = False
             return out.tau, out.ddq
         self.counters['ramp_steps'] += 1
