@@ -163,7 +163,15 @@ def max_normal_velocity_closed_form(J: np.ndarray, M_inv: np.ndarray, n: np.ndar
     δτ_max,i δt / ((1 + c) |(J_M† n)_i|). The answer is the smallest cap [m/s].
     """
     n = unit_normal(n)
-    lever = np.abs(weighted_pseudo_inverse_eq19(J, M_inv) @ n)
+    return max_normal_velocity_from_lever(weighted_pseudo_inverse_eq19(J, M_inv) @ n, c,
+                                          delta_t, dtau_max)
+
+
+def max_normal_velocity_from_lever(lever: np.ndarray, c: float, delta_t: float,
+                                   dtau_max: np.ndarray) -> float:
+    """The closed form of :func:`max_normal_velocity_closed_form` from the lever J_M† n
+    itself (e.g. a simulator's, computed with its own M and J) [m/s]."""
+    lever = np.abs(np.asarray(lever, dtype=float))
     caps = np.where(lever > 1e-12, np.asarray(dtau_max) * delta_t / ((1.0 + c) *
                     np.maximum(lever, 1e-12)), np.inf)
     return float(np.min(caps))

@@ -15,7 +15,8 @@ import numpy as np
 from impact_qp.config import ControllerConfig, PARAMS_BY_NAME
 from impact_qp.experiment import BRIDGE, CONTROLLER, ExperimentError
 from impact_qp.impact_model import (joint_velocity_jump_eq22, max_normal_velocity_closed_form,
-                                    restitution_for_speed, unit_normal)
+                                    max_normal_velocity_from_lever, restitution_for_speed,
+                                    unit_normal)
 from impact_qp.robot_model import RobotModel
 
 
@@ -68,21 +69,6 @@ def max_static_normal_force(model: RobotModel, q: np.ndarray, n: np.ndarray) -> 
 TOUCHDOWN_SPEED_MPS = 0.01
 
 
-def _closed_form(model: RobotModel, q: np.ndarray, n: np.ndarray, c: float, delta_t: float,
-                 dtau_bound: np.ndarray) -> float:
-    st = model.update(q, np.zeros(model.n))
-    return max_normal_velocity_closed_form(st.J, st.M_inv, n, c, delta_t, dtau_bound)
-
-
-def _closed_form_from_lever(lever: np.ndarray, c: float, delta_t: float,
-                            dtau_bound: np.ndarray) -> float:
-    """The closed form of impact_model.max_normal_velocity_closed_form from J_M† n itself."""
-    lever = np.abs(lever)
-    caps = np.where(lever > 1e-12, dtau_bound * delta_t / ((1.0 + c) * np.maximum(lever, 1e-12)),
-                    np.inf)
-    return float(np.min(caps))
-
-
 def _impact_record(ev: Dict[str, Any], order: List[int], model: RobotModel, n: np.ndarray,
                    cfg: ControllerConfig, dtau_bound: np.ndarray) -> Dict[str, Any]:
     """One impact of the bridge's report, in model joint order, with its ratios and the
@@ -119,8 +105,6 @@ def _impact_record(ev: Dict[str, Any], order: List[int], model: RobotModel, n: n
         'predicted_joint_velocity_jump': None, 'predicted_impulsive_torque_Nm': None,
         'jump_prediction_error': None, 'touchdown': False,
     }
-    if rec['impulsive_torque_ratio_from_jump'] is None:
-        rec['impulsive_torque_ratio_from_jump'] = rec['impulsive_torque_ratio']
     if not tip:
         return rec
     st = model.update(q, dq_pre)
@@ -176,8 +160,8 @@ def summarize(out_dir: Path, params: Dict[str, Dict[str, Any]], scenario: str, m
             lever = ev.get('normal_lever')
             if lever is not None:
                 c_sim = float(params[BRIDGE].get('restitution', cfg.restitution_max))
-                first_sim = _closed_form_from_lever(np.asarray(lever, float)[order], c_sim,
-                                                    cfg.impact_duration_s, dtau_bound)
+                first_sim = max_normal_velocity_from_lever(
+                    np.asarray(lever, float)[order], c_sim, cfg.impact_duration_s, dtau_bound)
         impacts.append(rec)
     tip_impacts = [r for r in impacts if r['tip_impact']]
     errors = [r['jump_prediction_error'] for r in tip_impacts
@@ -208,7 +192,8 @@ def summarize(out_dir: Path, params: Dict[str, Dict[str, Any]], scenario: str, m
         'max_impulsive_torque_ratio': max((r['impulsive_torque_ratio'] for r in impacts),
                                           default=0.0),
         'max_impulsive_torque_ratio_from_jump': max(
-            (r['impulsive_torque_ratio_from_jump'] for r in impacts), default=0.0),
+            (r['impulsive_torque_ratio_from_jump'] for r in impacts
+             if r['impulsive_torque_ratio_from_jump'] is not None), default=0.0),
         # The tip's contact impulse alone, J_tipᵀ Π_tip / δt (what the paper's model bounds).
         'max_impulsive_torque_ratio_tip': max((r['impulsive_torque_ratio_tip'] for r in impacts),
                                               default=0.0),
@@ -237,8 +222,7 @@ def summarize(out_dir: Path, params: Dict[str, Dict[str, Any]], scenario: str, m
     # Consistency check (the controller's model and code, at the first tip impact's
     # configuration), and the same limit from the simulator's own M, J and restitution.
     summary['closed_form_max_normal_velocity_mps'] = (
-        _closed_form(model, first_q, n, cfg.restitution_max, cfg.impact_duration_s, dtau_bound)
-        if first_q is not None else None)
+        tip_impacts[0]['closed_form_max_normal_velocity_mps'] if tip_impacts else None)
     summary['closed_form_max_normal_velocity_sim_mps'] = first_sim
     summary['outcome'] = _outcome(summary)
 

@@ -9,18 +9,12 @@ off the wall (docs/departures.md).
 import numpy as np
 import pytest
 
-from impact_qp.config import ControllerConfig, load_param_file
+from impact_qp.config import ControllerConfig
 from impact_qp.controller import ImpactController
 from impact_qp.direct import run_direct
-from impact_qp.paths import config_file
+from test_closed_loop import scenario_config
 
 BOUND = 200.0      # |δτ| ≤ 200 Nm in every scenario file
-
-
-def scenario_config(name, **overrides):
-    params = load_param_file(str(config_file(name)), 'impact_qp_controller')
-    params.update(overrides)
-    return ControllerConfig(**params)
 
 
 def ratios(run, key):
