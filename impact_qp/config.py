@@ -171,6 +171,8 @@ CONTROLLER_PARAMS: Tuple[ParamSpec, ...] = (
     _p('solver_eps_abs', 'double', 1e-8, 'proxsuite absolute tolerance', low=1e-14, high=1e-2),
     _p('fallback_damping', 'double', 5.0, 'joint damping of the fallback torque '
        'τ = g(q) − D q̇ [Nm s/rad]', low=0.0, high=1e4),
+    _p('fallback_damping_max_ratio', 'double', 0.25, 'the damping part D q̇ of the fallback '
+       'torque is capped at this fraction of each joint torque limit', low=0.0, high=1.0),
     _p('stale_state_periods', 'int', 10, 'state older than this many periods is stale: the '
        'controller commands the fallback and reports it', low=1, high=100000),
     _p('stale_state_min_s', 'double', 1.0, 'wall-time floor of the stale-state watchdog [s]: '

@@ -3,8 +3,9 @@
 Each step: Pinocchio terms at the measured (q, q̇), impact detection from the controller's own
 measurements (wrench and approach-velocity jump, never the simulator's ground truth), the task
 set of the current phase, assembly of (10) or (23), a proxsuite solve, and the torque
-τ* = M q̈* + N − Jᵀ f. A failed solve yields the bounded fallback τ = g(q) − D q̇ (clipped to the
-torque limits) and an explicit status; nothing here raises on a bad measurement or returns NaN.
+τ* = M q̈* + N − Jᵀ f. A failed solve yields the damped, bounded, rate-limited fallback
+τ = g(q) − D q̇ (see :meth:`ImpactController.fallback_torque`) and an explicit status; nothing
+here raises on a bad measurement or returns NaN.
 """
 
 from __future__ import annotations
@@ -27,6 +28,10 @@ from impact_qp.layout import Layout
 from impact_qp.link_geometry import LinkGeometry
 from impact_qp.qp import ImpactParameters, ProxQPSolver, assemble_problem
 from impact_qp.robot_model import DynamicsState, RobotModel
+
+# The fallback torque moves from the previous command by at most this fraction of each joint's
+# torque limit per second (0.1 of the limit per 5 ms period at 200 Hz).
+FALLBACK_RATE_PER_S = 20.0
 
 
 @dataclasses.dataclass
@@ -83,6 +88,10 @@ class ImpactController:
         self._apply_limits()
         self._refresh_geometry()
         self.counters = {}
+        # The last usable measured state and the last commanded torque (model order): what a
+        # fallback holds and starts from. Kept across resets (the arm keeps its state).
+        self.last_good_state: Optional[DynamicsState] = None
+        self.last_tau: Optional[np.ndarray] = None
         self.reset(counters=True)
 
     # ----------------------------------------------------------------- configuration
@@ -382,14 +391,18 @@ class ImpactController:
             self.counters['bad_input'] += 1
             f_meas = np.zeros(3)
         st = self.model.update(q, dq, checked=True)
+        self.last_good_state = st
         t_update = time.perf_counter()
+        f_n = float(self.normal @ f_meas)
+        touching = f_n > cfg.contact_force_threshold
         if self.reference is None:
             self.reference = st
             self._plane_point = st.p.copy()
             self._task_cache = {}
-
-        f_n = float(self.normal @ f_meas)
-        touching = f_n > cfg.contact_force_threshold
+            if touching and cfg.contact_tasks and self.phase == 'approach':
+                # Started or reset with the tip on the wall: the impact is behind us.
+                self.phase = 'contact'
+                self.t_impact = t
         if touching:
             if self._contact_since is None:
                 self._contact_since = t
@@ -448,6 +461,7 @@ class ImpactController:
             f_cmd = f_qp
         tau = st.M @ ddq + st.N - st.J.T @ f_cmd
         tau, clipped = self._clip(tau)
+        self.last_tau = tau
         self._f_qp = f_qp
         v_n = T.approach_velocity(st, self.normal)
         a_n = float(-self.normal @ (st.J @ ddq + st.dJ_dq))
@@ -470,17 +484,42 @@ class ImpactController:
             self.counters['tau_clipped_steps'] += 1
         return np.minimum(np.maximum(tau, -lim), lim), clipped
 
-    def fallback_torque(self, st: Optional[DynamicsState]) -> np.ndarray:
-        """τ = g(q) − D q̇ clipped to the limits; zero when no usable state exists."""
+    def fallback_torque(self, st: Optional[DynamicsState],
+                        previous: Optional[np.ndarray] = None) -> np.ndarray:
+        """Damped, bounded, rate-limited hold torque (model order); never NaN.
+
+        τ = g(q) − clip(D q̇, ±r τ_max) with D = ``fallback_damping`` and r =
+        ``fallback_damping_max_ratio`` (an absurd q̇ cannot saturate the joints), clipped to
+        ±τ_max and moved from ``previous`` (default: the last command) by at most
+        ``FALLBACK_RATE_PER_S`` τ_max dt. Without a usable state the last good one is used;
+        without any, ``previous`` (e.g. the measured effort) is held, never zero torque
+        under gravity unless nothing at all is known.
+        """
+        lim = self.model.limits.tau_max
+        st = st if st is not None else self.last_good_state
+        start = previous if previous is not None else self.last_tau
+        if start is not None:
+            start = np.asarray(start, dtype=float).reshape(-1)
+            if start.shape != (self.n,) or not np.all(np.isfinite(start)):
+                start = None
         if st is None:
-            return np.zeros(self.n)
-        tau = st.g - self.config.fallback_damping * st.dq
-        return np.clip(tau, -self.model.limits.tau_max, self.model.limits.tau_max)
+            tau = np.zeros(self.n) if start is None else start.copy()
+        else:
+            cap = self.config.fallback_damping_max_ratio * lim
+            dq = np.where(np.isfinite(st.dq), st.dq, 0.0)
+            damping = np.clip(self.config.fallback_damping * dq, -cap, cap)
+            tau = st.g - damping
+        tau = np.clip(np.where(np.isfinite(tau), tau, 0.0), -lim, lim)
+        if start is not None:
+            step = FALLBACK_RATE_PER_S * self.config.dt * lim
+            tau = np.clip(tau, start - step, start + step)
+        return np.clip(tau, -lim, lim)
 
     def _fallback(self, t: float, st: Optional[DynamicsState], reason: str, t_start: float,
                   qp_status: str = 'not_run') -> StepOutput:
         self.counters['fallback_steps'] += 1
         tau = self.fallback_torque(st)
+        self.last_tau = tau
         ddq = np.zeros(self.n) if st is None else st.M_inv @ (tau - st.N)
         v_n = 0.0 if st is None else T.approach_velocity(st, self.normal)
         self._prev = None

@@ -38,6 +38,7 @@ RECORDED_TOPICS = (
     ('/clock', 'rosgraph_msgs/msg/Clock'),
     ('/joint_states', 'sensor_msgs/msg/JointState'),
     ('/force_torque_sensor_broadcaster/wrench', 'geometry_msgs/msg/WrenchStamped'),
+    ('/effort_controller/joint_commands', 'sensor_msgs/msg/JointState'),
     ('/effort_controller/commands', 'std_msgs/msg/Float64MultiArray'),
     ('/acceleration_controller/commands', 'std_msgs/msg/Float64MultiArray'),
     ('/impact_qp_controller/status', 'std_msgs/msg/String'),

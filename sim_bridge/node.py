@@ -14,6 +14,7 @@ import collections
 import json
 import math
 import os
+import signal
 import sys
 import time
 from typing import Callable, Deque, Dict, List, Optional, Sequence
@@ -30,6 +31,7 @@ from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
@@ -44,6 +46,9 @@ from sim_bridge.world import (TIP_SHAPES, WALL_COLLISION_MODES, SimWorld, StepRe
 
 NODE_NAME = 'sim_bridge'
 EFFORT_TOPIC = '/effort_controller/commands'
+# Stamped effort commands (sensor_msgs/JointState: name, effort, header.stamp = the stamp of the
+# /joint_states message answered), the convention of topic_based_ros2_control and Isaac Sim.
+JOINT_COMMAND_TOPIC = '/effort_controller/joint_commands'
 ACCELERATION_TOPIC = '/acceleration_controller/commands'
 WRENCH_TOPIC = '/force_torque_sensor_broadcaster/wrench'
 IMPACTS_TOPIC = '/sim_bridge/impacts'
@@ -58,6 +63,12 @@ SETTLE_S = 0.03
 # While waiting for commands on the fast path, services and parameters are served this often.
 SERVICE_POLL_PERIOD_S = 0.02
 REJECT_LOG_PERIOD_S = 1.0
+# A second source of stamped commands is taken only once the current one has been silent this
+# long (at least), so that a stalled controller is not replaced by a rogue publisher.
+SOURCE_SILENCE_MIN_S = 2.0
+STAMP_HISTORY = 4096   # published state stamps remembered to tell stale from unknown answers
+# Why a command was ignored (not applied, not a rejection of its content).
+IGNORE_REASONS = ('stale', 'duplicate', 'unknown_stamp', 'unknown_source', 'bare_superseded')
 
 T = Parameter.Type
 
@@ -199,6 +210,17 @@ def _coerce(param: Parameter, expected: Parameter.Type) -> Parameter:
     return param
 
 
+class StopRequested(Exception):
+    """SIGINT or SIGTERM arrived: leave the main loop and exit 0."""
+
+
+_STOP = {'requested': False}
+
+
+def _on_signal(signum, frame) -> None:
+    _STOP['requested'] = True
+
+
 class _RateLimitedLog:
     """At most one log line per period and key, with the number of suppressed lines."""
 
@@ -280,11 +302,20 @@ class SimBridgeNode(Node):
         topic = ACCELERATION_TOPIC if self.acceleration else EFFORT_TOPIC
         self.sub_cmd = self.create_subscription(Float64MultiArray, topic, self._on_command,
                                                 reliable)
+        # Stamped commands (effort interface): each names the state it answers.
+        self.sub_joint_cmd = None
+        waited = []
+        if not self.acceleration:
+            self.sub_joint_cmd = self.create_subscription(
+                JointState, JOINT_COMMAND_TOPIC, self._on_joint_command, reliable)
+            waited.append((self.sub_joint_cmd, self._on_joint_command))
         self._wrench_msg = WrenchStamped()
         self._joint_msg = JointState()
         self._joint_msg.name = list(self.joints)
         # Commands are waited for on a wait set of their own (impact_qp.nodes.fastwait).
-        self._waiter = SubscriptionWaiter(self, self.sub_cmd, self._on_command)
+        # Stamped commands are handed over before bare ones of the same wake-up.
+        waited.append((self.sub_cmd, self._on_command))
+        self._waiter = SubscriptionWaiter(self, *waited[0], *waited[1:], drain=True)
         self._last_service_poll = -math.inf
         self.srv_reset = self.create_service(Trigger, '~/reset', self._on_reset)
         self.srv_pause = self.create_service(SetBool, '~/pause', self._on_pause)
@@ -293,14 +324,30 @@ class SimBridgeNode(Node):
         self._log_miss = _RateLimitedLog(self.get_logger().warning, REJECT_LOG_PERIOD_S)
         # Command state (model joint order).
         self._cmd_model: Optional[np.ndarray] = None  # torque or acceleration
-        self._cmd_seq = 0  # messages that answered (accepted or rejected)
         self._cmd_wall = -math.inf
+        # Lockstep bookkeeping: the stamp of the last published state, whether it has been
+        # answered, and the stamps published recently (an answer to one of them is stale, an
+        # answer to any other stamp comes from an unknown source).
+        self._pub_stamp_ns: Optional[int] = None
+        self._answered = False
+        self._stamps: Deque[int] = collections.deque()
+        self._stamp_set = set()
+        self._source: Optional[str] = None          # frame_id of the stamped commands applied
+        self._source_wall = -math.inf               # last message from that source
+        self._newest_answer_ns = -1                  # newest stamp answered by that source
+        self._applied_ns = -1                        # stamp of the last applied answer
+        self._alive = 0                              # progress of a controller (see _hold_safe)
+        self._realtime = self._p['timing'] == 'realtime'
+        self._names_cache = ((), None)               # (names of a stamped command, mapping)
         self.counters = {
             'commands_received': 0, 'commands_accepted': 0, 'commands_rejected': 0,
+            'commands_ignored': 0,
             'missed_commands': 0, 'consecutive_missed': 0, 'safe_steps': 0,
             'control_steps': 0, 'clipped_steps': 0, 'resets': 0, 'diverged': 0,
-            'republished': 0,
+            'republished': 0, 'watchdog_steps': 0, 'watchdog_entries': 0,
+            'source_changes': 0,
         }
+        self.ignore_reasons: Dict[str, int] = {key: 0 for key in IGNORE_REASONS}
         self.reject_reasons: Dict[str, int] = {}
         self.published: Dict[str, int] = {}
         # Where a lockstep period's wall time goes (bench and report): waiting for the
@@ -328,7 +375,10 @@ class SimBridgeNode(Node):
         self._last_status_wall = -math.inf
         self._wall_start = time.monotonic()
         self._sim_start = self.world.time
-        self._tau_last_model = np.zeros(self.dof)
+        # Before the first step the drive holds the arm with the safe torque (what it applies
+        # without commands); /joint_states reports it as the effort, so a controller starting
+        # bumpless from the measured effort starts from it.
+        self._tau_last_model = self._hold_torque()
         self.exit_reason = ''
         self.get_logger().info(
             f'sim_bridge: {self.world.spec.name}, {self.dof} joints {self.joints}, '
@@ -444,37 +494,140 @@ class SimBridgeNode(Node):
         self._log_reject(reason_key, f'command rejected: {message}; last good command stays '
                          f'applied ({self.counters["commands_rejected"]} rejected so far)')
 
-    def _on_command(self, msg: Float64MultiArray) -> None:
+    def _ignore(self, reason: str, message: str) -> None:
+        """A command not applied because of whom or what it answers (see IGNORE_REASONS)."""
+        self.counters['commands_ignored'] += 1
+        self.ignore_reasons[reason] += 1
+        if reason != 'bare_superseded':
+            self._log_reject('ignored_' + reason, f'command ignored ({reason}): {message} '
+                             f'({self.counters["commands_ignored"]} ignored so far)')
+
+    def _source_gone(self, now: float) -> bool:
+        """The stamped source applied so far stopped: silent for max_missed_commands x
+        command_timeout_s and at least SOURCE_SILENCE_MIN_S, or no longer matched."""
+        silent = max(SOURCE_SILENCE_MIN_S,
+                     self._p['max_missed_commands'] * self._p['command_timeout_s'])
+        if now - self._source_wall > silent:
+            return True
+        return self.sub_joint_cmd.get_publisher_count() <= 1
+
+    def _on_joint_command(self, msg: JointState) -> None:
+        """A stamped effort command: applied only as the first answer to the latest state."""
         try:
             self.counters['commands_received'] += 1
-            self._cmd_seq += 1
-            self._cmd_wall = time.monotonic()
-            data = np.asarray(msg.data, dtype=float)
-            if data.shape != (self.dof,):
-                self._reject('wrong_length', f'{data.size} values, expected {self.dof} '
-                             f'({", ".join(self.joints)})')
+            now = time.monotonic()
+            stamp = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+            source = msg.header.frame_id
+            known = stamp in self._stamp_set
+            if source != self._source:
+                if not known:
+                    self._ignore('unknown_stamp', f'stamp {stamp * 1e-9:.6f} s was never '
+                                 f'published (source {source!r})')
+                    return
+                if self._source is not None and not self._source_gone(now):
+                    self._ignore('unknown_source', f'source {source!r} while {self._source!r} '
+                                 'is active')
+                    return
+                if self._source is not None:
+                    self.counters['source_changes'] += 1
+                    self.get_logger().info(f'stamped commands now from {source!r} (was '
+                                           f'{self._source!r})')
+                self._source = source
+                self._newest_answer_ns = -1
+            elif not known:
+                self._ignore('unknown_stamp', f'stamp {stamp * 1e-9:.6f} s was never published')
                 return
-            bad = ~np.isfinite(data)
-            if bad.any():
-                self._reject('not_finite', f'non-finite value for joint '
-                             f'{self.joints[int(np.argmax(bad))]}')
+            self._source_wall = now
+            if stamp > self._newest_answer_ns:
+                self._newest_answer_ns = stamp
+                self._alive += 1
+            if self._realtime:
+                # Real-time mode: the newest answer applies, whatever state it answers.
+                if stamp <= self._applied_ns:
+                    self._ignore('stale', f'answer to {stamp * 1e-9:.6f} s after a newer one')
+                    return
+            elif stamp != self._pub_stamp_ns:
+                self._ignore('stale', f'answer to {stamp * 1e-9:.6f} s, the latest state is '
+                             f'{(self._pub_stamp_ns or 0) * 1e-9:.6f} s')
                 return
-            cmd = np.empty(self.dof)
-            cmd[self._perm] = data
-            tau = self._torque_of(cmd) if self.acceleration else cmd
-            limit = self.world.effort_limits * self._p['max_command_ratio']
-            over = np.abs(tau) > limit
-            if over.any():
-                i = int(np.argmax(over))
-                kind = 'torque from acceleration' if self.acceleration else 'torque'
-                self._reject('absurd', f'{kind} {tau[i]:.4g} Nm for joint '
-                             f'{self.world.joint_names[i]} exceeds max_command_ratio x limit '
-                             f'= {limit[i]:.4g} Nm')
+            elif self._answered:
+                self._ignore('duplicate', f'second answer to {stamp * 1e-9:.6f} s')
                 return
-            self._cmd_model = cmd
-            self.counters['commands_accepted'] += 1
+            self._answered = True
+            self._applied_ns = stamp
+            self._cmd_wall = now
+            names = tuple(msg.name)
+            if names:
+                cached_names, order = self._names_cache
+                if names != cached_names:
+                    order = None
+                    if sorted(names) == sorted(self.joints) and len(set(names)) == len(names):
+                        order = np.array([self.joints.index(n) for n in names], dtype=int)
+                    self._names_cache = (names, order)
+                if order is None:
+                    self._reject('wrong_names', f'joint names {list(names)} are not a '
+                                 f'permutation of {self.joints}')
+                    return
+            values = np.asarray(msg.effort, dtype=float)
+            if values.shape != (self.dof,):
+                self._reject('wrong_length', f'{values.size} efforts, expected {self.dof}')
+                return
+            if names:
+                ordered = np.empty(self.dof)
+                ordered[order] = values
+                values = ordered
+            self._apply_values(values)
         except Exception as exc:  # never crash on a message
             self._reject('error', f'cannot process the message: {exc!r}')
+
+    def _on_command(self, msg: Float64MultiArray) -> None:
+        """A bare command (no stamp): the answer to the latest state, while no stamped
+        commands are published."""
+        try:
+            self.counters['commands_received'] += 1
+            if self.sub_joint_cmd is not None and (
+                    self.sub_joint_cmd.get_publisher_count() > 0 or (
+                        self._source is not None and not self._source_gone(time.monotonic()))):
+                self._ignore('bare_superseded', 'stamped commands are published')
+                return
+            self._answered = True
+            self._alive += 1
+            self._cmd_wall = time.monotonic()
+            self._apply_values(np.asarray(msg.data, dtype=float))
+        except Exception as exc:  # never crash on a message
+            self._reject('error', f'cannot process the message: {exc!r}')
+
+    def _apply_values(self, data: np.ndarray) -> None:
+        """Validate a command in `joints` order; make it the applied one or reject it."""
+        if data.shape != (self.dof,):
+            self._reject('wrong_length', f'{data.size} values, expected {self.dof} '
+                         f'({", ".join(self.joints)})')
+            return
+        bad = ~np.isfinite(data)
+        if bad.any():
+            self._reject('not_finite', f'non-finite value for joint '
+                         f'{self.joints[int(np.argmax(bad))]}')
+            return
+        cmd = np.empty(self.dof)
+        cmd[self._perm] = data
+        tau = self._torque_of(cmd) if self.acceleration else cmd
+        limit = self.world.effort_limits * self._p['max_command_ratio']
+        over = np.abs(tau) > limit
+        if over.any():
+            i = int(np.argmax(over))
+            kind = 'torque from acceleration' if self.acceleration else 'torque'
+            self._reject('absurd', f'{kind} {tau[i]:.4g} Nm for joint '
+                         f'{self.world.joint_names[i]} exceeds max_command_ratio x limit '
+                         f'= {limit[i]:.4g} Nm')
+            return
+        self._cmd_model = cmd
+        self.counters['commands_accepted'] += 1
+
+    def _hold_torque(self) -> np.ndarray:
+        """The safe torque at the current state (model order): what the drive holds with."""
+        q, dq = self.world.state()
+        tau = self._safe_torque_fn()
+        return np.asarray(tau(q, dq) if callable(tau) else tau, dtype=float)
 
     def _torque_of(self, cmd_model: np.ndarray) -> np.ndarray:
         """Torque of a command in model order: itself, or for an acceleration command the
@@ -502,6 +655,7 @@ class SimBridgeNode(Node):
         self.episode += 1
         self.counters['resets'] += 1
         self.counters['consecutive_missed'] = 0
+        self._tau_last_model = self._hold_torque()
         self._state_dirty = True
         response.success = True
         response.message = (f'episode {self.episode}: seed {self._p["seed"]}, wall distance '
@@ -525,7 +679,15 @@ class SimBridgeNode(Node):
         delivery per matched reader, on the lockstep's critical path).
         """
         world = self.world
-        stamp = _stamp(world.time_ns)
+        stamp_ns = int(world.time_ns)
+        if stamp_ns != self._pub_stamp_ns:
+            self._pub_stamp_ns = stamp_ns
+            self._answered = False
+            self._stamps.append(stamp_ns)
+            self._stamp_set.add(stamp_ns)
+            if len(self._stamps) > STAMP_HISTORY:
+                self._stamp_set.discard(self._stamps.popleft())
+        stamp = _stamp(stamp_ns)
         force, torque = world.contact_wrench()
         wmsg = self._wrench_msg
         wmsg.header.stamp = stamp
@@ -556,6 +718,8 @@ class SimBridgeNode(Node):
             'episode': self.episode, 'physics_steps': self.world.steps,
             **{k: int(v) for k, v in self.counters.items()},
             'reject_reasons': dict(self.reject_reasons),
+            'ignore_reasons': dict(self.ignore_reasons),
+            'command_source': self._source,
             'last_reject_reason': self.last_reject_reason,
             'impact_count': self.impact_total, 'wall_distance_m': self.world.wall_distance,
             'wall_time_s': wall, 'real_time_factor': sim / wall if wall > 0 else None,
@@ -611,7 +775,7 @@ class SimBridgeNode(Node):
             self.get_logger().error('simulation diverged (non-finite state): resetting the '
                                     'world')
             self.world.reset()
-            self._tau_last_model = np.zeros(self.dof)
+            self._tau_last_model = self._hold_torque()
             self.episode += 1
         self._publish_impacts(result)
 
@@ -622,30 +786,35 @@ class SimBridgeNode(Node):
             return True
         return False
 
+    def _running(self) -> bool:
+        """No stop requested (SIGINT/SIGTERM) and the context is valid."""
+        return not _STOP['requested'] and rclpy.ok(context=self.context)
+
     def _spin_until(self, executor: SingleThreadedExecutor, deadline: float,
                     stop: Callable[[], bool]) -> bool:
         """Serve callbacks until ``stop()`` or the wall-clock deadline; True if ``stop()``.
 
         Commands are taken on the fast path (:class:`SubscriptionWaiter`); the executor serves
-        services and parameters at least every ``SERVICE_POLL_PERIOD_S``.
+        services and parameters at least every ``SERVICE_POLL_PERIOD_S``. Raises
+        :class:`StopRequested` on SIGINT/SIGTERM.
         """
         waiter = self._waiter
         while True:
             if stop():
                 return True
+            if not self._running():
+                raise StopRequested()
             now = time.monotonic()
             remaining = deadline - now
             if remaining <= 0:
                 return stop()
             if not waiter.available:
-                executor.spin_once(timeout_sec=min(remaining, 0.1))
+                executor.spin_once(timeout_sec=min(remaining, 0.02))
                 continue
             if now - self._last_service_poll >= SERVICE_POLL_PERIOD_S:
                 self._last_service_poll = now
                 executor.spin_once(timeout_sec=0.0)
                 continue
-            if not rclpy.ok(context=self.context):
-                raise ExternalShutdownException()
             waiter.wait(min(remaining, SERVICE_POLL_PERIOD_S))
 
     def _hold(self, executor: SingleThreadedExecutor, stop: Callable[[], bool],
@@ -655,7 +824,7 @@ class SimBridgeNode(Node):
         Returns True if ``stop()`` became true.
         """
         start = time.monotonic()
-        while rclpy.ok():
+        while self._running():
             self.publish_state()
             self.counters['republished'] += 1
             self._maybe_publish_status()
@@ -668,6 +837,39 @@ class SimBridgeNode(Node):
                 return False
         return False
 
+    def _hold_safe(self, executor: SingleThreadedExecutor) -> None:
+        """Watchdog: no controller answers. Step with the safe torque in real time (state,
+        wrench and /clock published every control period of wall time, as a robot's drive
+        holds the arm) until a controller makes progress again: an answer, from the source
+        in use or (once it is gone) from a new one, to a newer state than it answered before.
+        """
+        self.counters['watchdog_entries'] += 1
+        self.get_logger().warning(
+            f'{self.counters["consecutive_missed"]} commands missed: holding the arm with the '
+            f'safe torque ({self._p["safe_mode"]}) in real time until a controller answers')
+        period = self.control_period_s
+        alive = self._alive
+        next_tick = time.monotonic()
+        while self._running() and not self._done():
+            if self.paused or self._state_dirty:
+                return
+            self.mode = 'safe'
+            next_tick += period
+            now = time.monotonic()
+            if next_tick < now - 10 * period:   # far behind (loaded machine): resynchronise
+                next_tick = now
+            if self._spin_until(executor, next_tick, lambda: self._alive != alive
+                                or self.paused or self._state_dirty):
+                if self._alive != alive:
+                    self.get_logger().info('a controller answers again: back in lockstep')
+                    self.counters['consecutive_missed'] = 0
+                    return
+                continue
+            self.control_step(True)
+            self.counters['watchdog_steps'] += 1
+            self.publish_state()
+            self._maybe_publish_status()
+
     def run(self, executor: Optional[SingleThreadedExecutor] = None) -> int:
         """Main loop; returns the process exit code."""
         own = executor is None
@@ -679,7 +881,12 @@ class SimBridgeNode(Node):
                 self._run_lockstep(executor)
             else:
                 self._run_realtime(executor)
-        except (KeyboardInterrupt, ExternalShutdownException):
+        except (KeyboardInterrupt, ExternalShutdownException, StopRequested):
+            self.exit_reason = self.exit_reason or 'shutdown'
+        except Exception:
+            if self._running():
+                raise
+            # The context went away under a call (shutdown from outside): a stop, not a crash.
             self.exit_reason = self.exit_reason or 'shutdown'
         finally:
             self.mode = 'stopped'
@@ -688,22 +895,24 @@ class SimBridgeNode(Node):
             except Exception:  # context may be gone already
                 pass
             self.write_report()
-            executor.remove_node(self)
-            if own:
-                executor.shutdown()
+            try:
+                executor.remove_node(self)
+                if own:
+                    executor.shutdown()
+            except Exception:  # context may be gone already
+                pass
         return 0
 
     def _wait_first_command(self, executor: SingleThreadedExecutor) -> None:
         self.mode = 'waiting_first_command'
         timeout = self._p['startup_timeout_s']
-        got = self._hold(executor, lambda: self._cmd_seq > 0 and self._subscribers_ready(),
+        got = self._hold(executor, lambda: self._answered and self._subscribers_ready(),
                          timeout)
-        if not got and rclpy.ok():
+        if not got and self._running():
             self.get_logger().warning(
                 f'no command within startup_timeout_s={timeout:g} s: starting with the safe '
                 'torque')
-        # The command that ended the wait answers the last publish: it is applied now.
-        self._seq_at_publish = self._cmd_seq - 1 if got else self._cmd_seq
+            self.counters['consecutive_missed'] = self._p['max_missed_commands']
         self.mode = 'running'
 
     def _count_published(self, topic: str) -> None:
@@ -727,34 +936,37 @@ class SimBridgeNode(Node):
     def _run_lockstep(self, executor: SingleThreadedExecutor) -> None:
         self._wall_start = time.monotonic()
         self._sim_start = self.world.time
-        # After republishing one state several times (start-up, pause) or a reset, a
-        # controller may have answers to older copies in flight; absorbing them for
-        # SETTLE_S before stepping keeps it from running one command ahead for good.
+        # Bare commands carry no stamp: after republishing one state several times (start-up,
+        # pause) or a reset, a controller may have bare answers to older copies in flight;
+        # absorbing them for SETTLE_S before stepping keeps it from running one command ahead
+        # for good. Stamped answers need no such wait (a second answer is a duplicate).
         settle = True
-        while rclpy.ok() and not self._done():
+        while self._running() and not self._done():
             if self.paused or self._state_dirty:
-                self._state_dirty = False
+                dirty, self._state_dirty = self._state_dirty, False
                 settle = True
                 if self.paused:
                     self.mode = 'paused'
                     self._hold(executor, lambda: not self.paused or self._state_dirty, 0.0)
                     continue
-                seq = self._cmd_seq
+                if dirty:       # a reset: the new state (same stamp) needs its own answer
+                    self._answered = False
                 self.publish_state()
-                self._seq_at_publish = seq
-            # Wait for an answer to the last publish.
+            if self.counters['consecutive_missed'] >= self._p['max_missed_commands']:
+                self._hold_safe(executor)
+                continue
+            # Wait for the answer to the last publish.
             t_wait = time.perf_counter()
-            if self._cmd_seq <= self._seq_at_publish:
+            got = self._answered
+            if not got:
                 deadline = time.monotonic() + self._p['command_timeout_s']
                 got = self._spin_until(
                     executor, deadline,
-                    lambda: self._cmd_seq > self._seq_at_publish or self._state_dirty
-                    or self.paused)
+                    lambda: self._answered or self._state_dirty or self.paused)
                 if self._state_dirty or self.paused:
                     continue
-            else:
-                got = True
-            if got and settle:
+                got = self._answered
+            if got and settle and self._source is None:
                 self._spin_until(executor, time.monotonic() + SETTLE_S,
                                  lambda: self._state_dirty or self.paused)
                 if self._state_dirty or self.paused:
@@ -772,7 +984,6 @@ class SimBridgeNode(Node):
             self.mode = 'safe' if safe or self._cmd_model is None else 'running'
             t_step = time.perf_counter()
             self.control_step(safe)
-            self._seq_at_publish = self._cmd_seq
             t_publish = time.perf_counter()
             self.publish_state()
             self._maybe_publish_status()
@@ -787,8 +998,7 @@ class SimBridgeNode(Node):
         self._wall_start = time.monotonic()
         self._sim_start = self.world.time
         next_tick = time.monotonic()
-        last_seq = self._cmd_seq
-        while rclpy.ok() and not self._done():
+        while self._running() and not self._done():
             if self.paused:
                 self.mode = 'paused'
                 self._hold(executor, lambda: not self.paused, 0.0)
@@ -800,8 +1010,6 @@ class SimBridgeNode(Node):
             if next_tick < now - 10 * period:  # far behind (e.g. debugger): resynchronise
                 next_tick = now
             self._spin_until(executor, next_tick, lambda: False)
-            if self._cmd_seq > last_seq:
-                last_seq = self._cmd_seq
             if time.monotonic() - self._cmd_wall <= self._p['command_timeout_s']:
                 self.counters['consecutive_missed'] = 0
             else:
@@ -878,8 +1086,12 @@ class SimBridgeNode(Node):
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Entry point: ``python -m sim_bridge.node --ros-args -p name:=value ...``."""
     args = list(sys.argv if argv is None else argv)
-    if not init_rclpy(args, NODE_NAME):
+    # SIGINT/SIGTERM only set a flag the loops check: rclpy's own handler shuts the context
+    # down under a running call (an RCLError traceback instead of a clean exit).
+    if not init_rclpy(args, NODE_NAME, signal_handler_options=SignalHandlerOptions.NO):
         return 2
+    _STOP['requested'] = False
+    previous = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     node = None
     code = 0
     try:
@@ -889,7 +1101,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             get_logger(NODE_NAME).fatal(f'invalid configuration: {exc}')
             return 2
         code = node.run()
-    except (KeyboardInterrupt, ExternalShutdownException):
+    except (KeyboardInterrupt, ExternalShutdownException, StopRequested):
         code = 0
     finally:
         if node is not None:
@@ -897,6 +1109,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return code
 
 

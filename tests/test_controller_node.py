@@ -37,6 +37,14 @@ class Probe:
         self.commands, self.status = [], []
         self.node.create_subscription(Float64MultiArray, '/effort_controller/commands',
                                       lambda m: self.commands.append(list(m.data)), 100)
+        # The stamped answers, by the stamp of the state they answer: the stale-state watchdog
+        # also publishes (bare and stamped) commands, which must not pass for an answer.
+        self.answers = {}
+        self.node.create_subscription(
+            JointState, '/effort_controller/joint_commands',
+            lambda m: self.answers.__setitem__(
+                m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec, list(m.effort)),
+            100)
         self.node.create_subscription(String, '/impact_qp_controller/status',
                                       lambda m: self.status.append(json.loads(m.data)), 100)
         self.state_pub = self.node.create_publisher(JointState, '/joint_states', 10)
@@ -58,11 +66,17 @@ class Probe:
         msg.name = list(names)
         msg.position = [float(v) for v in position]
         msg.velocity = [0.0] * len(position) if velocity is None else [float(v) for v in velocity]
-        n, m = len(self.commands), len(self.status)
+        m = len(self.status)
+        self.answers.pop(self.stamp, None)
         self.state_pub.publish(msg)
-        assert self.spin_until(lambda: len(self.commands) > n and len(self.status) > m, 5.0), \
-            'no command and status answered'
-        return np.array(self.commands[-1])
+
+        def answered():
+            return self.stamp in self.answers and any(
+                s.get('t') == pytest.approx(self.stamp * 1e-9, abs=1e-12)
+                or (s['status'].startswith('fallback') and s['status'] != 'fallback:stale_state')
+                for s in self.status[m:])
+        assert self.spin_until(answered, 5.0), 'no command and status answered'
+        return np.array(self.answers[self.stamp])
 
     def send_wrench(self, force, frame='world'):
         msg = WrenchStamped()
@@ -97,8 +111,10 @@ def controller(tmp_path_factory):
                       ['--ros-args', '-p', 'stale_state_periods:=10'], log) as proc:
         probe = Probe()
         try:
-            assert probe.spin_until(lambda: probe.state_pub.get_subscription_count() > 0, 30,
+            assert probe.spin_until(lambda: probe.state_pub.get_subscription_count() > 0 and
+                                    probe.wrench_pub.get_subscription_count() > 0, 30,
                                     proc), log.read_text()
+            probe.send_wrench((0.0, 0.0, 0.0))    # the controller waits for the first wrench
             probe.send_state()
             yield probe, proc, log
         finally:
@@ -166,22 +182,32 @@ def test_bad_wrench_is_rejected_and_counted(controller, force, frame):
 
 
 def test_stamp_going_backwards_is_counted_and_handled(controller):
+    """A state older than the last answered one is dropped (a backlog, a replay); once only
+    older states come (a restarted simulator), they start a new time base."""
     probe, proc, _ = controller
-    before = last_counters(probe)['stamp_backwards']
+    before = last_counters(probe)
     probe.send_state(stamp_ns=10_000_000_000)
-    cmd = probe.send_state(stamp_ns=1_000_000_000)
+    msg = JointState(name=NAMES, position=Q0, velocity=[0.0] * 6)
+    msg.header.stamp.sec = 1
+    probe.state_pub.publish(msg)                   # right after a newer one: dropped
+    probe.spin_until(lambda: False, 1.1)
+    assert not [s for s in probe.status if s.get('t') == 1.0], 'an older state was answered'
+    cmd = probe.send_state(stamp_ns=1_005_000_000)  # nothing newer for 1 s: new time base
     assert finite_and_bounded(cmd)
-    assert last_counters(probe)['stamp_backwards'] == before + 1
+    after = last_counters(probe)
+    assert after['stamp_backwards'] == before['stamp_backwards'] + 2, after
+    assert after['stale_states'] == before['stale_states'] + 1, after
+    assert after['time_base_resets'] == before['time_base_resets'] + 1, after
 
 
 def test_stale_state_gives_fallback_commands_then_resumes(controller):
     probe, proc, _ = controller
     probe.send_state()
-    n = len(probe.commands)
+    n, m = len(probe.commands), len(probe.status)
     # No state for > stale_state_min_s (1 s, the floor of stale_state_periods x dt): the watchdog
     # commands the fallback repeatedly.
     def stale():
-        return [s for s in probe.status if s.get('status') == 'fallback:stale_state']
+        return [s for s in probe.status[m:] if s.get('status') == 'fallback:stale_state']
     assert probe.spin_until(lambda: len(stale()) >= 3, 3.0)
     assert len(probe.commands) >= n + 3
     assert all(finite_and_bounded(np.array(c)) for c in probe.commands[n:])

@@ -278,13 +278,12 @@ def test_bad_commands_timeouts_and_services(ros, tmp_dir, ur5):
         status = driver.status[-1]
         assert status['reject_reasons'] == {'not_finite': 1, 'wrong_length': 1, 'absurd': 1}
         assert status['missed_commands'] <= 1  # the test stopped answering to read this
-        # Stop sending: a step per timeout, the safe torque after 3 misses, still publishing.
+        # Stop sending: a step per timeout, then after 3 misses the safe torque in real time
+        # (a step per control period of wall time, not one per timeout), still publishing.
         silent: List[JointState] = []
-        t0 = time.monotonic()
         for _ in range(6):
             silent.append(driver.next_state(bridge, timeout=5.0, after=silent[-1] if silent
                                             else msg))
-        assert time.monotonic() - t0 > 5 * 0.1 * 0.9
         stamps = [_stamp_s(m.header.stamp) for m in silent]
         np.testing.assert_allclose(np.diff(stamps), 0.005, atol=1e-9)
         np.testing.assert_allclose(silent[1].effort, good, atol=1e-9)  # misses 1-2: last cmd
@@ -298,7 +297,16 @@ def test_bad_commands_timeouts_and_services(ros, tmp_dir, ur5):
         np.testing.assert_allclose(last.effort, expected, atol=0.05 + 0.02 * np.abs(
             expected).max())
         driver.spin_until(lambda: driver.status[-1]['mode'] == 'safe', 5.0, 'safe mode', bridge)
-        assert driver.status[-1]['missed_commands'] >= 5
+        n_states, steps = len(driver.states), driver.status[-1]['watchdog_steps']
+        t0 = time.monotonic()
+        driver.spin_until(lambda: len(driver.states) >= n_states + 40, 10.0, '40 safe states',
+                          bridge)
+        held = time.monotonic() - t0
+        # 40 steps at one per timeout would take 4 s; real time takes 0.2 s (2 s: a slow day)
+        assert held < 40 * 0.1 / 2, f'{held:.2f} s for 40 safe steps: crawling'
+        driver.spin_until(lambda: driver.status[-1]['watchdog_steps'] >= steps + 40, 5.0,
+                          'watchdog steps counted', bridge)
+        assert driver.status[-1]['missed_commands'] >= 3
         assert np.all(np.isfinite(q)) and np.all(np.isfinite(dq))
         # Commands return: normal operation again (answer the newest state each time).
         # The status goes out every status_period_s of wall time, so keep answering until one
@@ -349,8 +357,10 @@ def test_bad_commands_timeouts_and_services(ros, tmp_dir, ur5):
     assert code == 0, bridge.log()[-3000:]
     rep = json.loads(report.read_text())
     assert rep['commands_rejected'] == 3
-    assert rep['missed_commands'] >= 5
-    assert rep['safe_steps'] >= 3
+    # 3 timeouts, then the real-time hold (its steps are watchdog steps, not more misses)
+    assert rep['missed_commands'] >= 3
+    assert rep['watchdog_steps'] >= 40
+    assert rep['safe_steps'] >= 43
     assert rep['resets'] == 2
     assert rep['wall_distance_m'] == pytest.approx(distances[-1])
     assert 'command rejected' in bridge.log()

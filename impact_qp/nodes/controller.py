@@ -2,15 +2,25 @@
 
 It runs one :class:`impact_qp.controller.ImpactController` step per received joint state
 (lockstep with the simulation bridge), translating messages only. Joints are matched by name.
+Every effort command names the state it answers: a ``sensor_msgs/JointState`` on
+``/effort_controller/joint_commands`` stamped with the answered state's stamp (the bare
+Float64MultiArray commands are published as well). Only the newest queued state is answered;
+states older than the last answered one are dropped, an identical copy of it is answered with
+the same command. The first command after a start, a reset or a new time base moves from the
+measured effort at a bounded rate (bumpless), and the first step waits for the first wrench.
 Bad input never crashes the node nor reaches the command: it is counted, logged (rate-limited)
-and answered with the bounded fallback torque. A wall-clock watchdog commands the fallback while
-the state is stale (e.g. the bridge died) and the node resumes when states return.
+and answered with the damped, bounded, rate-limited fallback torque. A wall-clock watchdog
+commands the fallback while the state is stale (e.g. the bridge died) and the node resumes when
+states return.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
+import secrets
+import signal
 import sys
 import time
 from typing import Dict, List, Optional
@@ -22,6 +32,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from std_srvs.srv import Trigger
@@ -29,17 +40,38 @@ from std_srvs.srv import Trigger
 from impact_qp.config import CONTROLLER_PARAMS, ControllerConfig
 from impact_qp.controller import ImpactController, StepOutput
 from impact_qp.errors import ConfigurationError, ImpactQPError
-from impact_qp.nodes.fastwait import SubscriptionWaiter, spin_with_fast_path, take_latest
+from impact_qp.nodes.fastwait import (SubscriptionWaiter, spin_with_fast_path, take_all,
+                                      take_latest)
 from impact_qp.nodes.graph import outputs_ready
 from impact_qp.nodes.params import declare_all, init_rclpy, install_callbacks, warn_unknown
 from impact_qp.stats import DurationHistogram
 
 NODE_NAME = 'impact_qp_controller'
 EFFORT_TOPIC = '/effort_controller/commands'
+# Stamped effort commands: names, effort, header.stamp = stamp of the answered /joint_states,
+# header.frame_id = this node's source id (the convention of topic_based_ros2_control and Isaac
+# Sim's ROS 2 bridge, plus the source).
+JOINT_COMMAND_TOPIC = '/effort_controller/joint_commands'
 ACCEL_TOPIC = '/acceleration_controller/commands'
 STATUS_TOPIC = '~/status'
 WRENCH_TOPIC = '/force_torque_sensor_broadcaster/wrench'
 ACCEPTED_WRENCH_FRAMES = ('world', 'base_link', 'base', '')
+# An identical copy of the last answered state (a republish) is answered again at most this often.
+DUPLICATE_ANSWER_PERIOD_S = 0.04
+# A state older than the last answered one starts a new time base (a restarted simulator) only
+# once no newer-or-equal state has come for this long (wall time).
+TIME_BASE_RESET_S = 1.0
+# Bumpless start: for BUMPLESS_MAX_S of sim time the command moves from the measured effort
+# (then from the previous command) by at most this fraction of each joint's torque limit per
+# second.
+BUMPLESS_RATE_PER_S = 20.0
+BUMPLESS_MAX_S = 1.0
+
+_STOP = {'requested': False}
+
+
+def _on_signal(signum, frame) -> None:
+    _STOP['requested'] = True
 
 
 _STATUS_ARRAYS = ('tau', 'ddq', 'predicted_dq_jump', 'predicted_dtau', 'f_qp', 'f_measured')
@@ -59,6 +91,10 @@ def _json_floats(values: List[float]) -> str:
 
 def _stamp_s(stamp) -> float:
     return float(stamp.sec) + 1e-9 * float(stamp.nanosec)
+
+
+def _stamp_ns(stamp) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
 class ControllerNode(Node):
@@ -82,11 +118,15 @@ class ControllerNode(Node):
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         # Outputs keep a deep history so a recorder acknowledging late loses nothing.
         out_qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        self.joint_cmd_pub = self.create_publisher(JointState, JOINT_COMMAND_TOPIC, out_qos)
         self.effort_pub = self.create_publisher(Float64MultiArray, EFFORT_TOPIC, out_qos)
         self.accel_pub = self.create_publisher(Float64MultiArray, ACCEL_TOPIC, out_qos)
         self.status_pub = self.create_publisher(String, STATUS_TOPIC, out_qos)
-        self.state_sub = self.create_subscription(JointState, '/joint_states',
-                                                  self.on_joint_state, qos)
+        # Deep enough that a flood of other states cannot push the bridge's state out of the
+        # queue before the node takes it (the newest queued state is answered).
+        self.state_sub = self.create_subscription(
+            JointState, '/joint_states', self.on_joint_state,
+            QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE))
         self.wrench_sub = self.create_subscription(WrenchStamped, WRENCH_TOPIC, self.on_wrench,
                                                    qos)
         # The watchdog runs on the steady clock: with use_sim_time a sim-time timer would stop
@@ -105,9 +145,27 @@ class ControllerNode(Node):
         self.last_state_wall = time.monotonic()
         self.last_q: Optional[np.ndarray] = None
         self.stale = False
+        # Lockstep: the source id carried in frame_id, the last answered state (stamp, content,
+        # wall time) and its command, for copies of it.
+        self.source_id = f'{self.get_fully_qualified_name()}#{os.getpid()}-{secrets.token_hex(3)}'
+        self._cmd_msg = JointState()
+        self._cmd_msg.header.frame_id = self.source_id
+        self._cmd_msg.name = list(self.joint_names)
+        self._answered_ns: Optional[int] = None
+        self._answered_key = None
+        self._answered_wall = -math.inf
+        self._answered_cmd = None                 # (tau, ddq) in model order
+        self._forward_wall = -math.inf            # last state not older than the answered one
+        self._wrench_seen = False
+        # Bumpless: active after a start, a reset or a new time base; the previous command.
+        self._ramp_active = True
+        self._ramp_t0: Optional[float] = None
+        self._prev_cmd: Optional[np.ndarray] = None
         self.counters: Dict[str, int] = {
             'states': 0, 'bad_state': 0, 'bad_wrench': 0, 'stamp_backwards': 0,
-            'stale_commands': 0, 'unknown_joint_names': 0, 'waiting_for_subscribers': 0}
+            'stale_commands': 0, 'unknown_joint_names': 0, 'waiting_for_subscribers': 0,
+            'states_skipped': 0, 'stale_states': 0, 'duplicate_states': 0, 'reanswered': 0,
+            'time_base_resets': 0, 'waiting_for_wrench': 0, 'ramp_steps': 0}
         self.step_times = DurationHistogram()      # constant memory, however long the run
         self.published = {'commands': 0, 'status': 0}
         self.max_torque_ratio = 0.0
@@ -130,27 +188,44 @@ class ControllerNode(Node):
         msg.data = values.tolist()
         return msg
 
-    def publish_command(self, tau_model: np.ndarray, ddq_model: np.ndarray) -> None:
-        """Publish in the `joints` order; never a non-finite value."""
+    def publish_command(self, tau_model: np.ndarray, ddq_model: np.ndarray,
+                        stamp=None) -> None:
+        """Publish in the `joints` order; never a non-finite value.
+
+        The stamped JointState (``stamp``: of the state answered) goes first, the bare arrays
+        after it.
+        """
         tau = np.asarray(tau_model, dtype=float)[self._model_index]
         ddq = np.asarray(ddq_model, dtype=float)[self._model_index]
         if not (np.all(np.isfinite(tau)) and np.all(np.isfinite(ddq))):
-            tau = np.zeros_like(tau)
+            hold = self.core.fallback_torque(None, self._prev_cmd)
+            tau = hold[self._model_index]
             ddq = np.zeros_like(ddq)
-            self.warn_limited('nan_out', 'non-finite command replaced by zero torque')
+            self.warn_limited('nan_out', 'non-finite command replaced by the fallback torque')
         lim = self.core.model.limits.tau_max[self._model_index]
         self.max_torque_ratio = max(self.max_torque_ratio, float(np.max(np.abs(tau) / lim)))
+        msg = self._cmd_msg
+        if stamp is not None:
+            msg.header.stamp = stamp
+        msg.effort = tau.tolist()
+        self.joint_cmd_pub.publish(msg)
         self.effort_pub.publish(self._array(tau, 'joints'))
         self.accel_pub.publish(self._array(ddq, 'joints'))
         self.published['commands'] += 1
+        tau_model_out = np.empty_like(tau)
+        tau_model_out[self._model_index] = tau
+        self._prev_cmd = tau_model_out
+        self.core.last_tau = tau_model_out
 
-    def publish_fallback(self, reason: str) -> None:
-        st = None
-        if self.last_q is not None:
-            st = self.core.model.update(self.last_q, np.zeros(self.core.n))
-        tau = self.core.fallback_torque(st)
+    def publish_fallback(self, reason: str, stamp=None,
+                         effort: Optional[np.ndarray] = None) -> None:
+        """The core's damped, bounded, rate-limited fallback at the last good state, moving
+        from the previous command (or, before any, from the measured ``effort``)."""
+        previous = self._prev_cmd if self._prev_cmd is not None else effort
+        tau = self.core.fallback_torque(None, previous)
+        st = self.core.last_good_state
         ddq = np.zeros(self.core.n) if st is None else st.M_inv @ (tau - st.N)
-        self.publish_command(tau, ddq)
+        self.publish_command(tau, ddq, stamp)
         self.status_pub.publish(String(data=json.dumps({
             'status': 'fallback:' + reason, 'counters': self._all_counters()})))
         self.published['status'] += 1
@@ -162,6 +237,7 @@ class ControllerNode(Node):
 
     # --------------------------------------------------------------- callbacks
     def on_wrench(self, msg: WrenchStamped) -> None:
+        self._wrench_seen = True
         force = msg.wrench.force
         fx, fy, fz = force.x, force.y, force.z
         reason = None
@@ -209,39 +285,106 @@ class ControllerNode(Node):
             raise ImpactQPError('joint state is not finite')
         return q, dq
 
+    def _effort_of(self, msg: JointState) -> Optional[np.ndarray]:
+        """The measured effort of a state in model order, if complete and finite."""
+        try:
+            if len(msg.effort) != len(msg.name):
+                return None
+            by_name = dict(zip(msg.name, msg.effort))
+            effort = np.array([float(by_name[j]) for j in self.core.model.joint_names])
+        except (KeyError, TypeError, ValueError):
+            return None
+        return effort if np.all(np.isfinite(effort)) else None
+
     def on_joint_state(self, msg: JointState) -> None:
-        self.counters['states'] += 1
+        """Answer the newest queued state (a backlog after a stall or a flood is skipped)."""
+        backlog = take_all(self.state_sub)
+        self.counters['states'] += 1 + len(backlog)
+        if backlog:
+            candidates = [msg] + backlog
+            newest = max(range(len(candidates)),
+                         key=lambda i: (_stamp_ns(candidates[i].header.stamp), i))
+            self.counters['states_skipped'] += len(candidates) - 1
+            msg = candidates[newest]
         # The bridge publishes the wrench of this step just before the state: take it now
         # rather than in a later executor wake-up, so the step uses this step's force.
         wrench = take_latest(self.wrench_sub)
         if wrench is not None:
             self.on_wrench(wrench)
+        self._answer(msg)
+
+    def _restart(self) -> None:
+        """Back to the approach phase (or contact, if touching) with a bumpless ramp."""
+        self.core.reset()
+        self._answered_ns = None
+        self._answered_key = None
+        self._ramp_active = True
+        self._ramp_t0 = None
+
+    def _answer(self, msg: JointState) -> None:
+        now = time.monotonic()
+        t_ns = _stamp_ns(msg.header.stamp)
+        if self._answered_ns is not None:
+            if t_ns < self._answered_ns:
+                self.counters['stamp_backwards'] += 1
+                if now - self._forward_wall < TIME_BASE_RESET_S:
+                    self.counters['stale_states'] += 1   # older than the last answered one
+                    return
+                self.counters['time_base_resets'] += 1
+                self.warn_limited('stamp', f'joint state stamp went backwards ({t_ns * 1e-9:.6f} '
+                                  f's < {self._answered_ns * 1e-9:.6f} s) and stays there: new '
+                                  'time base, controller reset')
+                self._restart()
+                if self.force_stamp > t_ns * 1e-9:
+                    # the last wrench is from the old time base: wait for one of the new
+                    self.force = np.zeros(3)
+                    self.force_stamp = -math.inf
+                    self._wrench_seen = False
+            else:
+                self._forward_wall = now
+                key = (tuple(msg.name), tuple(msg.position), tuple(msg.velocity))
+                if t_ns == self._answered_ns and key == self._answered_key:
+                    self.last_state_wall = now
+                    if now - self._answered_wall < DUPLICATE_ANSWER_PERIOD_S or \
+                            self._answered_cmd is None:
+                        self.counters['duplicate_states'] += 1
+                        return
+                    # A copy of the answered state (the simulator republishes while it waits,
+                    # e.g. the first answer was lost): the same command again.
+                    self.counters['reanswered'] += 1
+                    self._answered_wall = now
+                    self.publish_command(*self._answered_cmd, msg.header.stamp)
+                    return
+        self._forward_wall = now
         try:
             q, dq = self._parse_state(msg)
         except (ImpactQPError, TypeError, ValueError) as exc:
             self.counters['bad_state'] += 1
             self.warn_limited('state', f'joint state rejected: {exc}; commanding fallback')
-            self.publish_fallback('bad_state')
+            self.publish_fallback('bad_state', msg.header.stamp, self._effort_of(msg))
             return
-        t = _stamp_s(msg.header.stamp)
-        if t < self.last_state_stamp:
-            self.counters['stamp_backwards'] += 1
-            self.warn_limited('stamp', f'joint state stamp went backwards ({t:.6f} s < '
-                              f'{self.last_state_stamp:.6f} s); controller reset')
-            self.core.reset()
+        t = t_ns * 1e-9
         need, wait_for = self.core.config.min_subscribers, self.core.config.wait_for_subscriber
         if not self._outputs_ready and (need or wait_for) and not outputs_ready(
-                self, (self.effort_pub, self.accel_pub, self.status_pub), need, wait_for):
+                self, (self.joint_cmd_pub, self.effort_pub, self.accel_pub, self.status_pub),
+                need, wait_for):
             self.counters['waiting_for_subscribers'] += 1
-            self.last_state_wall = time.monotonic()   # states arrive: not stale, just waiting
+            self.last_state_wall = now   # states arrive: not stale, just waiting
             self.warn_limited('subs', f'waiting for {need} subscriber(s)' +
                               (f' including {wait_for}' if wait_for else '') +
                               ' on every output topic before answering (min_subscribers, '
                               'wait_for_subscriber)')
             return
         self._outputs_ready = True           # matched once: never waits again
+        if not self._wrench_seen:
+            # The phase (approach or contact) depends on the force: never start without it.
+            self.counters['waiting_for_wrench'] += 1
+            self.last_state_wall = now
+            self.warn_limited('wrench_wait', f'waiting for the first wrench on {WRENCH_TOPIC} '
+                              'before the first step')
+            return
         self.last_state_stamp = t
-        self.last_state_wall = time.monotonic()
+        self.last_state_wall = now
         if self.stale:
             self.get_logger().info('joint states are back; resuming control')
             self.stale = False
@@ -250,15 +393,49 @@ class ControllerNode(Node):
             out = self.core.step(t, q, dq, self.force)
         except Exception as exc:  # the core must not raise; never let the node die on it
             self.warn_limited('core', f'controller step raised {exc!r}; commanding fallback')
-            self.publish_fallback('exception')
+            self.publish_fallback('exception', msg.header.stamp, self._effort_of(msg))
             return
         if not out.ok:
             self.warn_limited('qp', f'step at t={t:.3f} s: {out.status}')
         self.step_times.add(out.step_time_s)
+        tau, ddq = self._bumpless(t, out, msg)
+        self._answered_ns = t_ns
+        self._answered_key = (tuple(msg.name), tuple(msg.position), tuple(msg.velocity))
+        self._answered_wall = now
+        self._answered_cmd = (tau, ddq)
         # The effort command first: the bridge steps on it while the status is encoded.
-        self.publish_command(out.tau, out.ddq)
+        self.publish_command(tau, ddq, msg.header.stamp)
+        if tau is not out.tau:
+            out.tau, out.ddq = tau, ddq
         self.status_pub.publish(String(data=self.status_json(out)))
         self.published['status'] += 1
+
+    def _bumpless(self, t: float, out: StepOutput, msg: JointState):
+        """Rate-limit the command from the measured effort after a start, reset or new time
+        base, for BUMPLESS_MAX_S of sim time."""
+        if not self._ramp_active:
+            return out.tau, out.ddq
+        previous = self._prev_cmd
+        if self._ramp_t0 is None:
+            # the first command moves from the torque the arm receives (no effort: no ramp)
+            self._ramp_t0 = t
+            previous = self._effort_of(msg)
+        if previous is None:
+            self._ramp_active = False
+            return out.tau, out.ddq
+        lim = self.core.model.limits.tau_max
+        step = BUMPLESS_RATE_PER_S * self.core.config.dt * lim
+        tau = np.clip(out.tau, previous - step, previous + step)
+        if t - self._ramp_t0 > BUMPLESS_MAX_S:
+            self._ramp_active = False
+            return out.tau, out.ddq
+        self.counters['ramp_steps'] += 1
+        st = self.core.last_good_state
+        ddq = out.ddq
+        if st is not None:
+            # the acceleration this torque gives: M q̈ + N = τ + Jᵀ f
+            ddq = st.M_inv @ (tau - st.N + st.J.T @ out.f_measured)
+        return tau, ddq
 
     def status_json(self, out: StepOutput) -> str:
         """The per-step status message as JSON (layout documented in the README).
@@ -310,7 +487,7 @@ class ControllerNode(Node):
 
     def on_reset(self, request: Trigger.Request, response: Trigger.Response):
         """New episode: back to the approach phase; the next state becomes the reference."""
-        self.core.reset()
+        self._restart()
         self.last_state_stamp = -math.inf
         response.success = True
         response.message = 'controller reset: approach phase, references from the next state'
@@ -351,22 +528,31 @@ class ControllerNode(Node):
 
 def main(argv=None) -> int:
     """Entry point of ``ros2 run impact_qp controller`` and ``impact_qp controller``."""
-    if not init_rclpy(argv, NODE_NAME):
+    # SIGINT/SIGTERM only set a flag the loop checks: rclpy's own handler shuts the context
+    # down under a running spin_once (RCLError 'the given context is not valid', exit 1).
+    if not init_rclpy(argv, NODE_NAME, signal_handler_options=SignalHandlerOptions.NO):
         return 2
+    _STOP['requested'] = False
+    previous = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     node = None
     code = 0
     try:
         node = ControllerNode()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
+        context = node.context
         spin_with_fast_path(executor, SubscriptionWaiter(node, node.state_sub,
                                                          node.on_joint_state),
-                            lambda: rclpy.ok(context=node.context))
+                            lambda: not _STOP['requested'] and rclpy.ok(context=context))
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except ImpactQPError as exc:
         print(f'{NODE_NAME}: configuration error: {exc}', file=sys.stderr)
         code = 2
+    except Exception:
+        if not _STOP['requested'] and rclpy.ok():
+            raise
+        # the context went away under a call while stopping: a stop, not a crash
     finally:
         if node is not None:
             try:
@@ -376,6 +562,8 @@ def main(argv=None) -> int:
             node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return code
 
 

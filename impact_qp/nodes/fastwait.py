@@ -10,20 +10,29 @@ differs, :attr:`SubscriptionWaiter.available` is false and callers fall back to 
 
 from __future__ import annotations
 
+import contextlib
 import time
-from typing import Any, Callable, Optional
+from typing import Any, Callable, List, Optional, Tuple
 
 
 class SubscriptionWaiter:
-    """Block on one subscription; hand each message to ``callback`` (as the executor would)."""
+    """Block on subscriptions; hand each message to its callback (as the executor would).
 
-    def __init__(self, node, subscription, callback: Callable[[Any], None]) -> None:
-        self._sub = subscription
-        self._callback = callback
+    ``SubscriptionWaiter(node, sub, callback)`` takes one message per wake-up. Extra
+    ``(subscription, callback)`` pairs are waited on as well; with ``drain`` every message
+    queued on a ready subscription is handed over in one wake-up, the subscriptions in the
+    order given.
+    """
+
+    def __init__(self, node, subscription, callback: Callable[[Any], None],
+                 *more: Tuple[Any, Callable[[Any], None]], drain: bool = False) -> None:
+        self._subs = [(subscription, callback)] + [tuple(pair) for pair in more]
+        self._drain = drain
         self._ws = None
         try:
             from rclpy.impl.implementation_singleton import rclpy_implementation
-            self._ws = rclpy_implementation.WaitSet(1, 0, 0, 0, 0, 0, node.context.handle)
+            self._ws = rclpy_implementation.WaitSet(len(self._subs), 0, 0, 0, 0, 0,
+                                                    node.context.handle)
         except (ImportError, AttributeError, TypeError, RuntimeError):
             self._ws = None
 
@@ -32,23 +41,35 @@ class SubscriptionWaiter:
         return self._ws is not None
 
     def wait(self, timeout_s: float) -> bool:
-        """Wait up to ``timeout_s`` for one message; run the callback; True if one came."""
-        ws, sub = self._ws, self._sub
+        """Wait up to ``timeout_s`` for messages; run the callbacks; True if one came."""
+        ws = self._ws
         try:
-            with sub.handle:
+            with contextlib.ExitStack() as stack:
+                for sub, _ in self._subs:
+                    stack.enter_context(sub.handle)
                 ws.clear_entities()
-                ws.add_subscription(sub.handle)
+                for sub, _ in self._subs:
+                    ws.add_subscription(sub.handle)
                 ws.wait(max(int(timeout_s * 1e9), 0))
                 if not ws.get_ready_entities('subscription'):
                     return False
-                taken = sub.handle.take_message(sub.msg_type, sub.raw)
+                taken = []
+                for sub, callback in self._subs:
+                    while True:
+                        msg = sub.handle.take_message(sub.msg_type, sub.raw)
+                        if msg is None:
+                            break
+                        taken.append((callback, msg[0]))
+                        if not self._drain:
+                            break
+                    if taken and not self._drain:
+                        break
         except Exception:  # implementation mismatch or shutdown: the executor from now on
             self._ws = None
             return False
-        if taken is None:
-            return False
-        self._callback(taken[0])
-        return True
+        for callback, msg in taken:
+            callback(msg)
+        return bool(taken)
 
 
 def take_latest(subscription) -> Optional[Any]:
@@ -64,6 +85,21 @@ def take_latest(subscription) -> Optional[Any]:
             latest = taken[0]
     except Exception:  # destroyed or unsupported: the executor delivers them instead
         return latest
+
+
+def take_all(subscription) -> List[Any]:
+    """Take every queued message of a subscription now, oldest first."""
+    out: List[Any] = []
+    try:
+        while True:
+            with subscription.handle:
+                taken = subscription.handle.take_message(subscription.msg_type,
+                                                         subscription.raw)
+            if taken is None:
+                return out
+            out.append(taken[0])
+    except Exception:  # destroyed or unsupported: the executor delivers them instead
+        return out
 
 
 def spin_with_fast_path(executor, waiter: SubscriptionWaiter, ok: Callable[[], bool],

@@ -1,0 +1,331 @@
+"""Faults injected from outside into the running loop (bridge, controller and injectors as
+separate processes, the stabilization scenario): stalls, floods, restarts, resets.
+
+The figure that matters is the lag: the torque the bridge applied in the step from state k
+(the effort of state k+1) against the command the controller computed for state k (its status
+for that stamp). Lag j means the applied torque is the command computed j states earlier.
+Each test ends with a window starting 1 s of sim time after the last fault, in which every step
+must have lag 0, no step may fall back and the arm must be on task (pressing f* on the wall).
+"""
+
+import collections
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+from ros_helpers import isolate_domain, node_process, spin_until, stop
+
+isolate_domain()
+
+import rclpy  # noqa: E402
+from geometry_msgs.msg import WrenchStamped  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+from std_msgs.msg import String  # noqa: E402
+from std_srvs.srv import Trigger  # noqa: E402
+
+from impact_qp.experiment import BRIDGE, CONTROLLER, build_parameters  # noqa: E402
+
+TAU_MAX = np.array([150, 150, 150, 28, 28, 28], dtype=float)
+F_DESIRED = 57.0
+PERIOD_NS = 5_000_000
+CTL = 'impact_qp.nodes.controller'
+SIM = 'sim_bridge.node'
+HERE = Path(__file__).resolve().parent
+
+
+def params_file(tmp_path, **bridge):
+    params = build_parameters('stabilization', 'impact-aware', duration=0.0)
+    params[BRIDGE].update(dict(duration_s=0.0, command_timeout_s=0.2, max_missed_commands=3,
+                               seed=4, wall_distance=0.1), **bridge)
+    path = tmp_path / 'params.yaml'
+    path.write_text(yaml.safe_dump({k: {'ros__parameters': v} for k, v in params.items()}))
+    assert params[CONTROLLER]['desired_force'] == F_DESIRED
+    return ['--ros-args', '--params-file', str(path)]
+
+
+def _ns(stamp):
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+class Watcher:
+    """Collects the loop's messages: states, wrenches, controller and bridge status."""
+
+    def __init__(self):
+        rclpy.init()
+        self.node = rclpy.create_node('lockstep_fault_watcher')
+        self.states = {}       # stamp -> (effort, velocity), joint order of the bridge
+        self.force = {}        # stamp -> normal force of the wall on the tip [N]
+        self.computed = {}     # stamp -> (tau, status, phase)
+        self.status, self.bridge = [], []
+        self.node.create_subscription(JointState, '/joint_states', self._on_state, 1000)
+        self.node.create_subscription(WrenchStamped, '/force_torque_sensor_broadcaster/wrench',
+                                      self._on_wrench, 1000)
+        self.node.create_subscription(String, '/impact_qp_controller/status', self._on_status,
+                                      1000)
+        self.node.create_subscription(String, '/sim_bridge/status',
+                                      lambda m: self.bridge.append(json.loads(m.data)), 100)
+
+    def _on_state(self, msg):
+        self.states[_ns(msg.header.stamp)] = (np.array(msg.effort), np.array(msg.velocity))
+
+    def _on_wrench(self, msg):
+        self.force[_ns(msg.header.stamp)] = -msg.wrench.force.x   # n = (-1, 0, 0)
+
+    def _on_status(self, msg):
+        s = json.loads(msg.data)
+        self.status.append(s)
+        if 't' in s:
+            self.computed[round(s['t'] * 1e9)] = (np.array(s['tau']), s['status'], s['phase'])
+
+    @property
+    def sim_ns(self):
+        return max(self.states) if self.states else 0
+
+    def until(self, predicate, timeout_s, proc=None):
+        return spin_until(rclpy, self.node, predicate, timeout_s, proc)
+
+    def run_sim(self, seconds, timeout_s, proc=None):
+        """Spin until the sim time advanced by ``seconds``; True if it did."""
+        end = self.sim_ns + int(seconds * 1e9)
+        return self.until(lambda: self.sim_ns >= end, timeout_s, proc)
+
+    def contact_since(self):
+        """Sim time [ns] from which the controller has been in its contact phase, or None."""
+        since = None
+        for stamp in sorted(self.computed):
+            since = (since or stamp) if self.computed[stamp][2] == 'contact' else None
+        return since
+
+    def close(self):
+        self.node.destroy_node()
+        rclpy.shutdown()
+
+
+def lag(w, stamp):
+    """Lag of the step from state ``stamp`` in control periods (None: no command matches)."""
+    nxt = w.states.get(stamp + PERIOD_NS)
+    if nxt is None:
+        return None
+    applied = nxt[0]
+    for j in range(0, 30):
+        c = w.computed.get(stamp - j * PERIOD_NS)
+        if c is not None and c[0].shape == applied.shape and np.allclose(
+                c[0], applied, rtol=0, atol=1e-5):
+            return j
+    return None
+
+
+def window(w, t0_ns, t1_ns):
+    """Figures of the steps from states stamped in [t0, t1)."""
+    stamps = [s for s in sorted(w.states) if t0_ns <= s < t1_ns and s + PERIOD_NS in w.states]
+    lags = [lag(w, s) for s in stamps]
+    forces = [w.force[s] for s in stamps if s in w.force]
+    computed = [w.computed[s] for s in stamps if s in w.computed]
+    dq = [float(np.max(np.abs(w.states[s][1]))) for s in stamps]
+    return {
+        'steps': len(stamps),
+        'lag_hist': dict(collections.Counter('none' if v is None else v for v in lags)),
+        'lag0_fraction': (sum(1 for v in lags if v == 0) / len(lags)) if lags else 0.0,
+        'fallbacks': sum(1 for c in computed if c[1] != 'ok'),
+        'contact_phase': sum(1 for c in computed if c[2] == 'contact'),
+        'max_abs_dq': max(dq) if dq else None,
+        'force_mean': float(np.mean(forces)) if forces else None,
+        'force_max': float(np.max(forces)) if forces else None,
+        'force_min': float(np.min(forces)) if forces else None,
+    }
+
+
+def assert_in_step_and_on_task(w, t_fault_end_ns, label, extra=''):
+    """From 1 s of sim time after the fault, for 0.5 s: lag 0, no fallback, and the arm on
+    task (in contact, f* within 20 %) or at rest (|q̇| < 0.1 rad/s)."""
+    t0 = t_fault_end_ns + 1_000_000_000
+    fig = window(w, t0, t0 + 500_000_000)
+    last = [b for b in w.bridge if 'commands_ignored' in b][-1:] or w.bridge[-1:]
+    msg = f'{label}: {fig}; bridge {last}; {extra}'
+    assert fig['steps'] >= 90, msg
+    assert fig['lag_hist'] == {0: fig['steps']}, msg
+    assert fig['fallbacks'] == 0, msg
+    assert fig['force_max'] < 1.5 * F_DESIRED, msg
+    on_task = (fig['contact_phase'] == fig['steps'] and fig['force_min'] > 0.8 * F_DESIRED and
+               fig['force_max'] < 1.2 * F_DESIRED)
+    at_rest = fig['max_abs_dq'] < 0.1
+    assert on_task or at_rest, msg
+    return fig
+
+
+def on_wall(w, proc, seconds=1.0, timeout_s=90):
+    """Run until the controller has been in contact for ``seconds`` of sim time."""
+    ok = w.until(lambda: w.contact_since() is not None and
+                 w.sim_ns - w.contact_since() >= seconds * 1e9, timeout_s, proc)
+    assert ok, f'no contact: {window(w, 0, w.sim_ns)}'
+
+
+def test_sigstop_controller_three_times_back_in_step(tmp_path):
+    """SIGSTOP/SIGCONT of the controller for 2 s, three times: back in step each time."""
+    args = params_file(tmp_path)
+    w = Watcher()
+    try:
+        with node_process(SIM, args, tmp_path / 'bridge.log') as bridge, \
+                node_process(CTL, args, tmp_path / 'ctl.log') as ctl:
+            on_wall(w, bridge)
+            figures = []
+            for _ in range(3):
+                ctl.send_signal(signal.SIGSTOP)
+                w.until(lambda: False, 2.0, bridge)
+                ctl.send_signal(signal.SIGCONT)
+                t_end = w.sim_ns
+                assert w.run_sim(1.6, 60, bridge), window(w, t_end, w.sim_ns)
+                figures.append(window(w, t_end + 1_000_000_000, t_end + 1_500_000_000))
+            print('after each stop:', figures)
+            assert_in_step_and_on_task(w, t_end, 'after the third SIGSTOP',
+                                       f'after each stop: {figures}')
+            for i, fig in enumerate(figures):
+                assert fig['lag_hist'] == {0: fig['steps']}, f'stop {i + 1}: {figures}'
+            assert ctl.poll() is None and bridge.poll() is None
+    finally:
+        w.close()
+
+
+def test_joint_state_flood_and_rogue_commands(tmp_path):
+    """A third process floods /joint_states at 10 kHz for 10 s (copies of recent states) and
+    sends stamped and bare commands as a second controller: all ignored and counted."""
+    args = params_file(tmp_path)
+    w = Watcher()
+    report = tmp_path / 'flood.json'
+    try:
+        with node_process(SIM, args, tmp_path / 'bridge.log') as bridge, \
+                node_process(CTL, args, tmp_path / 'ctl.log') as ctl:
+            on_wall(w, bridge)
+            t_start = w.sim_ns
+            flood = subprocess.Popen([sys.executable, str(HERE / 'fault_tools.py'), 'flood',
+                                      '10000', '10', str(report)])
+            try:
+                assert w.until(lambda: flood.poll() is not None, 60)
+            finally:
+                stop(flood)
+            t_end = w.sim_ns
+            counts = json.loads(report.read_text())
+            during = window(w, t_start, t_end)
+            assert w.run_sim(1.6, 60, bridge)
+            w.until(lambda: False, 0.3)
+            last = [b for b in w.bridge if 'commands_ignored' in b][-1:]
+            ctl_counters = [s['counters'] for s in w.status if 'counters' in s][-1]
+            extra = (f'flood {counts}; during {during}; bridge {last}; controller '
+                     f'{ctl_counters}')
+            print(extra)
+            assert counts['states'] > 20000, extra   # a real flood reached the graph
+            assert_in_step_and_on_task(w, t_end, 'after the flood', extra)
+            assert during['max_abs_dq'] < 2.0, extra
+            ignored = last[0]['ignore_reasons'] if last else {}
+            rogue = sum(ignored.get(k, 0) for k in ('unknown_source', 'stale', 'duplicate'))
+            assert rogue > 0.5 * counts['rogue_stamped'], extra
+            assert ignored.get('bare_superseded', 0) > 0.5 * counts['rogue_bare'], extra
+            assert ctl.poll() is None and bridge.poll() is None
+    finally:
+        w.close()
+
+
+def _restart_figures(w, t_restart, steps=400):
+    """Largest per-step change of the applied torque (over the limit) and force after it."""
+    stamps = [s for s in sorted(w.states) if s >= t_restart][:steps]
+    efforts = [w.states[s][0] for s in stamps]
+    jumps = [np.abs(b - a) / TAU_MAX for a, b in zip(efforts, efforts[1:])
+             if a.shape == b.shape == TAU_MAX.shape]
+    worst = np.max(jumps, axis=0) if jumps else np.zeros(6)
+    forces = [w.force[s] for s in stamps if s in w.force]
+    return {'max_step_change_over_limit': [round(float(v), 3) for v in worst],
+            'force_max': max(forces) if forces else None,
+            'force_max_over_f_desired': max(forces) / F_DESIRED if forces else None,
+            'steps': len(stamps)}
+
+
+def _assert_bumpless(fig, label):
+    assert fig['steps'] >= 200, f'{label}: {fig}'
+    assert max(fig['max_step_change_over_limit']) <= 0.5, f'{label}: {fig}'
+    assert fig['force_max'] < 1.5 * F_DESIRED, f'{label}: {fig}'
+
+
+def test_controller_restart_on_the_wall_is_bumpless(tmp_path):
+    """SIGKILL the controller pressing on the wall, start a new one: no slam, back in step."""
+    args = params_file(tmp_path)
+    w = Watcher()
+    try:
+        with node_process(SIM, args, tmp_path / 'bridge.log') as bridge:
+            with node_process(CTL, args, tmp_path / 'ctl1.log') as ctl:
+                on_wall(w, bridge)
+                stop(ctl, signal.SIGKILL)
+            n_status = len(w.status)
+            t_kill = w.sim_ns
+            with node_process(CTL, args, tmp_path / 'ctl2.log') as ctl2:
+                assert w.until(lambda: len(w.status) > n_status, 60, ctl2)
+                first = min(s for s in w.computed if s > t_kill and w.computed[s][1])
+                t_restart = first
+                assert w.run_sim(2.0, 60, bridge), window(w, t_restart, w.sim_ns)
+                w.until(lambda: False, 0.3)
+                fig = _restart_figures(w, t_restart - PERIOD_NS)
+                print('controller restart:', fig)
+                _assert_bumpless(fig, 'controller restart on the wall')
+                assert_in_step_and_on_task(w, t_restart, 'after the controller restart',
+                                           f'restart {fig}')
+                assert ctl2.poll() is None and bridge.poll() is None
+    finally:
+        w.close()
+
+
+def test_controller_reset_on_the_wall_is_bumpless(tmp_path):
+    """~/reset of the controller pressing on the wall: no slam, still on task."""
+    args = params_file(tmp_path)
+    w = Watcher()
+    try:
+        with node_process(SIM, args, tmp_path / 'bridge.log') as bridge, \
+                node_process(CTL, args, tmp_path / 'ctl.log') as ctl:
+            on_wall(w, bridge)
+            client = w.node.create_client(Trigger, '/impact_qp_controller/reset')
+            assert client.wait_for_service(10.0)
+            future = client.call_async(Trigger.Request())
+            assert w.until(future.done, 10, ctl) and future.result().success
+            t_reset = w.sim_ns
+            assert w.run_sim(2.0, 60, bridge)
+            w.until(lambda: False, 0.3)
+            fig = _restart_figures(w, t_reset - PERIOD_NS)
+            print('controller reset:', fig)
+            _assert_bumpless(fig, 'controller reset on the wall')
+            assert_in_step_and_on_task(w, t_reset, 'after the controller reset',
+                                       f'reset {fig}')
+            assert ctl.poll() is None and bridge.poll() is None
+    finally:
+        w.close()
+
+
+def test_bridge_restart_back_in_step(tmp_path):
+    """SIGKILL the bridge with the arm on the wall, start a new one (arm back at q0, sim time
+    from 0): the controller takes the new time base, starts bumpless, back in step."""
+    args = params_file(tmp_path)
+    w = Watcher()
+    try:
+        with node_process(CTL, args, tmp_path / 'ctl.log') as ctl:
+            with node_process(SIM, args, tmp_path / 'bridge1.log') as b1:
+                on_wall(w, b1)
+                stop(b1, signal.SIGKILL)
+            w.until(lambda: False, 1.5, ctl)
+            w.states.clear()
+            w.computed.clear()
+            w.force.clear()
+            with node_process(SIM, args, tmp_path / 'bridge2.log') as b2:
+                on_wall(w, b2, seconds=1.5)
+                w.until(lambda: False, 0.3)
+                fig = _restart_figures(w, 0)
+                first = window(w, 0, 1_000_000_000)
+                print('bridge restart:', fig, first)
+                assert max(fig['max_step_change_over_limit']) <= 0.5, f'{fig} {first}'
+                assert first['lag_hist'].get(0, 0) >= first['steps'] - 1, f'{fig} {first}'
+                assert_in_step_and_on_task(w, w.contact_since(), 'after the bridge restart',
+                                           f'restart {fig}, first second {first}')
+                assert ctl.poll() is None and b2.poll() is None
+    finally:
+        w.close()
