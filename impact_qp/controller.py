@@ -27,11 +27,17 @@ from impact_qp.impact_model import unit_normal
 from impact_qp.layout import Layout
 from impact_qp.link_geometry import LinkGeometry
 from impact_qp.qp import ImpactParameters, ProxQPSolver, assemble_problem
-from impact_qp.robot_model import DynamicsState, RobotModel
+from impact_qp.robot_model import DynamicsState, JointLimits, RobotModel
 
 # The fallback torque moves from the previous command by at most this fraction of each joint's
 # torque limit per second (0.1 of the limit per 5 ms period at 200 Hz).
 FALLBACK_RATE_PER_S = 20.0
+# Bumpless (re)start (start_bumpless): for BUMPLESS_MAX_S of sim time the QP's torque bounds are
+# the window previous command ± BUMPLESS_RATE_PER_S dt τ_max, starting from the torque the arm
+# receives.
+BUMPLESS_RATE_PER_S = 20.0
+BUMPLESS_MAX_S = 1.0
+BUMPLESS_WIDEN = 5.0
 
 
 @dataclasses.dataclass
@@ -92,6 +98,8 @@ class ImpactController:
         # fallback holds and starts from. Kept across resets (the arm keeps its state).
         self.last_good_state: Optional[DynamicsState] = None
         self.last_tau: Optional[np.ndarray] = None
+        # Bumpless window: {'prev': last command, 't0': first step's time} or None.
+        self._ramp: Optional[dict] = None
         self.reset(counters=True)
 
     # ----------------------------------------------------------------- configuration
@@ -223,7 +231,58 @@ class ImpactController:
             self.impacts_detected = 0
             self.counters = {'steps': 0, 'qp_failures': 0, 'qp_cold_retries': 0,
                              'separation_gate_steps': 0, 'fallback_steps': 0,
-                             'tau_clipped_steps': 0, 'bad_input': 0}
+                             'tau_clipped_steps': 0, 'bad_input': 0, 'ramp_steps': 0,
+                             'ramp_widened': 0}
+
+    def start_bumpless(self, effort: Optional[Sequence[float]] = None) -> bool:
+        """Make the next commands continuous with the torque the arm receives.
+
+        From the next step and for BUMPLESS_MAX_S of sim time, the torque limits of (9)/(21)
+        become the window τ_prev ± BUMPLESS_RATE_PER_S dt τ_max around the previous command,
+        starting from ``effort`` (the measured joint torque, model order; else the last command
+        of this controller). The QP plans with the window, so its accelerations, its
+        predicted approach velocity (impact detection) and the impact constraints all see the
+        torque actually commanded; a clip after the solve would break all three. Fallbacks
+        move from the same previous command. Returns False (no window) when neither torque is
+        known. A departure from the paper, which starts from rest with no torque history.
+        """
+        start = None
+        for cand in (effort, self.last_tau):
+            if cand is None:
+                continue
+            cand = np.asarray(cand, dtype=float).reshape(-1)
+            if cand.shape == (self.n,) and np.all(np.isfinite(cand)):
+                start = cand
+                break
+        if start is None:
+            self._ramp = None
+            return False
+        lim = self.model.limits.tau_max
+        self._ramp = {'prev': np.clip(start, -lim, lim), 't0': None}
+        return True
+
+    @property
+    def bumpless_active(self) -> bool:
+        return self._ramp is not None
+
+    def _step_limits(self, t: float) -> List[JointLimits]:
+        """The limits to try in turn this step: outside a bumpless start the robot's; during
+        one the window, then a window BUMPLESS_WIDEN times as wide (capped at half the limit
+        per step), then the robot's limits, each used only where the narrower one is
+        infeasible."""
+        ramp, limits = self._ramp, self.model.limits
+        if ramp is None:
+            return [limits]
+        if ramp['t0'] is None:
+            ramp['t0'] = t
+        if t - ramp['t0'] > BUMPLESS_MAX_S:
+            self._ramp = None
+            return [limits]
+        self.counters['ramp_steps'] += 1
+        half = BUMPLESS_RATE_PER_S * self.config.dt * limits.tau_max
+        wide = np.minimum(BUMPLESS_WIDEN * half, 0.5 * limits.tau_max)
+        return [limits.torque_window(ramp['prev'], half),
+                limits.torque_window(ramp['prev'], wide), limits]
 
     def _load_link_geometry(self) -> LinkGeometry:
         """Collision points of the links, less the tool shapes at the contact point."""
@@ -428,23 +487,33 @@ class ImpactController:
             s = float(-self._n @ st.p)
             band_ok = cfg.impact_band[0] <= s <= cfg.impact_band[1]
         clearance = self._clearance_rows(st, touching)
-        prob = assemble_problem(self.layout, st, self.model.limits, cfg.dt, tasks, self._reg,
-                                self._imp, cfg.formulation, contact, f_meas, band_ok, self._K,
-                                clearance=clearance)
-        t_assemble = time.perf_counter()
-        res = self.solver.solve(prob)
-        if res.retried:
-            self.counters['qp_cold_retries'] += 1
-        if (not res.ok and cfg.separation_gate and cfg.formulation == 'impact-aware' and
-                T.approach_velocity(st, self._n) < -cfg.separation_velocity):
-            # Departure from the paper, only where its QP fails: the contact point recedes,
-            # so no impact can happen at the next step if it keeps receding; solve again with
-            # (16), (17), (20) replaced by that condition (constraints.no_approach_next_step).
-            self.counters['separation_gate_steps'] += 1
-            prob = assemble_problem(self.layout, st, self.model.limits, cfg.dt, tasks,
-                                    self._reg, self._imp, cfg.formulation, contact, f_meas,
-                                    band_ok, self._K, separating=True, clearance=clearance)
+        windows = self._step_limits(t)
+        for limits in windows:
+            prob = assemble_problem(self.layout, st, limits, cfg.dt, tasks, self._reg,
+                                    self._imp, cfg.formulation, contact, f_meas, band_ok,
+                                    self._K, clearance=clearance)
+            t_assemble = time.perf_counter()
             res = self.solver.solve(prob)
+            if res.retried:
+                self.counters['qp_cold_retries'] += 1
+            if (not res.ok and cfg.separation_gate and cfg.formulation == 'impact-aware' and
+                    T.approach_velocity(st, self._n) < -cfg.separation_velocity):
+                # Departure from the paper, only where its QP fails: the contact point
+                # recedes, so no impact can happen at the next step if it keeps receding;
+                # solve again with (16), (17), (20) replaced by that condition
+                # (constraints.no_approach_next_step).
+                self.counters['separation_gate_steps'] += 1
+                prob = assemble_problem(self.layout, st, limits, cfg.dt, tasks,
+                                        self._reg, self._imp, cfg.formulation, contact,
+                                        f_meas, band_ok, self._K, separating=True,
+                                        clearance=clearance)
+                res = self.solver.solve(prob)
+            if res.ok:
+                break
+            if limits is not windows[-1]:
+                # The bumpless window made the step infeasible (a one-step QP cannot brake
+                # in time within it): the impact and limit constraints come first.
+                self.counters['ramp_widened'] += 1
         if not res.ok:
             self.counters['qp_failures'] += 1
             out = self._fallback(t, st, f'qp:{res.status}', t_start, res.status)
@@ -461,6 +530,10 @@ class ImpactController:
             f_cmd = f_qp
         tau = st.M @ ddq + st.N - st.J.T @ f_cmd
         tau, clipped = self._clip(tau)
+        if self._ramp is not None:
+            # within the window up to the solver's tolerance; exactly within it from here
+            tau = np.clip(tau, limits.tau_min, limits.tau_max)
+            self._ramp['prev'] = tau
         self.last_tau = tau
         self._f_qp = f_qp
         v_n = T.approach_velocity(st, self.normal)
@@ -518,7 +591,9 @@ class ImpactController:
     def _fallback(self, t: float, st: Optional[DynamicsState], reason: str, t_start: float,
                   qp_status: str = 'not_run') -> StepOutput:
         self.counters['fallback_steps'] += 1
-        tau = self.fallback_torque(st)
+        tau = self.fallback_torque(st, None if self._ramp is None else self._ramp['prev'])
+        if self._ramp is not None:
+            self._ramp['prev'] = tau
         self.last_tau = tau
         ddq = np.zeros(self.n) if st is None else st.M_inv @ (tau - st.N)
         v_n = 0.0 if st is None else T.approach_velocity(st, self.normal)

@@ -27,6 +27,9 @@ class JointLimits:
     q_max: np.ndarray
     dq_max: np.ndarray
     tau_max: np.ndarray
+    # A lower torque bound other than −tau_max (a one-step window, see
+    # ImpactController.start_bumpless); None: the symmetric limit.
+    tau_lower: Optional[np.ndarray] = None
 
     @property
     def dq_min(self) -> np.ndarray:
@@ -34,7 +37,14 @@ class JointLimits:
 
     @property
     def tau_min(self) -> np.ndarray:
-        return -self.tau_max
+        return -self.tau_max if self.tau_lower is None else self.tau_lower
+
+    def torque_window(self, center: np.ndarray, half_width: np.ndarray) -> 'JointLimits':
+        """These limits with the torque box narrowed to center ± half_width (never wider
+        than the limits, never empty: center is clipped into them first)."""
+        c = np.clip(np.asarray(center, dtype=float), self.tau_min, self.tau_max)
+        return dataclasses.replace(self, tau_max=np.minimum(self.tau_max, c + half_width),
+                                   tau_lower=np.maximum(self.tau_min, c - half_width))
 
 
 @dataclasses.dataclass

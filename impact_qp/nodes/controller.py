@@ -61,11 +61,6 @@ DUPLICATE_ANSWER_PERIOD_S = 0.04
 # A state older than the last answered one starts a new time base (a restarted simulator) only
 # once no newer-or-equal state has come for this long (wall time).
 TIME_BASE_RESET_S = 1.0
-# Bumpless start: for BUMPLESS_MAX_S of sim time the command moves from the measured effort
-# (then from the previous command) by at most this fraction of each joint's torque limit per
-# second.
-BUMPLESS_RATE_PER_S = 20.0
-BUMPLESS_MAX_S = 1.0
 
 _STOP = {'requested': False}
 
@@ -157,15 +152,15 @@ class ControllerNode(Node):
         self._answered_cmd = None                 # (tau, ddq) in model order
         self._forward_wall = -math.inf            # last state not older than the answered one
         self._wrench_seen = False
-        # Bumpless: active after a start, a reset or a new time base; the previous command.
-        self._ramp_active = True
-        self._ramp_t0: Optional[float] = None
+        # Bumpless: pending after a start, a reset or a new time base (the core narrows its
+        # torque bounds around the measured effort from the next step); the previous command.
+        self._ramp_pending = True
         self._prev_cmd: Optional[np.ndarray] = None
         self.counters: Dict[str, int] = {
             'states': 0, 'bad_state': 0, 'bad_wrench': 0, 'stamp_backwards': 0,
             'stale_commands': 0, 'unknown_joint_names': 0, 'waiting_for_subscribers': 0,
             'states_skipped': 0, 'stale_states': 0, 'duplicate_states': 0, 'reanswered': 0,
-            'time_base_resets': 0, 'waiting_for_wrench': 0, 'ramp_steps': 0}
+            'time_base_resets': 0, 'waiting_for_wrench': 0, 'bumpless_starts': 0}
         self.step_times = DurationHistogram()      # constant memory, however long the run
         self.published = {'commands': 0, 'status': 0}
         self.max_torque_ratio = 0.0
@@ -318,8 +313,7 @@ class ControllerNode(Node):
         self.core.reset()
         self._answered_ns = None
         self._answered_key = None
-        self._ramp_active = True
-        self._ramp_t0 = None
+        self._ramp_pending = True
 
     def _answer(self, msg: JointState) -> None:
         now = time.monotonic()
@@ -389,6 +383,10 @@ class ControllerNode(Node):
             self.get_logger().info('joint states are back; resuming control')
             self.stale = False
         self.last_q = q
+        if self._ramp_pending:
+            self._ramp_pending = False
+            if self.core.start_bumpless(self._effort_of(msg)):
+                self.counters['bumpless_starts'] += 1
         try:
             out = self.core.step(t, q, dq, self.force)
         except Exception as exc:  # the core must not raise; never let the node die on it
@@ -398,44 +396,15 @@ class ControllerNode(Node):
         if not out.ok:
             self.warn_limited('qp', f'step at t={t:.3f} s: {out.status}')
         self.step_times.add(out.step_time_s)
-        tau, ddq = self._bumpless(t, out, msg)
+        tau, ddq = out.tau, out.ddq
         self._answered_ns = t_ns
         self._answered_key = (tuple(msg.name), tuple(msg.position), tuple(msg.velocity))
         self._answered_wall = now
         self._answered_cmd = (tau, ddq)
         # The effort command first: the bridge steps on it while the status is encoded.
         self.publish_command(tau, ddq, msg.header.stamp)
-        if tau is not out.tau:
-            out.tau, out.ddq = tau, ddq
         self.status_pub.publish(String(data=self.status_json(out)))
         self.published['status'] += 1
-
-    def _bumpless(self, t: float, out: StepOutput, msg: JointState):
-        """Rate-limit the command from the measured effort after a start, reset or new time
-        base, for BUMPLESS_MAX_S of sim time."""
-        if not self._ramp_active:
-            return out.tau, out.ddq
-        previous = self._prev_cmd
-        if self._ramp_t0 is None:
-            # the first command moves from the torque the arm receives (no effort: no ramp)
-            self._ramp_t0 = t
-            previous = self._effort_of(msg)
-        if previous is None:
-            self._ramp_active = False
-            return out.tau, out.ddq
-        lim = self.core.model.limits.tau_max
-        step = BUMPLESS_RATE_PER_S * self.core.config.dt * lim
-        tau = np.clip(out.tau, previous - step, previous + step)
-        if t - self._ramp_t0 > BUMPLESS_MAX_S:
-            self._ramp_active = False
-            return out.tau, out.ddq
-        self.counters['ramp_steps'] += 1
-        st = self.core.last_good_state
-        ddq = out.ddq
-        if st is not None:
-            # the acceleration this torque gives: M q̈ + N = τ + Jᵀ f
-            ddq = st.M_inv @ (tau - st.N + st.J.T @ out.f_measured)
-        return tau, ddq
 
     def status_json(self, out: StepOutput) -> str:
         """The per-step status message as JSON (layout documented in the README).
