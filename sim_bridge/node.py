@@ -312,6 +312,11 @@ class SimBridgeNode(Node):
         self._wrench_msg = WrenchStamped()
         self._joint_msg = JointState()
         self._joint_msg.name = list(self.joints)
+        # The source id of this process's states (its sim time never goes back): a controller
+        # tells a restarted simulator (a new id) from copies of old states (the same id).
+        self.state_source_id = (f'{self.get_fully_qualified_name()}#{os.getpid()}-'
+                                f'{os.urandom(3).hex()}')
+        self._joint_msg.header.frame_id = self.state_source_id
         # Commands are waited for on a wait set of their own (impact_qp.nodes.fastwait).
         # Stamped commands are handed over before bare ones of the same wake-up.
         waited.append((self.sub_cmd, self._on_command))
@@ -527,6 +532,15 @@ class SimBridgeNode(Node):
                 if self._source is not None and not self._source_gone(now):
                     self._ignore('unknown_source', f'source {source!r} while {self._source!r} '
                                  'is active')
+                    return
+                current = (stamp > self._applied_ns if self._realtime
+                           else stamp == self._pub_stamp_ns)
+                if self._source is not None and not current:
+                    # A source takes over only with an answer to the latest state: one that
+                    # answers old states (a replay, a stuck second controller) never captures
+                    # the arm while the controller in use is stalled.
+                    self._ignore('unknown_source', f'source {source!r} answers '
+                                 f'{stamp * 1e-9:.6f} s, not the latest state')
                     return
                 if self._source is not None:
                     self.counters['source_changes'] += 1

@@ -259,11 +259,13 @@ def test_controller_restart_on_the_wall_is_bumpless(tmp_path):
             with node_process(CTL, args, tmp_path / 'ctl1.log') as ctl:
                 on_wall(w, bridge)
                 stop(ctl, signal.SIGKILL)
-            n_status = len(w.status)
             t_kill = w.sim_ns
+
+            def answered():   # by the new controller (the old one's last status may be late)
+                return [s for s in w.computed if s > t_kill]
             with node_process(CTL, args, tmp_path / 'ctl2.log') as ctl2:
-                assert w.until(lambda: len(w.status) > n_status, 60, ctl2)
-                first = min(s for s in w.computed if s > t_kill and w.computed[s][1])
+                assert w.until(answered, 60, ctl2), 'the new controller never answered'
+                first = min(answered())
                 t_restart = first
                 assert w.run_sim(2.0, 60, bridge), window(w, t_restart, w.sim_ns)
                 w.until(lambda: False, 0.3)

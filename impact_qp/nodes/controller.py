@@ -61,6 +61,10 @@ DUPLICATE_ANSWER_PERIOD_S = 0.04
 # A state older than the last answered one starts a new time base (a restarted simulator) only
 # once no newer-or-equal state has come for this long (wall time).
 TIME_BASE_RESET_S = 1.0
+# Each state callback drains the queued states for at most this long and answers the newest:
+# long enough to empty a deep backlog (a flood, a stall), short enough that timers and services
+# still run under a flood faster than the take.
+STATE_DRAIN_BUDGET_S = 0.05
 
 _STOP = {'requested': False}
 
@@ -148,6 +152,7 @@ class ControllerNode(Node):
         self._cmd_msg.name = list(self.joint_names)
         self._answered_ns: Optional[int] = None
         self._answered_key = None
+        self._answered_source = ''
         self._answered_wall = -math.inf
         self._answered_cmd = None                 # (tau, ddq) in model order
         self._forward_wall = -math.inf            # last state not older than the answered one
@@ -293,7 +298,7 @@ class ControllerNode(Node):
 
     def on_joint_state(self, msg: JointState) -> None:
         """Answer the newest queued state (a backlog after a stall or a flood is skipped)."""
-        backlog = take_all(self.state_sub)
+        backlog = take_all(self.state_sub, max_count=1_000_000, budget_s=STATE_DRAIN_BUDGET_S)
         self.counters['states'] += 1 + len(backlog)
         if backlog:
             candidates = [msg] + backlog
@@ -321,7 +326,12 @@ class ControllerNode(Node):
         if self._answered_ns is not None:
             if t_ns < self._answered_ns:
                 self.counters['stamp_backwards'] += 1
-                if now - self._forward_wall < TIME_BASE_RESET_S:
+                source = msg.header.frame_id
+                # The same (non-empty) source id: a copy of an old state (a backlog, a flood, a
+                # replay), never a new time base; another or no id: a restarted simulator once
+                # nothing newer has come for TIME_BASE_RESET_S.
+                same_source = bool(source) and source == self._answered_source
+                if same_source or now - self._forward_wall < TIME_BASE_RESET_S:
                     self.counters['stale_states'] += 1   # older than the last answered one
                     return
                 self.counters['time_base_resets'] += 1
@@ -399,6 +409,7 @@ class ControllerNode(Node):
         tau, ddq = out.tau, out.ddq
         self._answered_ns = t_ns
         self._answered_key = (tuple(msg.name), tuple(msg.position), tuple(msg.velocity))
+        self._answered_source = msg.header.frame_id
         self._answered_wall = now
         self._answered_cmd = (tau, ddq)
         # The effort command first: the bridge steps on it while the status is encoded.

@@ -72,34 +72,31 @@ class SubscriptionWaiter:
         return bool(taken)
 
 
-def take_latest(subscription) -> Optional[Any]:
-    """Take every queued message of a subscription now; return the newest (None if none)."""
-    latest = None
-    try:
-        while True:
-            with subscription.handle:
-                taken = subscription.handle.take_message(subscription.msg_type,
-                                                         subscription.raw)
-            if taken is None:
-                return latest
-            latest = taken[0]
-    except Exception:  # destroyed or unsupported: the executor delivers them instead
-        return latest
-
-
-def take_all(subscription) -> List[Any]:
-    """Take every queued message of a subscription now, oldest first."""
+def take_all(subscription, max_count: int = 1000, budget_s: float = 0.002) -> List[Any]:
+    """Take the queued messages of a subscription now, oldest first: at most ``max_count``
+    and for at most ``budget_s`` of wall time, so that a publisher as fast as the take (a
+    flood) cannot hold the caller, its timers and its services, for good."""
     out: List[Any] = []
+    deadline = time.monotonic() + budget_s
     try:
-        while True:
+        while len(out) < max_count:
             with subscription.handle:
                 taken = subscription.handle.take_message(subscription.msg_type,
                                                          subscription.raw)
             if taken is None:
                 return out
             out.append(taken[0])
+            if time.monotonic() > deadline:
+                return out
     except Exception:  # destroyed or unsupported: the executor delivers them instead
         return out
+    return out
+
+
+def take_latest(subscription, max_count: int = 1000, budget_s: float = 0.002) -> Optional[Any]:
+    """The newest of the messages :func:`take_all` takes now (None if none)."""
+    taken = take_all(subscription, max_count, budget_s)
+    return taken[-1] if taken else None
 
 
 def spin_with_fast_path(executor, waiter: SubscriptionWaiter, ok: Callable[[], bool],
