@@ -10,8 +10,9 @@ random 0.05-0.6 s (``{i}`` in ARGS becomes the start's number), and record its e
 ``python tests/fault_tools.py flood RATE_HZ SECONDS REPORT``: republish /joint_states at
 RATE_HZ for SECONDS: copies of the latest state received, one in five an older one (up to 20
 states back). It also publishes, from a second "controller", stamped answers to the latest
-state (source ``rogue``, zero torque) and bare zero commands, 100 per second each. Writes the
-counts achieved to REPORT (JSON).
+state (source ``rogue``, zero torque) and bare zero commands, 100 per second each. It sleeps
+between 1 ms wake-ups (a flood of messages, not a busy loop). Writes the counts achieved to
+REPORT (JSON; ``behind``: messages it could not publish in time on this machine).
 """
 
 import collections
@@ -38,23 +39,27 @@ def flood(rate_hz: float, seconds: float, report: str) -> int:
     bare = node.create_publisher(Float64MultiArray, '/effort_controller/commands', qos)
     rng = random.Random(1)
     counts = {'states': 0, 'rogue_stamped': 0, 'rogue_bare': 0}
-    period = 1.0 / rate_hz
-    start = time.monotonic()
-    next_tick = start
+    # A message flood, not a CPU hog: wake up every millisecond and publish the messages due
+    # since the last wake-up (a busy loop would take a whole core of a 2-core machine from the
+    # processes under test).
+    tick = 0.001
+    burst = int(rate_hz * 0.01) + 1      # at most 10 ms worth of messages per wake-up
+    start = last = time.monotonic()
+    credit = 0.0
     next_rogue = start
-    next_spin = start
     while time.monotonic() - start < seconds:
         now = time.monotonic()
-        if now >= next_spin:
-            rclpy.spin_once(node, timeout_sec=0.0)
-            next_spin = now + 0.0005
-        if recent and now >= next_tick:
+        rclpy.spin_once(node, timeout_sec=0.0)
+        credit += rate_hz * (now - last)
+        last = now
+        if credit > burst:               # far behind (a slow machine): do not catch up
+            counts['behind'] = counts.get('behind', 0) + int(credit) - burst
+            credit = float(burst)
+        while recent and credit >= 1.0:
             msg = recent[-1] if rng.random() > 0.2 else rng.choice(list(recent))
             states.publish(msg)
             counts['states'] += 1
-            next_tick += period
-            if next_tick < now - 0.01:
-                next_tick = now
+            credit -= 1.0
         if recent and now >= next_rogue:
             latest = recent[-1]
             cmd = JointState(name=list(latest.name), effort=[0.0] * len(latest.name))
@@ -65,6 +70,7 @@ def flood(rate_hz: float, seconds: float, report: str) -> int:
             counts['rogue_stamped'] += 1
             counts['rogue_bare'] += 1
             next_rogue += 0.01
+        time.sleep(max(0.0, tick - (time.monotonic() - now)))
     counts['seconds'] = time.monotonic() - start
     counts['state_rate_hz'] = counts['states'] / counts['seconds']
     with open(report, 'w') as out:

@@ -122,10 +122,13 @@ class ControllerNode(Node):
         self.accel_pub = self.create_publisher(Float64MultiArray, ACCEL_TOPIC, out_qos)
         self.status_pub = self.create_publisher(String, STATUS_TOPIC, out_qos)
         # Deep enough that a flood of other states cannot push the bridge's state out of the
-        # queue before the node takes it (the newest queued state is answered).
+        # queue before the node takes it (the newest queued state is answered). Best effort,
+        # as sensor data: a lost state is republished by the simulator while it waits, and a
+        # reliable reader under a flood spends its time acknowledging and receiving
+        # retransmissions of states that are already old (compatible with reliable writers).
         self.state_sub = self.create_subscription(
             JointState, '/joint_states', self.on_joint_state,
-            QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE))
+            QoSProfile(depth=200, reliability=ReliabilityPolicy.BEST_EFFORT))
         self.wrench_sub = self.create_subscription(WrenchStamped, WRENCH_TOPIC, self.on_wrench,
                                                    qos)
         # The watchdog runs on the steady clock: with use_sim_time a sim-time timer would stop
