@@ -31,12 +31,17 @@ class DirectRun:
     impacts: List[dict]
     wall_distance: float
     controller: ImpactController
+    detected: List[float] = dataclasses.field(default_factory=list)   # impact detections [s]
     world_stats: Dict[str, object] = dataclasses.field(default_factory=dict)
 
 
 def run_direct(config: ControllerConfig, duration: float = 3.0, physics_rate: float = 1000.0,
-               world_options: Optional[Dict] = None) -> DirectRun:
-    """Run the controller against a :class:`sim_bridge.world.SimWorld` for ``duration`` s."""
+               world_options: Optional[Dict] = None,
+               bumpless_from: Optional[np.ndarray] = None) -> DirectRun:
+    """Run the controller against a :class:`sim_bridge.world.SimWorld` for ``duration`` s.
+
+    ``bumpless_from``: start as the node does after a (re)start, continuous with this joint
+    torque (:meth:`ImpactController.start_bumpless`); None: the paper's start."""
     from sim_bridge.world import SimWorld, WorldConfig
     opts = dict(robot=config.robot, wall_normal=tuple(config.wall_normal),
                 physics_rate_hz=physics_rate)
@@ -44,11 +49,13 @@ def run_direct(config: ControllerConfig, duration: float = 3.0, physics_rate: fl
     world = SimWorld(WorldConfig(**opts))
     try:
         ctl = ImpactController(config)
+        if bumpless_from is not None:
+            ctl.start_bumpless(bumpless_from)
         ratio = int(round(physics_rate / config.control_rate_hz))
         n = ctl.normal
         steps = int(round(duration * config.control_rate_hz))
         rows: Dict[str, list] = {k: [] for k in ('t', 'v', 'f', 'fqp', 'tau', 'pdtau')}
-        status, phase, impacts = [], [], []
+        status, phase, impacts, detected = [], [], [], []
         for _ in range(steps):
             q, dq = world.state()
             force, _torque = world.contact_wrench()
@@ -61,13 +68,15 @@ def run_direct(config: ControllerConfig, duration: float = 3.0, physics_rate: fl
             rows['pdtau'].append(out.predicted_dtau)
             status.append(out.status)
             phase.append(out.phase)
+            if out.impact_detected:
+                detected.append(out.t)
             res = world.step(out.tau, ratio)
             impacts.extend(ev.to_dict() for ev in res.new_impacts)
         return DirectRun(t=np.array(rows['t']), normal_velocity=np.array(rows['v']),
                          normal_force=np.array(rows['f']), f_qp_normal=np.array(rows['fqp']),
                          tau=np.array(rows['tau']), predicted_dtau=np.array(rows['pdtau']),
                          status=status, phase=phase, impacts=impacts,
-                         wall_distance=world.wall_distance, controller=ctl,
+                         wall_distance=world.wall_distance, controller=ctl, detected=detected,
                          world_stats=world.stats_dict())
     finally:
         world.close()

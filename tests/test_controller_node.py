@@ -200,6 +200,38 @@ def test_stamp_going_backwards_is_counted_and_handled(controller):
     assert after['time_base_resets'] == before['time_base_resets'] + 1, after
 
 
+def test_old_states_of_the_same_source_never_start_a_new_time_base(controller):
+    """States older than the answered one from the same source id (copies: a flood, a
+    replay) are dropped however long they come; another source id is a restarted simulator,
+    taken as a new time base once nothing newer has come for 1 s."""
+    probe, proc, _ = controller
+
+    def state(stamp_ns, source):
+        msg = JointState(name=NAMES, position=Q0, velocity=[0.0] * 6)
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+        msg.header.frame_id = source
+        return msg
+    msg = state(50_000_000_000, 'sim#1')
+    m = len(probe.status)
+    probe.state_pub.publish(msg)
+    assert probe.spin_until(lambda: any(s.get('t') == 50.0 for s in probe.status[m:]), 5.0)
+    before = last_counters(probe)
+    for i in range(15):                      # 1.5 s of copies of older states, same source
+        probe.state_pub.publish(state(49_000_000_000 + i * 5_000_000, 'sim#1'))
+        probe.spin_until(lambda: False, 0.1)
+    answered = [s['t'] for s in probe.status[m:] if 't' in s]
+    after = last_counters(probe)
+    assert answered == [50.0], answered
+    assert after['time_base_resets'] == before['time_base_resets'], after
+    assert after['stale_states'] >= before['stale_states'] + 15, after
+    # a new simulator process (another id) from t = 0.1 s: a new time base
+    n = len(probe.status)
+    probe.state_pub.publish(state(100_000_000, 'sim#2'))
+    assert probe.spin_until(lambda: any(s.get('t') == 0.1 for s in probe.status[n:]), 5.0), \
+        probe.status[n:]
+    assert last_counters(probe)['time_base_resets'] == before['time_base_resets'] + 1
+
+
 def test_stale_state_gives_fallback_commands_then_resumes(controller):
     probe, proc, _ = controller
     probe.send_state()
