@@ -107,8 +107,8 @@ def test_max_impulse_exceeds_what_statics_allows():
 def test_separation_gate_keeps_the_1khz_bouncing_arm_feasible():
     """feasibility at 1 kHz without link clearance (the paper's constraints only): the arm
     keeps driving into the wall and bounces. The paper's QP alone fails on receding steps
-    (measured: 244 of 1600); with the gate none fails and the tip's impulsive-torque bounds
-    hold. (The wrist then strikes the wall too: see test_whole_arm.py.)"""
+    (measured: 10 of 1600 with the rate-limited fallback); with the gate none fails and the
+    tip's impulsive-torque bounds hold. (The wrist then strikes the wall too: see test_whole_arm.py.)"""
     runs = {}
     for gate in (False, True):
         cfg = scenario_config('feasibility.yaml', formulation='impact-aware',
@@ -118,7 +118,7 @@ def test_separation_gate_keeps_the_1khz_bouncing_arm_feasible():
     paper, gated = runs[False].controller.counters, runs[True].controller.counters
     print(f'1 kHz feasibility: QP failures {paper["qp_failures"]} (paper) vs '
           f'{gated["qp_failures"]} (gate, {gated["separation_gate_steps"]} gated steps)')
-    assert paper['qp_failures'] >= 50
+    assert paper['qp_failures'] >= 5
     assert gated['qp_failures'] == 0 and gated['separation_gate_steps'] > 0
     tip = max(float(np.max(np.abs(ev['measured_impulsive_torque_Nm']))) / 200.0
               for ev in runs[True].impacts if ev['tip_impact'])
