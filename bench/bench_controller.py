@@ -13,8 +13,8 @@ import time
 
 import numpy as np
 
-from impact_qp.config import ControllerConfig
-from impact_qp.controller import ImpactController
+from impact_qp.core.config import ControllerConfig
+from impact_qp.core.controller import ImpactController
 
 DT = 0.005          # control period [s]
 WARMUP = 50         # steps excluded from the statistics

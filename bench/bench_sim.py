@@ -96,7 +96,7 @@ def run_controller(robot: str, interface: str = 'minimal', idle_exit_s: float = 
     from impact_qp.nodes.controller import (ACCEL_TOPIC, EFFORT_TOPIC, NODE_NAME, STATUS_TOPIC,
                                             WRENCH_TOPIC)
     from impact_qp.nodes.fastwait import take_latest
-    from impact_qp.robot_model import RobotModel
+    from impact_qp.core.robot_model import RobotModel
 
     import pinocchio as pin
 

@@ -30,7 +30,7 @@ from mcap.writer import CompressionType, Writer
 import yaml
 
 from impact_qp import __version__ as _IMPACT_QP_VERSION
-from impact_qp.errors import ImpactQPError
+from impact_qp.core.errors import ImpactQPError
 
 __all__ = [
     'BagError',

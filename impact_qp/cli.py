@@ -10,7 +10,7 @@ import argparse
 import sys
 from typing import List, Optional
 
-from impact_qp.errors import ImpactQPError
+from impact_qp.core.errors import ImpactQPError
 
 NODE_COMMANDS = {
     'controller': 'impact_qp.nodes.controller',
@@ -114,7 +114,7 @@ def cmd_bag_recover(argv: List[str]) -> int:
 
 
 def cmd_params_table(args) -> int:
-    from impact_qp.config import CONTROLLER_PARAMS, markdown_table
+    from impact_qp.core.config import CONTROLLER_PARAMS, markdown_table
     print('| name | node | type | default | range | live | meaning |')
     print('|---|---|---|---|---|---|---|')
     for row in markdown_table(CONTROLLER_PARAMS, 'impact_qp_controller'):

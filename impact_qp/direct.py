@@ -12,8 +12,8 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from impact_qp.config import ControllerConfig
-from impact_qp.controller import ImpactController, StepOutput
+from impact_qp.core.config import ControllerConfig
+from impact_qp.core.controller import ImpactController, StepOutput
 
 
 @dataclasses.dataclass

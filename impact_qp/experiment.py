@@ -23,8 +23,8 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import yaml
 
-from impact_qp.config import load_param_file
-from impact_qp.errors import ConfigurationError, ImpactQPError
+from impact_qp.core.config import load_param_file
+from impact_qp.core.errors import ConfigurationError, ImpactQPError
 from impact_qp.paths import config_file
 
 SCENARIOS = {'feasibility': 'feasibility.yaml', 'stabilization': 'stabilization.yaml',
@@ -72,7 +72,7 @@ ROS_NODE_PARAMS = ('use_sim_time', 'start_type_description_service')
 
 def valid_names() -> Dict[str, Tuple[str, ...]]:
     """Parameter names each node of an experiment declares."""
-    from impact_qp.config import CONTROLLER_PARAMS
+    from impact_qp.core.config import CONTROLLER_PARAMS
     from sim_bridge.node import bridge_param_specs
     return {CONTROLLER: tuple(p.name for p in CONTROLLER_PARAMS) + ROS_NODE_PARAMS,
             BRIDGE: tuple(p.name for p in bridge_param_specs()) + ROS_NODE_PARAMS}

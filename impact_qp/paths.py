@@ -6,7 +6,7 @@ import os
 import sys
 from pathlib import Path
 
-from impact_qp.errors import ConfigurationError
+from impact_qp.core.errors import ConfigurationError
 
 PACKAGE = 'impact_qp'
 

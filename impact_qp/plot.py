@@ -38,7 +38,7 @@ import pathlib
 import sys
 from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple, Union
 
-from impact_qp.errors import ConfigurationError
+from impact_qp.core.errors import ConfigurationError
 import matplotlib
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg

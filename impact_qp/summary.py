@@ -12,12 +12,12 @@ from typing import Any, Dict, List, Optional
 
 import numpy as np
 
-from impact_qp.config import ControllerConfig, PARAMS_BY_NAME
+from impact_qp.core.config import ControllerConfig, PARAMS_BY_NAME
 from impact_qp.experiment import BRIDGE, CONTROLLER, ExperimentError
-from impact_qp.impact_model import (joint_velocity_jump_eq22, max_normal_velocity_closed_form,
+from impact_qp.core.impact_model import (joint_velocity_jump_eq22, max_normal_velocity_closed_form,
                                     max_normal_velocity_from_lever, restitution_for_speed,
                                     unit_normal)
-from impact_qp.robot_model import RobotModel
+from impact_qp.core.robot_model import RobotModel
 
 
 def _read_json(path: Path, what: str) -> Dict[str, Any]:
@@ -142,7 +142,7 @@ def summarize(out_dir: Path, params: Dict[str, Dict[str, Any]], scenario: str, m
     cfg = controller_config(params[CONTROLLER])
     model = RobotModel.from_name(cfg.robot, cfg.contact_frame or None,
                                  cfg.contact_offset or None)
-    from impact_qp.controller import ImpactController
+    from impact_qp.core.controller import ImpactController
     ctl = ImpactController(cfg, model)   # applies the limit overrides to `model`
     n = unit_normal(cfg.wall_normal)
     dtau_bound = ctl.dtau_max

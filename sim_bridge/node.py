@@ -37,7 +37,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import SetBool, Trigger
 
-from impact_qp.errors import ConfigurationError, ImpactQPError
+from impact_qp.core.errors import ConfigurationError, ImpactQPError
 from impact_qp.nodes.fastwait import SubscriptionWaiter
 from impact_qp.nodes.graph import outputs_ready
 from impact_qp.nodes.params import declare_array, init_rclpy, warn_unknown
@@ -189,8 +189,8 @@ _CHOICES = {'tip': TIP_SHAPES, 'wall_collision': WALL_COLLISION_MODES, 'timing':
 
 
 def bridge_param_specs():
-    """The node's parameters as :class:`impact_qp.config.ParamSpec` rows (for the docs)."""
-    from impact_qp.config import ParamSpec
+    """The node's parameters as :class:`impact_qp.core.config.ParamSpec` rows (for the docs)."""
+    from impact_qp.core.config import ParamSpec
     rows = []
     for name, (ptype, default, desc, read_only, frange, irange, _cons) in _PARAMS.items():
         low, high = frange or irange or (None, None)

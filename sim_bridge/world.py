@@ -31,8 +31,8 @@ from typing import Callable, Deque, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from impact_qp.errors import ConfigurationError, InputError
-from impact_qp.robots import RobotSpec, prepared_urdf_text, resolve_robot
+from impact_qp.core.errors import ConfigurationError, InputError
+from impact_qp.core.robots import RobotSpec, prepared_urdf_text, resolve_robot
 
 TIP_LINK = 'impact_qp_tip'
 TIP_JOINT = 'impact_qp_tip_joint'

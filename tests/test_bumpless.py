@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from test_closed_loop import scenario_config, worst_ratio
 
-from impact_qp.controller import BUMPLESS_MAX_S, BUMPLESS_RATE_PER_S
+from impact_qp.core.controller import BUMPLESS_MAX_S, BUMPLESS_RATE_PER_S
 from impact_qp.direct import run_direct
 
 

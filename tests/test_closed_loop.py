@@ -6,9 +6,9 @@ The same runs go through ROS processes in test_experiment.py; here many wall pos
 import numpy as np
 import pytest
 
-from impact_qp.config import ControllerConfig, load_param_file
+from impact_qp.core.config import ControllerConfig, load_param_file
 from impact_qp.direct import run_direct
-from impact_qp.impact_model import max_normal_velocity_closed_form
+from impact_qp.core.impact_model import max_normal_velocity_closed_form
 from impact_qp.paths import config_file
 from impact_qp.summary import max_static_normal_force
 

@@ -7,11 +7,11 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from impact_qp.errors import UnknownFrameError, UnknownRobotError
-from impact_qp.impact_model import (contact_velocity_jump_eq4, equivalent_mass_eq6,
+from impact_qp.core.errors import UnknownFrameError, UnknownRobotError
+from impact_qp.core.impact_model import (contact_velocity_jump_eq4, equivalent_mass_eq6,
                                     impulsive_torque_eq19, joint_velocity_jump_eq22,
                                     weighted_pseudo_inverse_eq19)
-from impact_qp.robot_model import RobotModel
+from impact_qp.core.robot_model import RobotModel
 
 RNG = np.random.default_rng(7)
 
@@ -137,8 +137,8 @@ def test_limits_come_from_urdf_and_can_be_overridden():
 
 
 def test_core_does_not_import_rclpy():
-    code = ('import sys, impact_qp.controller, impact_qp.qp, impact_qp.config, '
-            'impact_qp.robots, impact_qp.impact_model, sim_bridge.world; '
+    code = ('import sys, impact_qp.core.controller, impact_qp.core.qp, impact_qp.core.config, '
+            'impact_qp.core.robots, impact_qp.core.impact_model, sim_bridge.world; '
             'bad = [m for m in sys.modules if m.startswith(("rclpy", "rosidl", "std_msgs"))]; '
             'print(bad); sys.exit(1 if bad else 0)')
     proc = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,

@@ -9,10 +9,10 @@ import math
 import numpy as np
 import pytest
 
-from impact_qp.config import ControllerConfig
-from impact_qp.constraints import friction_cone_generators
-from impact_qp.controller import ImpactController
-from impact_qp.impact_model import max_normal_velocity_closed_form
+from impact_qp.core.config import ControllerConfig
+from impact_qp.core.constraints import friction_cone_generators
+from impact_qp.core.controller import ImpactController
+from impact_qp.core.impact_model import max_normal_velocity_closed_form
 
 TOL = 1e-6
 DT = 0.005

@@ -159,7 +159,7 @@ LAUNCH_ARGS = {'params_file': str(ROOT / 'config' / 'stabilization.yaml'),
 
 
 def test_launch_with_a_recorder_makes_the_nodes_wait_for_it(monkeypatch):
-    from impact_qp.config import CONTROLLER_PARAMS
+    from impact_qp.core.config import CONTROLLER_PARAMS
     from sim_bridge.node import _PARAMS as BRIDGE_PARAMS
     description = _launch_description(monkeypatch)
     with_bag = _started_nodes(description, dict(LAUNCH_ARGS, record='true'))

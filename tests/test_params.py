@@ -33,9 +33,9 @@ from rclpy.context import Context  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 
-from impact_qp.config import CONTROLLER_PARAMS, ControllerConfig  # noqa: E402
-from impact_qp.controller import ImpactController  # noqa: E402
-from impact_qp.errors import ConfigurationError  # noqa: E402
+from impact_qp.core.config import CONTROLLER_PARAMS, ControllerConfig  # noqa: E402
+from impact_qp.core.controller import ImpactController  # noqa: E402
+from impact_qp.core.errors import ConfigurationError  # noqa: E402
 from impact_qp.experiment import build_parameters  # noqa: E402
 from impact_qp.nodes.controller import ControllerNode  # noqa: E402
 from impact_qp.nodes.params import init_rclpy  # noqa: E402

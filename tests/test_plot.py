@@ -12,7 +12,7 @@ from typing import Dict, List, Optional, Sequence
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import WrenchStamped
 from impact_qp.bag import BagWriter, format_qos_profiles
-from impact_qp.errors import ConfigurationError
+from impact_qp.core.errors import ConfigurationError
 from impact_qp.plot import FIGURES, main, plot_bag, read_bag, resolve_normal
 import numpy as np
 import pytest

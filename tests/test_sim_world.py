@@ -11,8 +11,8 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from impact_qp.impact_model import JUMP_MODELS, joint_velocity_jump_eq22  # noqa: E402
-from impact_qp.robot_model import RobotModel  # noqa: E402
+from impact_qp.core.impact_model import JUMP_MODELS, joint_velocity_jump_eq22  # noqa: E402
+from impact_qp.core.robot_model import RobotModel  # noqa: E402
 from sim_bridge.world import SimWorld, WorldConfig  # noqa: E402
 
 RESTITUTION = 0.8
@@ -217,7 +217,7 @@ def test_pressed_contact_wrench(world_gravity):
 
 def test_invalid_configuration_rejected():
     """Bad config values raise ConfigurationError naming the field."""
-    from impact_qp.errors import ConfigurationError
+    from impact_qp.core.errors import ConfigurationError
     for kwargs, word in ((dict(tip='cube'), 'tip'), (dict(restitution=1.5), 'restitution'),
                          (dict(wall_normal=(0, 0, 0)), 'wall_normal'),
                          (dict(wall_distance_min=0.3, wall_distance_max=0.1), 'wall_distance'),

@@ -9,8 +9,8 @@ off the wall (docs/departures.md).
 import numpy as np
 import pytest
 
-from impact_qp.config import ControllerConfig
-from impact_qp.controller import ImpactController
+from impact_qp.core.config import ControllerConfig
+from impact_qp.core.controller import ImpactController
 from impact_qp.direct import run_direct
 from test_closed_loop import scenario_config
 

@@ -1,6 +1,6 @@
 """ROS 2 node ``impact_qp_controller``: joint states + wrench in, effort and q̈ commands out.
 
-It runs one :class:`impact_qp.controller.ImpactController` step per received joint state
+It runs one :class:`impact_qp.core.controller.ImpactController` step per received joint state
 (lockstep with the simulation bridge), translating messages only. Joints are matched by name.
 Every effort command names the state it answers: a ``sensor_msgs/JointState`` on
 ``/effort_controller/joint_commands`` stamped with the answered state's stamp (the bare
@@ -37,9 +37,9 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from std_srvs.srv import Trigger
 
-from impact_qp.config import CONTROLLER_PARAMS, ControllerConfig
-from impact_qp.controller import ImpactController, StepOutput
-from impact_qp.errors import ConfigurationError, ImpactQPError
+from impact_qp.core.config import CONTROLLER_PARAMS, ControllerConfig
+from impact_qp.core.controller import ImpactController, StepOutput
+from impact_qp.core.errors import ConfigurationError, ImpactQPError
 from impact_qp.nodes.fastwait import (SubscriptionWaiter, spin_with_fast_path, take_all,
                                       take_latest)
 from impact_qp.nodes.graph import outputs_ready

@@ -1,4 +1,4 @@
-"""Declare ROS parameters from :class:`impact_qp.config.ParamSpec` tables, and validate sets.
+"""Declare ROS parameters from :class:`impact_qp.core.config.ParamSpec` tables, and validate sets.
 
 Integers given for doubles (``-p desired_force:=60`` or ``desired_force: 60`` in YAML) are
 accepted on purpose and converted, at start-up and live; any other type mismatch is rejected
@@ -21,8 +21,8 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from impact_qp.config import ParamSpec
-from impact_qp.errors import ConfigurationError
+from impact_qp.core.config import ParamSpec
+from impact_qp.core.errors import ConfigurationError
 
 _TYPES = {
     'double': ParameterType.PARAMETER_DOUBLE,

@@ -18,16 +18,16 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
-from impact_qp import tasks as T
-from impact_qp.config import ControllerConfig
-from impact_qp.constraints import (friction_cone_generators, link_clearance_inactive,
+from impact_qp.core import tasks as T
+from impact_qp.core.config import ControllerConfig
+from impact_qp.core.constraints import (friction_cone_generators, link_clearance_inactive,
                                    link_clearance_velocity_damper)
-from impact_qp.errors import ConfigurationError, InputError
-from impact_qp.impact_model import unit_normal
-from impact_qp.layout import Layout
-from impact_qp.link_geometry import LinkGeometry
-from impact_qp.qp import ImpactParameters, ProxQPSolver, assemble_problem
-from impact_qp.robot_model import DynamicsState, JointLimits, RobotModel
+from impact_qp.core.errors import ConfigurationError, InputError
+from impact_qp.core.impact_model import unit_normal
+from impact_qp.core.layout import Layout
+from impact_qp.core.link_geometry import LinkGeometry
+from impact_qp.core.qp import ImpactParameters, ProxQPSolver, assemble_problem
+from impact_qp.core.robot_model import DynamicsState, JointLimits, RobotModel
 
 # The fallback torque moves from the previous command by at most this fraction of each joint's
 # torque limit per second (0.1 of the limit per 5 ms period at 200 Hz).
@@ -288,7 +288,7 @@ class ImpactController:
         """Collision points of the links, less the tool shapes at the contact point."""
         model = self.model
         frame = model.model.frames[model.contact_frame_id]
-        from impact_qp.robots import prepared_urdf_text
+        from impact_qp.core.robots import prepared_urdf_text
         return LinkGeometry(model.model, prepared_urdf_text(model.spec),
                             exclude_joint=frame.parentJoint,
                             exclude_ahead_of=(frame.placement, self.config.clearance_margin))

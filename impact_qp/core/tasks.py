@@ -13,11 +13,11 @@ from typing import Optional, Sequence
 import numpy as np
 import pinocchio as pin
 
-from impact_qp.constraints import tangent_basis
-from impact_qp.errors import ConfigurationError
-from impact_qp.impact_model import unit_normal
-from impact_qp.layout import Layout
-from impact_qp.robot_model import DynamicsState
+from impact_qp.core.constraints import tangent_basis
+from impact_qp.core.errors import ConfigurationError
+from impact_qp.core.impact_model import unit_normal
+from impact_qp.core.layout import Layout
+from impact_qp.core.robot_model import DynamicsState
 
 
 class Task:

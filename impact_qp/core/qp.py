@@ -1,6 +1,6 @@
 """Assembly of the generic QP (10) and the impact-aware QP (23), and their proxsuite solver.
 
-Both formulations share one decision vector and one row layout (see :mod:`impact_qp.layout`):
+Both formulations share one decision vector and one row layout (see :mod:`impact_qp.core.layout`):
 rows a formulation does not use get infinite bounds, so proxsuite is initialised once, then only
 updated and warm-started (explicitly: its default initial guess is not a warm start).
 """
@@ -15,12 +15,12 @@ from typing import List, Optional, Sequence
 import numpy as np
 import proxsuite
 
-from impact_qp import constraints as cons
-from impact_qp.errors import ConfigurationError
-from impact_qp.impact_model import impulse_map, impulsive_torque_matrix_eq19, jump_matrix_eq22
-from impact_qp.layout import INF, Layout
-from impact_qp.robot_model import DynamicsState, JointLimits
-from impact_qp.tasks import Regularization, Task
+from impact_qp.core import constraints as cons
+from impact_qp.core.errors import ConfigurationError
+from impact_qp.core.impact_model import impulse_map, impulsive_torque_matrix_eq19, jump_matrix_eq22
+from impact_qp.core.layout import INF, Layout
+from impact_qp.core.robot_model import DynamicsState, JointLimits
+from impact_qp.core.tasks import Regularization, Task
 
 FORMULATIONS = ('generic', 'impact-aware')
 
@@ -94,12 +94,12 @@ def assemble_problem(layout: Layout, st: DynamicsState, lim: JointLimits, dt: fl
 
     Row order is fixed: (7), (8), torque ((9) or (21)), (16), (17), (20), λ ≥ 0, the separation
     gate's row, then ``clearance`` when given (the link-clearance rows of
-    :func:`~impact_qp.constraints.link_clearance_velocity_damper`, built by the caller, which
+    :func:`~impact_qp.core.constraints.link_clearance_velocity_damper`, built by the caller, which
     keeps their number fixed); equality (22).
     Generic: (9) with the measured force, (16)/(17)/(20) inactive; (22) still predicts δq̇.
     Impact-aware: (21) with K λ; (16)/(17)/(20) active unless ``impact_constraints_active`` is
     false (the paper's "remove these constraints when far from contact") or ``separating``
-    is true: then :func:`~impact_qp.constraints.no_approach_next_step` replaces them.
+    is true: then :func:`~impact_qp.core.constraints.no_approach_next_step` replaces them.
     """
     if formulation not in FORMULATIONS:
         raise ConfigurationError(f'formulation {formulation!r} unknown; choose {FORMULATIONS}')

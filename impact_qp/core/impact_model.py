@@ -26,7 +26,7 @@ from typing import Optional, Tuple
 
 import numpy as np
 
-from impact_qp.errors import ConfigurationError
+from impact_qp.core.errors import ConfigurationError
 
 JUMP_MODELS = ('paper', 'frictionless', 'sticking')
 

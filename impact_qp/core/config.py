@@ -14,7 +14,7 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import yaml
 
-from impact_qp.errors import ConfigurationError
+from impact_qp.core.errors import ConfigurationError
 
 TASK_NAMES = ('orientation', 'plane', 'max_normal_velocity', 'normal_velocity', 'impulse',
               'force', 'admittance', 'posture')

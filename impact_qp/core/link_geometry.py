@@ -19,7 +19,7 @@ from typing import List, Optional, Sequence, Tuple
 import numpy as np
 import pinocchio as pin
 
-from impact_qp.errors import ConfigurationError
+from impact_qp.core.errors import ConfigurationError
 
 _CYLINDER_SAMPLES = 24     # points on each rim of a cylinder
 

@@ -13,8 +13,8 @@ from typing import Optional, Sequence
 import numpy as np
 import pinocchio as pin
 
-from impact_qp.errors import ConfigurationError, InputError, UnknownFrameError
-from impact_qp.robots import RobotSpec, prepared_urdf_text, resolve_robot
+from impact_qp.core.errors import ConfigurationError, InputError, UnknownFrameError
+from impact_qp.core.robots import RobotSpec, prepared_urdf_text, resolve_robot
 
 CONTACT_FRAME_NAME = 'impact_qp_contact'
 
@@ -86,7 +86,7 @@ class DynamicsState:
     @property
     def M_eq(self) -> np.ndarray:
         """Equivalent mass at the contact point, eq. (6)."""
-        from impact_qp.impact_model import equivalent_mass_eq6
+        from impact_qp.core.impact_model import equivalent_mass_eq6
         return equivalent_mass_eq6(self.J, self.M_inv)
 
 

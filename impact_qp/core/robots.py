@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 from typing import Dict, Optional, Sequence, Tuple
 
-from impact_qp.errors import UnknownRobotError
+from impact_qp.core.errors import UnknownRobotError
 
 
 @dataclasses.dataclass(frozen=True)

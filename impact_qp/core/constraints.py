@@ -1,8 +1,8 @@
 """Constraints of the generic QP (10) and the impact-aware QP (23), one function per equation.
 
-Each function returns rows on the whole decision vector x (see :mod:`impact_qp.layout`): an
+Each function returns rows on the whole decision vector x (see :mod:`impact_qp.core.layout`): an
 inequality :class:`Rows` (C, lb, ub) with lb ≤ C x ≤ ub, or an equality :class:`Equality`
-(A, b) with A x = b. Inputs are the :class:`~impact_qp.robot_model.DynamicsState` at t_k, the
+(A, b) with A x = b. Inputs are the :class:`~impact_qp.core.robot_model.DynamicsState` at t_k, the
 limits and the periods: Δt (control period) and δt (impact duration), kept apart.
 """
 
@@ -13,10 +13,10 @@ from typing import Optional
 
 import numpy as np
 
-from impact_qp.errors import ConfigurationError
-from impact_qp.impact_model import impulsive_torque_matrix_eq19, unit_normal
-from impact_qp.layout import INF, Layout
-from impact_qp.robot_model import DynamicsState, JointLimits
+from impact_qp.core.errors import ConfigurationError
+from impact_qp.core.impact_model import impulsive_torque_matrix_eq19, unit_normal
+from impact_qp.core.layout import INF, Layout
+from impact_qp.core.robot_model import DynamicsState, JointLimits
 
 
 @dataclasses.dataclass
