@@ -5,7 +5,8 @@
 
 ``python tests/fault_tools.py stops MODULE N REPORT ARGS...``: import MODULE once, then N times
 fork a child running ``MODULE.main(ARGS)``, send it SIGINT or SIGTERM (alternately) after a
-random 0.05-0.6 s (``{i}`` in ARGS becomes the start's number), and record its exit code and whether its output holds a traceback (JSON).
+random 0.05-0.6 s (``{i}`` in ARGS becomes the start's number), and record its exit code and
+whether its output holds a traceback (JSON).
 
 ``python tests/fault_tools.py flood RATE_HZ SECONDS REPORT``: republish /joint_states at
 RATE_HZ for SECONDS: copies of the latest state received, one in five an older one (up to 20

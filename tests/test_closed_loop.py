@@ -108,7 +108,8 @@ def test_separation_gate_keeps_the_1khz_bouncing_arm_feasible():
     """feasibility at 1 kHz without link clearance (the paper's constraints only): the arm
     keeps driving into the wall and bounces. The paper's QP alone fails on receding steps
     (measured: 10 of 1600 with the rate-limited fallback); with the gate none fails and the
-    tip's impulsive-torque bounds hold. (The wrist then strikes the wall too: see test_whole_arm.py.)"""
+    tip's impulsive-torque bounds hold. (The wrist then strikes the wall too: see
+    test_whole_arm.py.)"""
     runs = {}
     for gate in (False, True):
         cfg = scenario_config('feasibility.yaml', formulation='impact-aware',
