@@ -259,6 +259,7 @@ def test_controller_restart_on_the_wall_is_bumpless(tmp_path):
             with node_process(CTL, args, tmp_path / 'ctl1.log') as ctl:
                 on_wall(w, bridge)
                 stop(ctl, signal.SIGKILL)
+            w.until(lambda: False, 0.5)   # the killed one's last statuses still in flight
             t_kill = w.sim_ns
 
             def answered():   # by the new controller (the old one's last status may be late)
@@ -272,8 +273,10 @@ def test_controller_restart_on_the_wall_is_bumpless(tmp_path):
                 fig = _restart_figures(w, t_restart - PERIOD_NS)
                 print('controller restart:', fig)
                 _assert_bumpless(fig, 'controller restart on the wall')
+                counters = [s['counters'] for s in w.status if 'counters' in s][-1:]
+                log = (tmp_path / 'ctl2.log').read_text()[-1500:]
                 assert_in_step_and_on_task(w, t_restart, 'after the controller restart',
-                                           f'restart {fig}')
+                                           f'restart {fig}; controller {counters}; log {log}')
                 assert ctl2.poll() is None and bridge.poll() is None
     finally:
         w.close()
