@@ -144,3 +144,27 @@ def test_core_does_not_import_rclpy():
     proc = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_urdf_without_limits_names_the_joint_and_takes_the_override(tmp_path):
+    """A URDF with effort="0" on every joint (a user's arm): the error names the joints and
+    the parameter to set, and the override is applied before anything rejects the model."""
+    import re
+
+    from impact_qp.core.config import ControllerConfig
+    from impact_qp.core.controller import ImpactController
+    from impact_qp.core.errors import ConfigurationError
+    from impact_qp.core.robots import prepared_urdf_text, resolve_robot
+    text = prepared_urdf_text(resolve_robot('ur5'))
+    path = tmp_path / 'arm.urdf'
+    path.write_text(re.sub(r'effort="[^"]*"', 'effort="0"', text))
+    with pytest.raises(ConfigurationError) as err:
+        ImpactController(ControllerConfig(robot=str(path), contact_frame='tool0'))
+    msg = str(err.value)
+    assert 'no torque limit in the URDF' in msg and 'shoulder_pan_joint' in msg
+    assert 'give torque_limit' in msg
+    ctl = ImpactController(ControllerConfig(robot=str(path), contact_frame='tool0',
+                                            torque_limit=[25.0] * 6))
+    np.testing.assert_allclose(ctl.model.limits.tau_max, 25.0)
+    out = ctl.step(0.0, [0.0, -1.9, 2.0, -0.1, 1.5707963, 0.0], np.zeros(6))
+    assert out.ok and np.all(np.abs(out.tau) <= 25.0 + 1e-9)

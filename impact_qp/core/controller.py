@@ -189,6 +189,12 @@ class ImpactController:
                     f'limit {ref[i]:g} {unit[name]}: an override may only tighten the robot\'s '
                     f'limits; URDF {name}: [{", ".join(f"{v:g}" for v in ref)}]')
             out[key] = arr
+        for key, name in (('tau_max', 'torque_limit'), ('dq_max', 'velocity_limit')):
+            bad = [j for j, v in zip(names, out[key]) if not (0 < v < 1e300)]
+            if bad:
+                raise ConfigurationError(
+                    f'no {name.replace("_", " ")} in the URDF for joint(s) {", ".join(bad)}: '
+                    f'give {name} ({self.n} values, {unit[name]}, joints {", ".join(names)})')
         if np.any(out['q_min'] >= out['q_max']):
             i = int(np.argmax(out['q_min'] >= out['q_max']))
             raise ConfigurationError(

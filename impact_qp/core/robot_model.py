@@ -129,8 +129,22 @@ class RobotModel:
             tau_max=self._override('tau_max', tau_max, self.model.effortLimit))
         if np.any(self.limits.q_min >= self.limits.q_max):
             raise ConfigurationError('q_min must be below q_max for every joint')
-        if np.any(self.limits.dq_max <= 0) or np.any(self.limits.tau_max <= 0):
-            raise ConfigurationError('velocity and torque limits must be positive')
+        # Overrides must be positive; a URDF without a limit (0, missing) is left for the
+        # caller to fill (ImpactController names the joint and the parameter to set).
+        for key, value in (('dq_max', dq_max), ('tau_max', tau_max)):
+            if value is not None and len(value) and np.any(getattr(self.limits, key) <= 0):
+                raise ConfigurationError(f'{key} override must be positive, got '
+                                         f'{getattr(self.limits, key).tolist()}')
+
+    def missing_limits(self) -> dict:
+        """Joints without a usable |q̇| or |τ| limit in these limits: {'dq_max': [names], ...}."""
+        out = {}
+        for key in ('dq_max', 'tau_max'):
+            values = getattr(self.limits, key)
+            bad = [j for j, v in zip(self.joint_names, values) if not (0 < v < 1e300)]
+            if bad:
+                out[key] = bad
+        return out
 
     @classmethod
     def from_name(cls, robot: str = 'ur5', contact_frame: Optional[str] = None,
