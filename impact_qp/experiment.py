@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import difflib
 import json
+import math
 import os
 import random
 import signal
@@ -257,6 +258,7 @@ class _Monitor:
         self.node = Node('impact_qp_experiment_monitor')
         self.sim_time = 0.0
         self.impacts = 0
+        self.impact_messages = 0
         # Progress from the bridge's 10 Hz status rather than /clock: one more reader of a
         # 1 kHz topic costs the bridge a delivery every step, on the lockstep's critical path.
         self.node.create_subscription(String, '/sim_bridge/status', self._on_status, QoSProfile(
@@ -267,12 +269,16 @@ class _Monitor:
 
     def _on_status(self, msg) -> None:
         try:
-            self.sim_time = float(json.loads(msg.data)['time_s'])
-        except (ValueError, KeyError, TypeError):
+            status = json.loads(msg.data)
+            self.sim_time = float(status['time_s'])
+            # every impact the bridge recorded (any link), whether or not its message came yet
+            self.impacts = max(self.impacts, int(status.get('impact_count', 0)))
+        except (ValueError, KeyError, TypeError, AttributeError):
             pass
 
     def _on_impact(self, msg) -> None:
-        self.impacts += 1
+        self.impact_messages += 1
+        self.impacts = max(self.impacts, self.impact_messages)
 
     def spin(self, seconds: float) -> None:
         end = time.monotonic() + seconds
@@ -349,7 +355,7 @@ def run_experiment(scenario: str, mode: str, out: str, *, record: bool = True,
         procs.start('sim_bridge', [py, '-m', 'sim_bridge.node'] + _ros_args(params_yaml, {}))
         procs.start('controller', [py, '-m', 'impact_qp.nodes.controller'] +
                     _ros_args(params_yaml, {}))
-        last_print = 0.0
+        progress = Progress(f'{scenario}/{mode}', duration, quiet)
         while True:
             monitor.spin(0.05)
             bridge = procs.procs['sim_bridge']
@@ -366,13 +372,9 @@ def run_experiment(scenario: str, mode: str, out: str, *, record: bool = True,
                     f'timed out after {timeout_s:.0f} s of wall time at sim time '
                     f'{monitor.sim_time:.2f}/{duration:.2f} s; sim_bridge log:\n' +
                     procs.tail('sim_bridge') + '\ncontroller log:\n' + procs.tail('controller'))
-            if not quiet and elapsed - last_print >= 0.5:
-                last_print = elapsed
-                _progress(f'[{scenario}/{mode}] sim t = {monitor.sim_time:6.2f} / '
-                          f'{duration:.2f} s, impacts so far: {monitor.impacts}')
-        if not quiet:
-            _progress(f'[{scenario}/{mode}] sim t = {duration:6.2f} / {duration:.2f} s, '
-                      f'impacts: {monitor.impacts}', end=True)
+            progress.update(monitor.sim_time, monitor.impacts)
+        monitor.spin(0.2)        # the bridge's last status and impact messages
+        progress.close(duration, monitor.impacts)
         for name in ('controller', 'recorder'):
             code = procs.stop(name)
             if code not in (None, 0, -signal.SIGINT):
@@ -397,9 +399,38 @@ def _check_alive(procs: Processes, names: Sequence[str]) -> None:
                                   procs.tail(name))
 
 
-def _progress(text: str, end: bool = False) -> None:
-    if sys.stderr.isatty():
-        sys.stderr.write('\r' + text + ('\n' if end else ''))
-    else:
-        sys.stderr.write(text + '\n')
-    sys.stderr.flush()
+class Progress:
+    """Sim time done and impacts so far: a progress bar on a terminal (tqdm), a plain line
+    every 0.5 s of wall time in a log."""
+
+    def __init__(self, label: str, total_s: float, quiet: bool = False) -> None:
+        self.label, self.total, self.quiet = label, float(total_s), quiet
+        self.bar = None
+        self._last, self._last_sim = -math.inf, -1.0
+        if not quiet and sys.stderr.isatty():
+            from tqdm import tqdm
+            self.bar = tqdm(total=self.total, desc=label, unit='sim s', file=sys.stderr,
+                            bar_format='{desc}: {percentage:3.0f}%|{bar}| {n:.2f}/{total:.2f} '
+                                       'sim s [{elapsed}<{remaining}] {postfix}')
+
+    def update(self, sim_s: float, impacts: int) -> None:
+        sim_s = min(max(sim_s, 0.0), self.total)
+        if self.bar is not None:
+            self.bar.n = sim_s
+            self.bar.set_postfix_str(f'impacts {impacts}', refresh=False)
+            self.bar.refresh()
+        elif not self.quiet and time.monotonic() - self._last >= (
+                0.5 if sim_s != self._last_sim else 5.0):     # a start-up: every 5 s
+            self._last, self._last_sim = time.monotonic(), sim_s
+            sys.stderr.write(f'[{self.label}] sim t = {sim_s:6.2f} / {self.total:.2f} s, '
+                             f'impacts so far: {impacts}\n')
+            sys.stderr.flush()
+
+    def close(self, sim_s: float, impacts: int) -> None:
+        if self.bar is not None:
+            self.update(sim_s, impacts)
+            self.bar.close()
+        elif not self.quiet:
+            sys.stderr.write(f'[{self.label}] sim t = {sim_s:6.2f} / {self.total:.2f} s, '
+                             f'impacts: {impacts}\n')
+            sys.stderr.flush()
