@@ -143,9 +143,14 @@ def build_parameters(scenario: str, mode: str, *, params_file: Optional[str] = N
     base = str(config_file(SCENARIOS[scenario]))
     ctl = load_param_file(base, CONTROLLER)
     brg = load_param_file(base, BRIDGE)
+    ctl_user, brg_user = set(controller or {}), set(bridge or {})
     if params_file:
-        ctl.update(load_param_file(params_file, CONTROLLER))
-        brg.update(load_param_file(params_file, BRIDGE))
+        ctl_file, brg_file = (load_param_file(params_file, CONTROLLER),
+                              load_param_file(params_file, BRIDGE))
+        ctl.update(ctl_file)
+        brg.update(brg_file)
+        ctl_user |= set(ctl_file)
+        brg_user |= set(brg_file)
     unknown = unknown_names(params_file, controller, bridge)
     if unknown and not allow_unknown:
         raise ConfigurationError('; '.join(unknown) + ' (--allow-unknown runs anyway)')
@@ -163,6 +168,7 @@ def build_parameters(scenario: str, mode: str, *, params_file: Optional[str] = N
     brg['duration_s'] = float(duration)
     ctl.update(controller or {})
     brg.update(bridge or {})
+    _share_robot_description(ctl, brg, ctl_user, brg_user)
     ctl['use_sim_time'] = True
     ctl.setdefault('min_subscribers', 0)
     brg.setdefault('min_subscribers', 0)
@@ -173,6 +179,26 @@ def build_parameters(scenario: str, mode: str, *, params_file: Optional[str] = N
     if brg.get('wall_normal') != ctl.get('wall_normal'):
         brg['wall_normal'] = ctl.get('wall_normal', [-1.0, 0.0, 0.0])
     return {CONTROLLER: ctl, BRIDGE: brg}
+
+
+# What describes the robot and its contact, read by both nodes: given for one node (params
+# file, -p or -b), it reaches the other.
+SHARED_PARAMETERS = ('robot', 'contact_frame', 'contact_offset', 'control_rate_hz')
+
+
+def _share_robot_description(ctl: Dict[str, Any], brg: Dict[str, Any], ctl_user: set,
+                             brg_user: set) -> None:
+    """Copy each shared parameter the user gave for one node only to the other; refuse two
+    different values."""
+    for name in SHARED_PARAMETERS:
+        if name in ctl_user and name not in brg_user:
+            brg[name] = ctl[name]
+        elif name in brg_user and name not in ctl_user:
+            ctl[name] = brg[name]
+        elif name in ctl_user and name in brg_user and ctl[name] != brg[name]:
+            raise ConfigurationError(
+                f'{name} differs between {CONTROLLER} ({ctl[name]!r}) and {BRIDGE} '
+                f'({brg[name]!r}): both nodes must describe the same robot; give it once')
 
 
 class Processes:
