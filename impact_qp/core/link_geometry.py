@@ -138,10 +138,21 @@ class LinkGeometry:
         return [b.name for b in self.bodies]
 
     def _prepare(self, model: pin.Model) -> None:
-        """Which joints move each body (its Jacobian's columns), once."""
+        """Once: which joints move each body (its Jacobian's columns), and the bodies' points
+        padded to one (bodies × points × 3) array (a body's first point repeats; a repeat
+        never wins the support search over the point it copies)."""
         self._joints = [b.joint for b in self.bodies]
         self._masks = np.array([[1.0 if k in set(model.supports[j]) else 0.0
                                  for k in range(1, model.njoints)] for j in self._joints])
+        width = max(len(b.points) for b in self.bodies)
+        m = len(self.bodies)
+        self._points = np.empty((m, width, 3))
+        self._radius = np.empty((m, width))
+        for i, body in enumerate(self.bodies):
+            k = len(body.points)
+            self._points[i, :k], self._radius[i, :k] = body.points, body.radius
+            self._points[i, k:], self._radius[i, k:] = body.points[0], body.radius[0]
+        self._rows = np.arange(m)
 
     def support(self, model: pin.Model, data: pin.Data, n: np.ndarray) -> Support:
         """Support points along −n after Pinocchio's kinematics with q̈ = 0 and the joint
@@ -161,13 +172,10 @@ class LinkGeometry:
             v[i] = data.v[j].vector             # (linear, angular), joint frame
             a[i] = data.a[j].vector
         local_dir = R.transpose(0, 2, 1) @ d              # Rᵀ d per body
-        p_local = np.empty((m, 3))
-        advance = t @ d
-        for i, body in enumerate(self.bodies):
-            reach = body.points @ local_dir[i]
-            k = int(np.argmax(reach + body.radius))
-            p_local[i] = body.points[k]
-            advance[i] += reach[k] + body.radius[k]
+        reach = (self._points @ local_dir[:, :, None])[:, :, 0] + self._radius
+        k = reach.argmax(axis=1)
+        p_local = self._points[self._rows, k]
+        advance = t @ d + reach[self._rows, k]
         # Classical acceleration of the point at q̈ = 0, joint frame:
         # a + α × p + ω × (v + ω × p), with (v, ω), (a, α) Pinocchio's local motions.
         w = v[:, 3:]
@@ -184,5 +192,8 @@ class LinkGeometry:
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise cross products of (m×3) arrays (np.cross is several times slower here)."""
-    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
