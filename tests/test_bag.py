@@ -21,6 +21,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 import yaml
 import zstandard
 
+import impact_qp
 from impact_qp import bag as bagmod
 from impact_qp.bag import (
     BagError, BagWriter, format_qos_profiles, main, message_definition, rebuild_metadata,
@@ -479,7 +480,8 @@ def test_bag_module_imports_no_ros():
     code = ('import sys, impact_qp.bag; print(sorted(m for m in sys.modules if m.startswith('
             '("rclpy", "rosidl", "rpyutils")) or m.split(".")[0].endswith(("_msgs", '
             '"_interfaces"))))')
-    env = dict(os.environ, PYTHONPATH=os.path.dirname(os.path.dirname(bagmod.__file__)))
+    root = os.path.dirname(os.path.dirname(os.path.abspath(impact_qp.__file__)))
+    env = dict(os.environ, PYTHONPATH=root)  # this checkout's impact_qp, not an installed one
     out = subprocess.run([sys.executable, '-c', code], env=env, capture_output=True,
                          text=True, timeout=20, check=True).stdout
     assert out.strip() == '[]'

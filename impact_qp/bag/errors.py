@@ -1,0 +1,7 @@
+"""The error of the bag package."""
+
+from impact_qp.core.errors import ImpactQPError
+
+
+class BagError(ImpactQPError):
+    """A bag cannot be written, read, recovered or described."""
