@@ -5,9 +5,7 @@ indentation, sequences indented under their key.
 """
 
 import dataclasses
-import json
 import os
-import re
 from typing import Any, Dict, Iterable, List, Mapping, Sequence
 
 import yaml
@@ -23,69 +21,38 @@ _INT64_MAX = 2 ** 63 - 1
 
 
 # --------------------------------------------------------------------------------------------
-# YAML in the style of yaml-cpp (block style, two-space indentation)
+# YAML in the style of yaml-cpp (PyYAML, block style, two-space indentation)
 # --------------------------------------------------------------------------------------------
 
-_PLAIN_RE = re.compile(r'[A-Za-z0-9_/.\-][A-Za-z0-9_/.\-: ]*')
+class _YamlCppDumper(yaml.SafeDumper):
+    """PyYAML's safe dumper, writing the way yaml-cpp (rosbag2's YAML library) does.
+
+    Block style with two-space indentation, sequences indented under their key, ``~`` for
+    null, plain scalars where YAML allows them and double quotes otherwise (``""`` for an empty
+    string, ``"true"`` for the text true), no anchors and aliases, no line folding.
+    """
+
+    def increase_indent(self, flow: bool = False, indentless: bool = False) -> None:
+        super().increase_indent(flow, False)  # "key:\n  - item", not "key:\n- item"
+
+    def choose_scalar_style(self) -> str:
+        style = super().choose_scalar_style()
+        return '"' if style == "'" else style
+
+    def ignore_aliases(self, data: Any) -> bool:
+        return True
 
 
-def _scalar(value: Any) -> str:
-    if value is None:
-        return '~'
-    if isinstance(value, bool):
-        return 'true' if value else 'false'
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        return repr(value)
-    text = str(value)
-    if _PLAIN_RE.fullmatch(text) and not text.endswith(' ') and ': ' not in text:
-        try:
-            if yaml.safe_load(text) == text:
-                return text
-        except yaml.YAMLError:
-            pass
-    return json.dumps(text)
-
-
-def _emit(node: Any, indent: int) -> List[str]:
-    pad = ' ' * indent
-    lines: List[str] = []
-    if isinstance(node, Mapping):
-        for key, value in node.items():
-            if isinstance(value, Mapping) and value:
-                lines.append(f'{pad}{key}:')
-                lines.extend(_emit(value, indent + 2))
-            elif isinstance(value, (list, tuple)) and value:
-                lines.append(f'{pad}{key}:')
-                lines.extend(_emit(value, indent + 2))
-            else:
-                lines.append(f'{pad}{key}: {_inline(value)}')
-    elif isinstance(node, (list, tuple)):
-        for item in node:
-            if isinstance(item, (Mapping, list, tuple)) and item:
-                sub = _emit(item, indent + 2)
-                sub[0] = pad + '- ' + sub[0][indent + 2:]
-                lines.extend(sub)
-            else:
-                lines.append(f'{pad}- {_inline(item)}')
-    else:
-        lines.append(pad + _scalar(node))
-    return lines
-
-
-def _inline(value: Any) -> str:
-    if isinstance(value, Mapping):
-        return '{}' if not value else json.dumps(value)
-    if isinstance(value, (list, tuple)):
-        return '[]' if not value else json.dumps(list(value))
-    return _scalar(value)
+_YamlCppDumper.add_representer(
+    type(None), lambda dumper, _: dumper.represent_scalar('tag:yaml.org,2002:null', '~'))
+_YamlCppDumper.add_representer(tuple, yaml.SafeDumper.represent_list)
 
 
 def _dump_yaml(node: Any) -> str:
-    if isinstance(node, (Mapping, list, tuple)) and not node:
-        return _inline(node)
-    return '\n'.join(_emit(node, 0))
+    """Return ``node`` as YAML text in yaml-cpp's style, without the final newline."""
+    text = yaml.dump(node, Dumper=_YamlCppDumper, default_flow_style=False, sort_keys=False,
+                     allow_unicode=True, width=1 << 30, indent=2)
+    return text[:-1] if text.endswith('\n') else text
 
 
 def _duration(value: Any) -> Dict[str, int]:
