@@ -24,15 +24,13 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import yaml
 
 from impact_qp.core.config import load_param_file
-from impact_qp.core.errors import ConfigurationError, ImpactQPError
+from impact_qp.core.errors import ConfigurationError
+from impact_qp.names import BRIDGE, CONTROLLER, ExperimentError, RECORDER  # noqa: F401
 from impact_qp.paths import config_file
 
 SCENARIOS = {'feasibility': 'feasibility.yaml', 'stabilization': 'stabilization.yaml',
              'max-impulse': 'max_impulse.yaml'}
 MODES = ('generic', 'impact-aware')
-CONTROLLER = 'impact_qp_controller'
-BRIDGE = 'sim_bridge'
-RECORDER = 'impact_qp_recorder'
 
 RECORDED_TOPICS = (
     ('/clock', 'rosgraph_msgs/msg/Clock'),
@@ -45,10 +43,6 @@ RECORDED_TOPICS = (
     ('/sim_bridge/impacts', 'std_msgs/msg/String'),
     ('/sim_bridge/status', 'std_msgs/msg/String'),
 )
-
-
-class ExperimentError(ImpactQPError):
-    """A node died, timed out or produced no report; the message says which and why."""
 
 
 def parse_overrides(items: Sequence[str]) -> Dict[str, Any]:
