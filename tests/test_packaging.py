@@ -1,5 +1,6 @@
 """The package installs the way ROS tools expect (colcon layout, ros2 run/launch lookups)."""
 
+import ast
 import importlib.util
 import os
 import runpy
@@ -47,6 +48,17 @@ def test_colcon_build_installs_the_ros_layout(colcon_install):
     for exe in EXECUTABLES:
         path = prefix / 'lib' / 'impact_qp' / exe
         assert path.is_file() and os.access(path, os.X_OK), f'lib/impact_qp/{exe} missing'
+
+
+def test_setup_lists_every_python_package():
+    """A subpackage missing from setup.py's ``packages`` would be missing from the install."""
+    call = next(node for node in ast.walk(ast.parse((ROOT / 'setup.py').read_text()))
+                if isinstance(node, ast.Call) and getattr(node.func, 'id', '') == 'setup')
+    listed = next(ast.literal_eval(k.value) for k in call.keywords if k.arg == 'packages')
+    on_disk = sorted('.'.join(init.parent.relative_to(ROOT).parts)
+                     for top in ('impact_qp', 'sim_bridge')
+                     for init in (ROOT / top).rglob('__init__.py'))
+    assert sorted(listed) == on_disk
 
 
 def test_installed_executable_starts_and_reports_bad_configuration(colcon_install):
