@@ -36,7 +36,7 @@ def format_summary(s: Dict[str, Any]) -> str:
         ('impacts of other links / steps', f"{s.get('other_link_impacts')} / "
                                            f"{s.get('other_link_contact_steps')}"),
         ('max |impulsive torque| / bound', f"{_fixed(s.get('max_impulsive_torque_ratio'))} "
-                                           f"whole arm, "
+                                           'whole arm, '
                                            f"{_fixed(s.get('max_impulsive_torque_ratio_tip'))} "
                                            'tip'),
         ('max |torque| / limit', _fixed(s.get('max_torque_ratio'))),

@@ -13,9 +13,10 @@ from typing import Any, Dict, List, Optional
 import numpy as np
 
 from impact_qp.core.config import ControllerConfig, PARAMS_BY_NAME
-from impact_qp.core.impact_model import (joint_velocity_jump_eq22, max_normal_velocity_closed_form,
-                                    max_normal_velocity_from_lever, restitution_for_speed,
-                                    unit_normal)
+from impact_qp.core.impact_model import (joint_velocity_jump_eq22,
+                                         max_normal_velocity_closed_form,
+                                         max_normal_velocity_from_lever, restitution_for_speed,
+                                         unit_normal)
 from impact_qp.core.robot_model import RobotModel
 from impact_qp.names import BRIDGE, CONTROLLER, ExperimentError
 

@@ -103,7 +103,7 @@ def write_bag(path, counts, chunk_size=1024 * 1024, compression='zstd', seed=1):
     t0 = 1_700_000_000_000_000_000
     order = [t for t in TOPICS for _ in range(counts[t])]
     rng.shuffle(order)
-    index = {t: 0 for t in TOPICS}
+    index = dict.fromkeys(TOPICS, 0)
     for k, topic in enumerate(order):
         msg, values = make_message(topic, index[topic], rng)
         index[topic] += 1

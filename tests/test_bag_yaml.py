@@ -9,6 +9,7 @@ import io
 import os
 import pathlib
 
+from bag_yaml_cases import edge_cases, metadata_cases
 from rclpy.serialization import serialize_message
 from rosbags.highlevel import AnyReader
 from rosbags.interfaces import QosDurability, QosHistory, QosReliability
@@ -16,7 +17,6 @@ from ruamel.yaml import YAML
 from std_msgs.msg import String
 import yaml
 
-from bag_yaml_cases import edge_cases, metadata_cases
 import impact_qp.bag as bagmod
 from impact_qp.bag import metadata as bagmeta
 

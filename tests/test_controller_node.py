@@ -238,6 +238,7 @@ def test_stale_state_gives_fallback_commands_then_resumes(controller):
     n, m = len(probe.commands), len(probe.status)
     # No state for > stale_state_min_s (1 s, the floor of stale_state_periods x dt): the watchdog
     # commands the fallback repeatedly.
+
     def stale():
         return [s for s in probe.status[m:] if s.get('status') == 'fallback:stale_state']
     assert probe.spin_until(lambda: len(stale()) >= 3, 3.0)

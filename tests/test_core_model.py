@@ -9,8 +9,8 @@ import pytest
 
 from impact_qp.core.errors import UnknownFrameError, UnknownRobotError
 from impact_qp.core.impact_model import (contact_velocity_jump_eq4, equivalent_mass_eq6,
-                                    impulsive_torque_eq19, joint_velocity_jump_eq22,
-                                    weighted_pseudo_inverse_eq19)
+                                         impulsive_torque_eq19, joint_velocity_jump_eq22,
+                                         weighted_pseudo_inverse_eq19)
 from impact_qp.core.robot_model import RobotModel
 
 RNG = np.random.default_rng(7)

@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from impact_qp.core.config import ControllerConfig
-from impact_qp.core.constraints import friction_cone_generators
 from impact_qp.core.controller import ImpactController
 from impact_qp.core.impact_model import max_normal_velocity_closed_form
 
@@ -49,7 +48,6 @@ def independent_violations(ctl, q, dq, out, f_meas, contact):
     box('(7) position', q + dq * DT + ddq * DT ** 2, lim.q_min, lim.q_max)
     box('(8) velocity', dq + ddq * DT, -lim.dq_max, lim.dq_max)
     n = np.asarray(cfg.wall_normal) / np.linalg.norm(cfg.wall_normal)
-    K = friction_cone_generators(n, cfg.friction_mu, cfg.friction_generators)
     if cfg.formulation == 'generic':
         tau = st.M @ ddq + st.N - st.J.T @ (f_meas if contact else np.zeros(3))
         box('(9) torque', tau, -lim.tau_max, lim.tau_max)

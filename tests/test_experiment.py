@@ -11,13 +11,13 @@ import sys
 import time
 from pathlib import Path
 
+from independent_impulse import impulsive_torques
 import numpy as np
 import pytest
 
 from impact_qp.plot import plot_bag
 from impact_qp.report import format_summary
 from impact_qp.summary import read_bag_topics
-from independent_impulse import impulsive_torques
 
 TOPIC_OF_BRIDGE_COUNT = {'/clock': '/clock', '/joint_states': '/joint_states',
                          '/force_torque_sensor_broadcaster/wrench': 'wrench',

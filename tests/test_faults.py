@@ -13,7 +13,7 @@ import rclpy  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float64MultiArray, String  # noqa: E402
 
-from impact_qp.experiment import BRIDGE, CONTROLLER, build_parameters  # noqa: E402
+from impact_qp.experiment import BRIDGE, build_parameters  # noqa: E402
 
 TAU_MAX = np.array([150, 150, 150, 28, 28, 28], dtype=float)
 

@@ -11,15 +11,16 @@ from typing import Dict, List, Optional, Sequence
 
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import WrenchStamped
-from impact_qp.bag import BagWriter, format_qos_profiles
-from impact_qp.core.errors import ConfigurationError
-from impact_qp.plot import FIGURES, main, plot_bag, read_bag, resolve_normal
 import numpy as np
 import pytest
 from rclpy.serialization import serialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
+
+from impact_qp.bag import BagWriter, format_qos_profiles
+from impact_qp.core.errors import ConfigurationError
+from impact_qp.plot import FIGURES, main, plot_bag, read_bag, resolve_normal
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
 PNG_MAGIC = b'\x89PNG\r\n\x1a\n'
@@ -122,7 +123,7 @@ def write_bag(bag_dir: pathlib.Path, impacts: Sequence[float] = (T_IMPACT,), con
     writer = BagWriter(str(bag_dir))
     for name in wanted:
         writer.add_topic(name, types[name], QOS)
-    counts = {name: 0 for name in wanted}
+    counts = dict.fromkeys(wanted, 0)
     t0_ns = 1_700_000_000 * 10 ** 9  # log time: wall clock, deliberately not the sim time
 
     def put(topic: str, msg, step: int) -> None:

@@ -8,11 +8,11 @@ off the wall (docs/departures.md).
 
 import numpy as np
 import pytest
+from test_closed_loop import scenario_config
 
 from impact_qp.core.config import ControllerConfig
 from impact_qp.core.controller import ImpactController
 from impact_qp.direct import run_direct
-from test_closed_loop import scenario_config
 
 BOUND = 200.0      # |δτ| ≤ 200 Nm in every scenario file
 

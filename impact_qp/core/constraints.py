@@ -233,7 +233,6 @@ def no_approach_next_step_inactive(layout: Layout) -> Rows:
     return Rows(NO_APPROACH, C, _unbounded(-1), _unbounded(1))
 
 
-
 CLEARANCE = 'link_clearance'    # name of the clearance rows
 
 

@@ -21,7 +21,7 @@ import numpy as np
 from impact_qp.core import tasks as T
 from impact_qp.core.config import ControllerConfig
 from impact_qp.core.constraints import (friction_cone_generators, link_clearance_inactive,
-                                   link_clearance_velocity_damper)
+                                        link_clearance_velocity_damper)
 from impact_qp.core.errors import ConfigurationError, InputError
 from impact_qp.core.impact_model import unit_normal
 from impact_qp.core.layout import Layout
@@ -186,7 +186,7 @@ class ImpactController:
                 bound = 'below' if name == 'position_limit_lower' else 'above'
                 raise ConfigurationError(
                     f'{name}[{i}] ({names[i]}) = {arr[i]:g} {unit[name]} is {bound} the URDF '
-                    f'limit {ref[i]:g} {unit[name]}: an override may only tighten the robot\'s '
+                    f"limit {ref[i]:g} {unit[name]}: an override may only tighten the robot's "
                     f'limits; URDF {name}: [{", ".join(f"{v:g}" for v in ref)}]')
             out[key] = arr
         for key, name in (('tau_max', 'torque_limit'), ('dq_max', 'velocity_limit')):

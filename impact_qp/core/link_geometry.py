@@ -14,7 +14,7 @@ meshes and for spheres and cylinders up to the sampling stated there.
 from __future__ import annotations
 
 import dataclasses
-from typing import List, Optional, Sequence, Tuple
+from typing import List, Optional, Tuple
 
 import numpy as np
 import pinocchio as pin
@@ -113,8 +113,8 @@ class LinkGeometry:
             if obj.parentJoint == 0:
                 continue                  # fixed to the world: no control can move it
             pts, radius = _shape_points(obj.geometry)
-            scale = np.asarray(obj.meshScale, dtype=float) if hasattr(obj.geometry,
-                                                                       'vertices') else 1.0
+            has_mesh = hasattr(obj.geometry, 'vertices')
+            scale = np.asarray(obj.meshScale, dtype=float) if has_mesh else 1.0
             pts = (obj.placement.rotation @ (pts * scale).T).T + obj.placement.translation
             link = model.frames[obj.parentFrame].name
             entry = by_joint.setdefault(obj.parentJoint, ([], [], []))

@@ -138,9 +138,9 @@ class _Collector:
         self.wrench_force: List[Tuple[float, float, float]] = []
         self.status: List[Dict[str, Any]] = []
         self.impacts: List[Dict[str, Any]] = []
-        self.counts = {topic: 0 for topic in TOPICS}
+        self.counts = dict.fromkeys(TOPICS, 0)
         self.reduced = 0
-        self.skipped = {topic: 0 for topic in TOPICS}
+        self.skipped = dict.fromkeys(TOPICS, 0)
 
     def add(self, topic: str, msg: Any) -> None:
         """Take one decoded message; a malformed one is counted in ``skipped``."""
