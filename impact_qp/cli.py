@@ -113,18 +113,36 @@ def cmd_bag_recover(argv: List[str]) -> int:
     return int(bag_main(argv) or 0)
 
 
-def cmd_params_table(args) -> int:
-    from impact_qp.core.config import CONTROLLER_PARAMS, markdown_table
-    print('| name | node | type | default | range | live | meaning |')
-    print('|---|---|---|---|---|---|---|')
-    for row in markdown_table(CONTROLLER_PARAMS, 'impact_qp_controller'):
-        print(row)
+def param_tables():
+    """(node name, ParamSpec table) of every node of the package."""
+    from impact_qp.core.config import CONTROLLER_PARAMS
+    tables = [('impact_qp_controller', CONTROLLER_PARAMS)]
     try:
-        from sim_bridge.node import bridge_param_specs
-    except ImportError:
-        return 0
-    for row in markdown_table(bridge_param_specs(), 'sim_bridge'):
-        print(row)
+        from sim_bridge.params import BRIDGE_PARAMS
+        tables.append(('sim_bridge', BRIDGE_PARAMS))
+    except ImportError:     # the bridge is optional (pybullet)
+        pass
+    try:
+        from impact_qp.nodes.recorder import RECORDER_PARAMS
+        tables.append(('impact_qp_recorder', RECORDER_PARAMS))
+    except ImportError:     # the recorder needs rclpy and mcap
+        pass
+    return tables
+
+
+def cmd_params_table(args) -> int:
+    from impact_qp.core.params import markdown_table, table_header
+    tables = param_tables()
+    if args.node:
+        tables = [(name, specs) for name, specs in tables if name == args.node]
+        if not tables:
+            print(f'impact_qp params-table: no node {args.node!r}', file=sys.stderr)
+            return 2
+    for line in table_header(with_node=not args.node):
+        print(line)
+    for name, specs in tables:
+        for row in markdown_table(specs, None if args.node else name):
+            print(row)
     return 0
 
 
@@ -161,6 +179,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--out', required=True)
     p.set_defaults(func=cmd_plot)
     p = sub.add_parser('params-table', help='print the parameter table (Markdown)')
+    p.add_argument('--node', help='only this node (impact_qp_controller, sim_bridge, '
+                   'impact_qp_recorder), without the node column')
     p.set_defaults(func=cmd_params_table)
     sub.add_parser('bag-recover', help='recover a bag whose recorder was killed '
                    '(impact_qp bag-recover BAG)', add_help=False)

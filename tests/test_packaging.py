@@ -160,13 +160,13 @@ LAUNCH_ARGS = {'params_file': str(ROOT / 'config' / 'stabilization.yaml'),
 
 def test_launch_with_a_recorder_makes_the_nodes_wait_for_it(monkeypatch):
     from impact_qp.core.config import CONTROLLER_PARAMS
-    from sim_bridge.node import _PARAMS as BRIDGE_PARAMS
+    from sim_bridge.params import BRIDGE_PARAMS
     description = _launch_description(monkeypatch)
     with_bag = _started_nodes(description, dict(LAUNCH_ARGS, record='true'))
     without = _started_nodes(description, dict(LAUNCH_ARGS, record='false'))
     assert set(with_bag) == {'sim_bridge', 'impact_qp_controller', 'impact_qp_recorder'}
     assert set(without) == {'sim_bridge', 'impact_qp_controller'}
-    declared = {'sim_bridge': set(BRIDGE_PARAMS),
+    declared = {'sim_bridge': {p.name for p in BRIDGE_PARAMS},
                 'impact_qp_controller': {p.name for p in CONTROLLER_PARAMS}}
     for name in ('sim_bridge', 'impact_qp_controller'):
         waits = _overrides(with_bag[name][1])

@@ -336,7 +336,7 @@ def _dump(node_name, values, path):
 
 @pytest.mark.parametrize('which', ['controller', 'bridge'])
 def test_every_parameter_readable_and_dump_load_round_trips(which, tmp_path):
-    from sim_bridge.node import bridge_param_specs
+    from sim_bridge.params import bridge_param_specs
     node_class = ControllerNode if which == 'controller' else SimBridgeNode
     specs = CONTROLLER_PARAMS if which == 'controller' else bridge_param_specs()
     # Start from non-default values (scalars and arrays, read-only ones included) so the

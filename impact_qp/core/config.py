@@ -2,19 +2,19 @@
 
 The ROS node declares its parameters from :data:`CONTROLLER_PARAMS`; the README's parameter table
 is generated from it; the core reads a :class:`ControllerConfig` built from the same list, so the
-three can never disagree. Validation lives here too and names the valid range in its message.
+three can never disagree. The checks of single values are :mod:`impact_qp.core.params`' (the
+machinery every node's table shares, re-exported here); the checks across parameters are here.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
-from pathlib import Path
-from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
-
-import yaml
+from typing import Any, Dict, List, Mapping, Tuple
 
 from impact_qp.core.errors import ConfigurationError
+from impact_qp.core.params import (ParamSpec, _check_range, _p, by_name,  # noqa: F401
+                                   check_not_above, defaults, load_param_file, markdown_table,
+                                   validate, validate_all)
 
 TASK_NAMES = ('orientation', 'plane', 'max_normal_velocity', 'normal_velocity', 'impulse',
               'force', 'admittance', 'posture')
@@ -23,23 +23,22 @@ TASK_NAMES = ('orientation', 'plane', 'max_normal_velocity', 'normal_velocity', 
 MAX_TASKS = 16
 
 
-@dataclasses.dataclass(frozen=True)
-class ParamSpec:
-    """One parameter: ``kind`` is double, int, bool, string, double_array or string_array."""
-
-    name: str
-    kind: str
-    default: Any
-    description: str
-    live: bool = True
-    low: Optional[float] = None
-    high: Optional[float] = None
-    choices: Optional[Tuple[str, ...]] = None
-    length: Optional[int] = None        # fixed array length (None: free, 0 allowed = unset)
-
-
-def _p(*args, **kwargs) -> ParamSpec:
-    return ParamSpec(*args, **kwargs)
+def _task_list(spec: ParamSpec, value: List[str]) -> List[str]:
+    """The extra check of a task list (``approach_tasks``, ``contact_tasks``)."""
+    # [''] is how an empty list is written where the type must be explicit (YAML, -p).
+    value = [v for v in value if v]
+    if len(value) > MAX_TASKS:
+        raise ConfigurationError(f'{spec.name}: {len(value)} tasks, at most {MAX_TASKS} '
+                                 f'allowed (each of {", ".join(TASK_NAMES)} at most once)')
+    unknown = [v for v in value if v not in TASK_NAMES]
+    if unknown:
+        raise ConfigurationError(f'{spec.name}: unknown task(s) {unknown}; valid: '
+                                 f'{", ".join(TASK_NAMES)}')
+    repeated = sorted({v for v in value if value.count(v) > 1})
+    if repeated:
+        raise ConfigurationError(f'{spec.name}: task(s) {repeated} listed more than once; '
+                                 f'each of {", ".join(TASK_NAMES)} at most once')
+    return value
 
 
 CONTROLLER_PARAMS: Tuple[ParamSpec, ...] = (
@@ -64,10 +63,10 @@ CONTROLLER_PARAMS: Tuple[ParamSpec, ...] = (
     _p('approach_tasks', 'string_array', ['orientation', 'plane', 'max_normal_velocity',
                                           'posture'],
        f'tasks before impact detection: each of {", ".join(TASK_NAMES)} at most once '
-       f'(at most {MAX_TASKS} entries)'),
+       f'(at most {MAX_TASKS} entries)', check=_task_list),
     _p('contact_tasks', 'string_array', [], 'tasks after impact detection, same names and rules '
        'as approach_tasks (empty = keep the approach tasks, the controller stays unaware of the '
-       'impact)'),
+       'impact)', check=_task_list),
     # --- impact model (live) ---
     _p('wall_normal', 'double_array', [-1.0, 0.0, 0.0], 'outward unit normal of the surface, '
        'towards the robot (world axes); the wall position is unknown', length=3),
@@ -189,97 +188,20 @@ CONTROLLER_PARAMS: Tuple[ParamSpec, ...] = (
     _p('report_path', 'string', '', 'write a JSON run report here at shutdown (empty: none)'),
 )
 
-PARAMS_BY_NAME: Dict[str, ParamSpec] = {p.name: p for p in CONTROLLER_PARAMS}
-
-
-def validate(spec: ParamSpec, value: Any) -> Any:
-    """Return the value normalised to the spec's type, or raise ConfigurationError.
-
-    Integers given for doubles are accepted on purpose (``100`` for ``100.0`` is the classic
-    YAML slip) and converted; booleans are never numbers.
-    """
-    kind = spec.kind
-    if kind == 'double':
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigurationError(f'{spec.name} must be a number, got {value!r}')
-        value = float(value)
-        if not math.isfinite(value):
-            raise ConfigurationError(f'{spec.name} must be finite, got {value}')
-        _check_range(spec, value)
-    elif kind == 'int':
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigurationError(f'{spec.name} must be an integer, got {value!r}')
-        _check_range(spec, value)
-    elif kind == 'bool':
-        if not isinstance(value, bool):
-            raise ConfigurationError(f'{spec.name} must be true or false, got {value!r}')
-    elif kind == 'string':
-        if not isinstance(value, str):
-            raise ConfigurationError(f'{spec.name} must be a string, got {value!r}')
-        if spec.choices and value not in spec.choices:
-            raise ConfigurationError(f'{spec.name} must be one of {", ".join(spec.choices)}; '
-                                     f'got {value!r}')
-    elif kind == 'double_array':
-        if isinstance(value, (str, bytes)) or not isinstance(value, Iterable):
-            raise ConfigurationError(f'{spec.name} must be a list of numbers, got {value!r}')
-        out = []
-        for item in value:
-            if isinstance(item, bool) or not isinstance(item, (int, float)):
-                raise ConfigurationError(f'{spec.name} must hold numbers, got {item!r}')
-            if not math.isfinite(float(item)):
-                raise ConfigurationError(f'{spec.name} must be finite, got {item}')
-            out.append(float(item))
-        if spec.length is not None and len(out) != spec.length:
-            raise ConfigurationError(f'{spec.name} needs exactly {spec.length} values, got '
-                                     f'{len(out)}')
-        value = out
-    elif kind == 'string_array':
-        if isinstance(value, (str, bytes)) or not isinstance(value, Iterable):
-            raise ConfigurationError(f'{spec.name} must be a list of strings, got {value!r}')
-        value = [str(v) for v in value]
-        if spec.name.endswith('_tasks'):
-            # [''] is how an empty list is written where the type must be explicit (YAML, -p).
-            value = [v for v in value if v]
-            if len(value) > MAX_TASKS:
-                raise ConfigurationError(f'{spec.name}: {len(value)} tasks, at most '
-                                         f'{MAX_TASKS} allowed (each of '
-                                         f'{", ".join(TASK_NAMES)} at most once)')
-            unknown = [v for v in value if v not in TASK_NAMES]
-            if unknown:
-                raise ConfigurationError(f'{spec.name}: unknown task(s) {unknown}; valid: '
-                                         f'{", ".join(TASK_NAMES)}')
-            repeated = sorted({v for v in value if value.count(v) > 1})
-            if repeated:
-                raise ConfigurationError(f'{spec.name}: task(s) {repeated} listed more than '
-                                         f'once; each of {", ".join(TASK_NAMES)} at most once')
-    else:  # pragma: no cover - a programming error in the table
-        raise ConfigurationError(f'{spec.name}: unknown kind {kind}')
-    return value
-
-
-def _check_range(spec: ParamSpec, value: float) -> None:
-    if (spec.low is not None and value < spec.low) or (spec.high is not None and
-                                                        value > spec.high):
-        raise ConfigurationError(f'{spec.name} = {value} is out of range '
-                                 f'[{spec.low}, {spec.high}]')
+PARAMS_BY_NAME: Dict[str, ParamSpec] = by_name(CONTROLLER_PARAMS)
 
 
 class ControllerConfig:
     """Attribute view of the parameters, with cross-parameter checks in :meth:`check`."""
 
     def __init__(self, **overrides: Any) -> None:
-        for spec in CONTROLLER_PARAMS:
-            value = spec.default
-            setattr(self, spec.name, list(value) if isinstance(value, list) else value)
+        for name, value in defaults(CONTROLLER_PARAMS).items():
+            setattr(self, name, value)
         self.update(overrides)
 
     def update(self, values: Mapping[str, Any]) -> None:
         """Validate and apply several values at once; nothing changes if one is invalid."""
-        staged = {}
-        for name, value in values.items():
-            if name not in PARAMS_BY_NAME:
-                raise ConfigurationError(f'unknown controller parameter {name!r}')
-            staged[name] = validate(PARAMS_BY_NAME[name], value)
+        staged = validate_all(PARAMS_BY_NAME, values, 'controller parameter')
         trial = dict(self.as_dict(), **staged)
         check_consistency(trial)
         for name, value in staged.items():
@@ -295,10 +217,7 @@ class ControllerConfig:
 
 def check_consistency(values: Mapping[str, Any]) -> None:
     """Checks across parameters (raise ConfigurationError naming the pair)."""
-    if values['restitution_min'] > values['restitution_max']:
-        raise ConfigurationError(
-            f'restitution_min ({values["restitution_min"]}) must not exceed restitution_max '
-            f'({values["restitution_max"]})')
+    check_not_above(values, 'restitution_min', 'restitution_max')
     band = values['impact_band']
     if band and (len(band) != 2 or band[0] >= band[1]):
         raise ConfigurationError(f'impact_band must be empty or [s_min, s_max] with '
@@ -311,50 +230,3 @@ def check_consistency(values: Mapping[str, Any]) -> None:
     for name in ('torque_limit', 'velocity_limit'):
         if any(v <= 0 for v in values[name]):
             raise ConfigurationError(f'{name} values must be > 0')
-
-
-def load_param_file(path: str, node_name: str) -> Dict[str, Any]:
-    """Read a ROS 2 parameter YAML (keyed by node name or ``/**``) into a plain dict.
-
-    Raises ConfigurationError on a missing or malformed file, naming the file and the problem.
-    """
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigurationError(f'parameter file not found: {p}')
-    try:
-        data = yaml.safe_load(p.read_text())
-    except yaml.YAMLError as exc:
-        raise ConfigurationError(f'parameter file {p} is not valid YAML: {exc}') from exc
-    if data is None:
-        return {}
-    if not isinstance(data, dict):
-        raise ConfigurationError(f'parameter file {p}: top level must be a mapping of node '
-                                 'names')
-    out: Dict[str, Any] = {}
-    for key in ('/**', '**', node_name, '/' + node_name):
-        section = data.get(key)
-        if section is None:
-            continue
-        if not isinstance(section, dict) or not isinstance(section.get('ros__parameters', {}),
-                                                          dict):
-            raise ConfigurationError(f'parameter file {p}: section {key!r} needs a '
-                                     'ros__parameters mapping')
-        out.update(section.get('ros__parameters') or {})
-    return out
-
-
-def markdown_table(params: Sequence[ParamSpec], node: str) -> List[str]:
-    """Rows of the README parameter table."""
-    rows = []
-    for p in params:
-        rng = ''
-        if p.choices:
-            rng = ' \\| '.join(p.choices)
-        elif p.low is not None or p.high is not None:
-            rng = f'[{p.low}, {p.high}]'
-        elif p.length:
-            rng = f'{p.length} values'
-        default = p.default if p.default != [] else '[]'
-        rows.append(f'| `{p.name}` | {node} | {p.kind} | `{default}` | {rng} | '
-                    f'{"yes" if p.live else "no (read-only)"} | {p.description} |')
-    return rows

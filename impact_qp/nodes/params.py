@@ -1,8 +1,11 @@
-"""Declare ROS parameters from :class:`impact_qp.core.config.ParamSpec` tables, and validate sets.
+"""Declare ROS parameters from :class:`impact_qp.core.params.ParamSpec` tables, and validate sets.
 
-Integers given for doubles (``-p desired_force:=60`` or ``desired_force: 60`` in YAML) are
-accepted on purpose and converted, at start-up and live; any other type mismatch is rejected
-with a message naming the parameter and the expected type.
+Every node of the package goes through these functions: :func:`declare_all` at start-up,
+:func:`install_callbacks` for atomic live sets, :func:`warn_unknown` for names no table has
+(the controller with its own configuration object, the bridge and the recorder through
+:class:`NodeParameters`). Integers given for doubles (``-p desired_force:=60`` or
+``desired_force: 60`` in YAML) are accepted on purpose and converted, at start-up and live; any
+other type mismatch is rejected with a message naming the parameter and the expected type.
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ import copy
 import difflib
 import sys
 from pathlib import Path
-from typing import Callable, Dict, Iterable, List, Optional, Sequence
+from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Sequence
 
 import rclpy
 import yaml
@@ -21,8 +24,8 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from impact_qp.core.config import ParamSpec
 from impact_qp.core.errors import ConfigurationError
+from impact_qp.core.params import ParamSpec, by_name, validate_all
 
 _TYPES = {
     'double': ParameterType.PARAMETER_DOUBLE,
@@ -42,10 +45,14 @@ def descriptor(spec: ParamSpec) -> ParameterDescriptor:
         desc += ' (read-only: set at start-up, cannot change while running)'
     d.description = desc
     d.read_only = not spec.live
+    rules = []
     if spec.choices:
-        d.additional_constraints = 'one of: ' + ', '.join(spec.choices)
+        rules.append('one of: ' + ', '.join(spec.choices))
     if spec.length:
-        d.additional_constraints = f'exactly {spec.length} values'
+        rules = [f'exactly {spec.length} values']
+    if spec.constraints:
+        rules.append(spec.constraints)
+    d.additional_constraints = '; '.join(rules)
     if spec.kind == 'double' and (spec.low is not None or spec.high is not None):
         d.floating_point_range = [FloatingPointRange(
             from_value=float(spec.low if spec.low is not None else -1e300),
@@ -149,7 +156,7 @@ def declare_array(node: Node, name: str, ptype: Parameter.Type, default: list,
 
 def install_callbacks(node: Node, specs: Sequence[ParamSpec],
                       check: Callable[[Dict[str, object]], None],
-                      apply: Callable[[Dict[str, object]], None]) -> None:
+                      apply: Optional[Callable[[Dict[str, object]], None]] = None) -> None:
     """Pre-set coercion, an on-set validator (``check``) and a post-set applier (``apply``).
 
     Both receive {name: value} of the parameters of one set (one parameter for
@@ -157,7 +164,8 @@ def install_callbacks(node: Node, specs: Sequence[ParamSpec],
     as a whole without changing anything; a ConfigurationError (or ValueError) it raises
     rejects the whole set with its message as the reason. ``apply`` runs only after rclpy
     stored the values (every on-set callback accepted), so the running configuration and the
-    parameters never disagree: all or nothing.
+    parameters never disagree: all or nothing. Without ``apply`` (a node whose parameters are
+    all read-only) nothing is applied.
     """
     by_name = {s.name: s for s in specs}
 
@@ -187,7 +195,7 @@ def install_callbacks(node: Node, specs: Sequence[ParamSpec],
 
     def post_set(params: List[Parameter]) -> None:
         changes = changes_of(params)
-        if not changes:
+        if not changes or apply is None:
             return
         try:
             apply(changes)
@@ -198,6 +206,45 @@ def install_callbacks(node: Node, specs: Sequence[ParamSpec],
     node.add_pre_set_parameters_callback(pre_set)
     node.add_on_set_parameters_callback(on_set)
     node.add_post_set_parameters_callback(post_set)
+
+
+class NodeParameters:
+    """The values of a node's ParamSpec table: declared, validated, changed atomically.
+
+    At construction every spec is declared (:func:`declare_all`), every value validated
+    against its row and the whole set by ``consistency`` (cross-parameter checks raising
+    ConfigurationError); then :func:`install_callbacks` and :func:`warn_unknown` (the messages
+    are in :attr:`unknown`). A live set is validated the same way on a copy
+    (:meth:`check`); once rclpy stored it, :attr:`values` takes it and ``on_change`` gets the
+    changed values.
+    """
+
+    def __init__(self, node: Node, specs: Sequence[ParamSpec],
+                 consistency: Optional[Callable[[Mapping[str, Any]], None]] = None,
+                 on_change: Optional[Callable[[Dict[str, Any]], None]] = None) -> None:
+        self._specs = by_name(specs)
+        self._consistency = consistency
+        self._on_change = on_change
+        self.values: Dict[str, Any] = validate_all(self._specs, declare_all(node, specs))
+        if consistency is not None:
+            consistency(self.values)
+        live = any(spec.live for spec in specs)
+        install_callbacks(node, specs, self.check, self._apply if live else None)
+        self.unknown = warn_unknown(node)
+
+    def check(self, changes: Mapping[str, Any]) -> Dict[str, Any]:
+        """The values with ``changes`` applied (nothing changed here); raises
+        ConfigurationError for an invalid value or combination."""
+        trial = dict(self.values, **validate_all(self._specs, changes))
+        if self._consistency is not None:
+            self._consistency(trial)
+        return trial
+
+    def _apply(self, changes: Mapping[str, Any]) -> None:
+        staged = validate_all(self._specs, changes)
+        self.values.update(staged)
+        if self._on_change is not None:
+            self._on_change(staged)
 
 
 # Node names of this package (keys of a params file that configure one of its nodes).

@@ -17,30 +17,48 @@ import importlib
 import signal
 import sys
 import time
-from typing import Any, Callable, Dict, List, Optional, Sequence, Set
+from typing import Any, Callable, Dict, List, Optional, Sequence, Set, Tuple
 
-from rcl_interfaces.msg import (
-    FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult)
 import rclpy
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import (
     DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
 from rclpy.signals import SignalHandlerOptions
 
 from impact_qp.bag import BagError, BagWriter, format_qos_profiles
-from impact_qp.nodes.params import init_rclpy
+from impact_qp.core.params import ParamSpec, _p
+from impact_qp.nodes.params import NodeParameters, init_rclpy
 
 NODE_NAME = 'impact_qp_recorder'
 DEFAULT_EXCLUDE = ['/rosout', '/parameter_events']
 BATCH_SLEEP = 0.002  # s; see main()
 DRAIN_TIMEOUT = 5.0  # s: at most this long to take what is queued after SIGINT/SIGTERM
+COMPRESSIONS = ('zstd', 'lz4', 'none')
 
-
-def _descriptor(description: str, read_only: bool = True, **kwargs: Any) -> ParameterDescriptor:
-    return ParameterDescriptor(description=description, read_only=read_only, **kwargs)
+# Every parameter is fixed at start-up (the topics and the bag cannot change under a recording).
+RECORDER_PARAMS: Tuple[ParamSpec, ...] = (
+    _p('topics', 'string_array', [], 'topics to record; empty: every topic discovered (graph '
+       're-checked every discovery_period s), minus exclude_topics. An entry /name:pkg/msg/Type '
+       'is subscribed at once (reliable, volatile), before any publisher exists, so nothing '
+       'its publishers send later is missed', live=False),
+    _p('exclude_topics', 'string_array', list(DEFAULT_EXCLUDE), "topics never recorded; pass "
+       "[''] to exclude nothing", live=False),
+    _p('output', 'string', '', 'bag directory to create (must not exist or be empty); default '
+       'bag_<YYYYmmdd-HHMMSS> in the working directory', live=False),
+    _p('chunk_size', 'int', 1024 * 1024, 'uncompressed MCAP chunk size in bytes', live=False,
+       low=1024, high=1 << 30),
+    _p('compression', 'string', 'zstd', 'chunk compression: zstd, lz4 or none', live=False,
+       choices=COMPRESSIONS),
+    _p('flush_period', 'double', 1.0, 'seconds (wall clock) between forced chunk flushes, '
+       'bounding what a SIGKILL can lose; 0 flushes only when a chunk is full', live=False,
+       low=0.0, high=3600.0),
+    _p('discovery_period', 'double', 0.25, 'seconds (wall clock) between checks of the ROS '
+       'graph for new topics', live=False, low=0.01, high=60.0),
+    _p('queue_depth', 'int', 1000, 'subscription history depth (keep last), large enough for '
+       '1 kHz topics', live=False, low=1, high=100000),
+)
 
 
 def resolve_message_type(type_name: str) -> Any:
@@ -77,34 +95,9 @@ class RecorderNode(Node):
 
     def __init__(self, **kwargs: Any):
         super().__init__(NODE_NAME, **kwargs)
-        self.declare_parameter('topics', Parameter.Type.STRING_ARRAY, _descriptor(
-            'Topics to record; empty: every topic discovered (graph re-checked every '
-            'discovery_period s), minus exclude_topics. An entry /name:pkg/msg/Type is '
-            'subscribed at once (reliable, volatile), before any publisher exists, so nothing '
-            'its publishers send later is missed.', read_only=False))
-        self.declare_parameter('exclude_topics', Parameter.Type.STRING_ARRAY, _descriptor(
-            "Topics never recorded (default ['/rosout', '/parameter_events']; pass [''] to "
-            'exclude nothing).', read_only=False))
-        self.declare_parameter('output', '', _descriptor(
-            'Bag directory to create (must not exist or be empty); default '
-            'bag_<YYYYmmdd-HHMMSS> in the working directory.'))
-        self.declare_parameter('chunk_size', 1024 * 1024, _descriptor(
-            'Uncompressed MCAP chunk size in bytes.',
-            integer_range=[IntegerRange(from_value=1024, to_value=1 << 30, step=1)]))
-        self.declare_parameter('compression', 'zstd', _descriptor(
-            'Chunk compression: zstd, lz4 or none.'))
-        self.declare_parameter('flush_period', 1.0, _descriptor(
-            'Seconds (wall clock) between forced chunk flushes, bounding what a SIGKILL can '
-            'lose; 0 flushes only when a chunk is full.',
-            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=3600.0)]))
-        self.declare_parameter('discovery_period', 0.25, _descriptor(
-            'Seconds (wall clock) between checks of the ROS graph for new topics.',
-            floating_point_range=[FloatingPointRange(from_value=0.01, to_value=60.0)]))
-        self.declare_parameter('queue_depth', 1000, _descriptor(
-            'Subscription history depth (keep last), large enough for 1 kHz topics.',
-            integer_range=[IntegerRange(from_value=1, to_value=100000, step=1)]))
-
-        self._topics = self._string_array('topics', [])
+        self.parameters = NodeParameters(self, RECORDER_PARAMS)
+        values = self.parameters.values
+        self._topics = values['topics']
         self._typed: Dict[str, str] = {}
         for entry in self._topics:
             if ':' in entry:
@@ -112,23 +105,18 @@ class RecorderNode(Node):
                 self._typed[self.resolve_topic_name(name)] = type_name
         self._wanted_topics = {self.resolve_topic_name(t.split(':', 1)[0])
                                for t in self._topics if t}
-        self._exclude = set(self._string_array('exclude_topics', DEFAULT_EXCLUDE)) - {''}
-        output = self.get_parameter('output').value or time.strftime('bag_%Y%m%d-%H%M%S')
-        compression = self.get_parameter('compression').value
-        if compression not in ('zstd', 'lz4', 'none'):
-            raise BagError(f'compression must be zstd, lz4 or none, not {compression!r}')
-        self._depth = self.get_parameter('queue_depth').value
-        self.writer = BagWriter(output, chunk_size=self.get_parameter('chunk_size').value,
-                                compression=compression)
-        self.add_on_set_parameters_callback(self._reject_changes)
+        self._exclude = set(values['exclude_topics']) - {''}
+        output = values['output'] or time.strftime('bag_%Y%m%d-%H%M%S')
+        self._depth = values['queue_depth']
+        self.writer = BagWriter(output, chunk_size=values['chunk_size'],
+                                compression=values['compression'])
         self._recorded: Dict[str, Any] = {}
         self._skipped: Set[str] = set()
         self._write_failed: Set[str] = set()
         self.received = 0
         steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self.create_timer(
-            self.get_parameter('discovery_period').value, self.discover, clock=steady)
-        flush_period = self.get_parameter('flush_period').value
+        self.create_timer(values['discovery_period'], self.discover, clock=steady)
+        flush_period = values['flush_period']
         if flush_period > 0.0:
             self.create_timer(flush_period, self.writer.flush, clock=steady)
         wanted = ', '.join(self._topics) if self._topics else 'all topics'
@@ -137,20 +125,6 @@ class RecorderNode(Node):
             if topic not in self._exclude:
                 self._subscribe(topic, [type_name], [])
         self.discover()
-
-    def _string_array(self, name: str, default: List[str]) -> List[str]:
-        value = self.get_parameter_or(name, None).value
-        if value is None:
-            value = list(default)
-            self.set_parameters([Parameter(name, Parameter.Type.STRING_ARRAY, value)])
-        return list(value)
-
-    def _reject_changes(self, parameters: Sequence[Parameter]) -> SetParametersResult:
-        fixed = [p.name for p in parameters if p.name in ('topics', 'exclude_topics')]
-        if fixed:
-            return SetParametersResult(
-                successful=False, reason=f'{", ".join(fixed)} can only be set at start-up')
-        return SetParametersResult(successful=True)
 
     def _wanted(self, topic: str) -> bool:
         if topic in self._exclude:
