@@ -7,7 +7,8 @@ and are counted (and summed into the generalised force) but are not part of the 
 
 from __future__ import annotations
 
-from typing import Callable, Dict, List, NamedTuple, Optional, Tuple
+import dataclasses
+from typing import Any, Callable, Dict, List, NamedTuple, Optional, Tuple
 
 import numpy as np
 
@@ -44,21 +45,22 @@ class ContactReading(NamedTuple):
     generalized: np.ndarray
 
 
+@dataclasses.dataclass(frozen=True)
 class ContactSensor:
-    """Reads the robot-wall contact points of one pybullet client."""
+    """Reads the contact points between ``robot`` and ``wall`` (body ids) of the pybullet
+    module ``bullet``, client ``client``; ``tip_link`` is the tip's link index, ``dof`` the
+    number of actuated joints."""
 
-    def __init__(self, bullet, client: int, robot: int, wall: int, tip_link: int,
-                 dof: int) -> None:
-        self._p = bullet
-        self._cid = client
-        self._robot = robot
-        self._wall = wall
-        self._tip_link = tip_link
-        self._dof = dof
+    bullet: Any
+    client: int
+    robot: int
+    wall: int
+    tip_link: int
+    dof: int
 
     def points(self):
         """pybullet's contact points between the robot and the wall (last physics step)."""
-        return self._p.getContactPoints(self._robot, self._wall, physicsClientId=self._cid)
+        return self.bullet.getContactPoints(self.robot, self.wall, physicsClientId=self.client)
 
     def links_touching(self) -> frozenset:
         """Links pressing on the wall now."""
@@ -66,8 +68,8 @@ class ContactSensor:
 
     def tip_touching(self) -> bool:
         """The tip presses on the wall now."""
-        pts = self._p.getContactPoints(self._robot, self._wall, self._tip_link, -1,
-                                       physicsClientId=self._cid)
+        pts = self.bullet.getContactPoints(self.robot, self.wall, self.tip_link, -1,
+                                       physicsClientId=self.client)
         return any(pt[9] > CONTACT_FORCE_EPS for pt in pts)
 
     def read(self, pts, q: Callable[[], np.ndarray],
@@ -80,7 +82,7 @@ class ContactSensor:
         """
         force = np.zeros(3)
         torque = np.zeros(3)
-        gen = np.zeros(self._dof)
+        gen = np.zeros(self.dof)
         if not pts:
             return ContactReading(force, torque, None, False, NO_LINKS, gen)
         other = False
@@ -97,7 +99,7 @@ class ContactSensor:
                  + pt[12] * np.asarray(pt[13]))
             links.add(link)
             per_link.setdefault(link, []).append((np.asarray(pt[5]), f))
-            if link != self._tip_link:
+            if link != self.tip_link:
                 other = True
                 continue
             tip_pts.append((np.asarray(pt[6]), f, pt[9]))
@@ -120,11 +122,11 @@ class ContactSensor:
         the Jacobians of the link's centre of mass, Jᵀ f = J_vᵀ f + J_ωᵀ ((p − c) × f)
         [N m per joint]."""
         if link < 0:
-            return np.zeros(self._dof)       # the fixed base transmits nothing to the joints
-        p, cid = self._p, self._cid
-        com = np.asarray(p.getLinkState(self._robot, link, physicsClientId=cid)[0])
-        zeros = [0.0] * self._dof
-        lin, ang = p.calculateJacobian(self._robot, link, [0.0, 0.0, 0.0], q.tolist(),
+            return np.zeros(self.dof)       # the fixed base transmits nothing to the joints
+        p, cid = self.bullet, self.client
+        com = np.asarray(p.getLinkState(self.robot, link, physicsClientId=cid)[0])
+        zeros = [0.0] * self.dof
+        lin, ang = p.calculateJacobian(self.robot, link, [0.0, 0.0, 0.0], q.tolist(),
                                        zeros, zeros, physicsClientId=cid)
         f_sum = np.zeros(3)
         m_sum = np.zeros(3)

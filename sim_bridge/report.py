@@ -6,6 +6,7 @@ ROS-free; the layouts are documented in ``docs/sim_bridge.md``.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import json
 import os
 import time
@@ -75,36 +76,39 @@ def write_report(path: str, report: Mapping[str, Any], log: Callable[[str, str],
         log('error', f'cannot write the report to {path}: {exc}')
 
 
+@dataclasses.dataclass(eq=False)
 class BridgeRecords:
     """The status and the exit report of a bridge, read from its parts when asked.
 
     The parts: the world, the command ledger and matcher (:mod:`sim_bridge.lockstep`), the
-    drive, the outputs (publish counts) and the parameter values. :meth:`start_clock` marks
-    the start of the run (wall and sim time) that the real-time factor is measured from.
+    drive, the outputs (publish counts) and the parameter values; the last ``keep_impacts``
+    impact records are kept (:attr:`impacts`). :meth:`start_clock` marks the start of the run
+    (wall and sim time) that the real-time factor is measured from.
     """
 
-    def __init__(self, world, ledger, matcher, drive, outputs, params: Mapping[str, Any],
-                 keep_impacts: int) -> None:
-        self._world = world
-        self._ledger = ledger
-        self._matcher = matcher
-        self._drive = drive
-        self._outputs = outputs
-        self._params = params
-        self.impacts = ImpactLog(keep_impacts)
+    world: Any
+    ledger: Any
+    matcher: Any
+    drive: Any
+    outputs: Any
+    params: Mapping[str, Any]
+    keep_impacts: int
+
+    def __post_init__(self) -> None:
+        self.impacts = ImpactLog(self.keep_impacts)
         self.start_clock()
 
     def start_clock(self) -> None:
         self.wall_start = time.monotonic()
-        self.sim_start = self._world.time
+        self.sim_start = self.world.time
 
     def sim_elapsed(self) -> float:
         """Sim time since :meth:`start_clock` [s]."""
-        return self._world.time - self.sim_start
+        return self.world.time - self.sim_start
 
     def status(self, mode: str, paused: bool, episode: int) -> Dict[str, Any]:
         """Counters and state as a JSON-safe dict (also the body of the report)."""
-        world, ledger = self._world, self._ledger
+        world, ledger = self.world, self.ledger
         wall = time.monotonic() - self.wall_start
         sim = self.sim_elapsed()
         return {
@@ -113,7 +117,7 @@ class BridgeRecords:
             **{k: int(v) for k, v in ledger.counters.items()},
             'reject_reasons': dict(ledger.reject_reasons),
             'ignore_reasons': dict(ledger.ignore_reasons),
-            'command_source': self._matcher.source,
+            'command_source': self.matcher.source,
             'last_reject_reason': ledger.last_reject_reason,
             'impact_count': self.impacts.total, 'wall_distance_m': world.wall_distance,
             'wall_time_s': wall, 'real_time_factor': sim / wall if wall > 0 else None,
@@ -123,20 +127,20 @@ class BridgeRecords:
     def report(self, status: Dict[str, Any], exit_reason: str,
                lockstep_ms: Optional[dict]) -> Dict[str, Any]:
         """The exit report: ``status`` and the run's totals (JSON-safe)."""
-        world, outputs = self._world, self._outputs
+        world, outputs = self.world, self.outputs
         report = dict(status)
         report.update({
             'exit_reason': exit_reason,
-            'rejected_commands': self._ledger.counters['commands_rejected'],
+            'rejected_commands': self.ledger.counters['commands_rejected'],
             'sim_time_s': self.sim_elapsed(),
-            'robot': world.spec.name, 'joints': self._drive.joints,
-            **joint_report(world.joint_names, world.stats, self._drive.clipped_per_joint),
-            'parameters': plain_parameters(self._params),
+            'robot': world.spec.name, 'joints': self.drive.joints,
+            **joint_report(world.joint_names, world.stats, self.drive.clipped_per_joint),
+            'parameters': plain_parameters(self.params),
             **self.impacts.report(),
             'published_after_subscribers_ready': dict(outputs.published),
             'published_before_first_step': dict(outputs.published_phase['before_first_step']),
             'published_after_first_step': dict(outputs.published_phase['after_first_step']),
-            'first_step_time_ns': self._drive.start_time_ns,
+            'first_step_time_ns': self.drive.start_time_ns,
             'lockstep_ms_per_step': lockstep_ms or {},
         })
         return report

@@ -17,6 +17,11 @@ The pybullet settings follow the measurements of ``/work/shared/NOTES.md`` §3 (
 sub-steps, contactERP = 0, contactSlop = 0, contact processing threshold ~0, restitution and
 friction split between the bodies so that Bullet's product equals the configured value, no
 damping, inertia from the URDF, velocity motors off, torque re-applied before every step).
+
+The parts have modules of their own: the arm with its tip (:mod:`sim_bridge.robot`), the
+configuration (:mod:`sim_bridge.world_config`), contact sensing (:mod:`sim_bridge.contact`)
+and the impact records (:mod:`sim_bridge.impacts`); their public names are importable from
+here too.
 """
 
 from __future__ import annotations

@@ -211,12 +211,12 @@ def install_callbacks(node: Node, specs: Sequence[ParamSpec],
 class NodeParameters:
     """The values of a node's ParamSpec table: declared, validated, changed atomically.
 
-    At construction every spec is declared (:func:`declare_all`), every value validated
+    At construction every spec is declared (:func:`declare_all`), unknown names are warned
+    about (:func:`warn_unknown`, the messages in :attr:`unknown`), every value is validated
     against its row and the whole set by ``consistency`` (cross-parameter checks raising
-    ConfigurationError); then :func:`install_callbacks` and :func:`warn_unknown` (the messages
-    are in :attr:`unknown`). A live set is validated the same way on a copy
-    (:meth:`check`); once rclpy stored it, :attr:`values` takes it and ``on_change`` gets the
-    changed values.
+    ConfigurationError), then :func:`install_callbacks` makes live sets atomic: a set is
+    validated the same way on a copy (:meth:`check`); once rclpy stored it, :attr:`values`
+    takes it and ``on_change`` gets the changed values.
     """
 
     def __init__(self, node: Node, specs: Sequence[ParamSpec],
@@ -225,12 +225,14 @@ class NodeParameters:
         self._specs = by_name(specs)
         self._consistency = consistency
         self._on_change = on_change
-        self.values: Dict[str, Any] = validate_all(self._specs, declare_all(node, specs))
+        declared = declare_all(node, specs)
+        # Before the checks: a misspelt name is often why a value is not the intended one.
+        self.unknown = warn_unknown(node)
+        self.values: Dict[str, Any] = validate_all(self._specs, declared)
         if consistency is not None:
             consistency(self.values)
         live = any(spec.live for spec in specs)
         install_callbacks(node, specs, self.check, self._apply if live else None)
-        self.unknown = warn_unknown(node)
 
     def check(self, changes: Mapping[str, Any]) -> Dict[str, Any]:
         """The values with ``changes`` applied (nothing changed here); raises
