@@ -18,6 +18,27 @@ NODE_COMMANDS = {
     'sim_bridge': 'sim_bridge.node',
     'recorder': 'impact_qp.nodes.recorder',
 }
+NODE_NAMES = {'controller': 'impact_qp_controller', 'sim-bridge': 'sim_bridge',
+              'sim_bridge': 'sim_bridge', 'recorder': 'impact_qp_recorder'}
+
+
+class _HelpWithDefaults(argparse.HelpFormatter):
+    """One line per option with its default, where it has one worth saying."""
+
+    def _get_help_string(self, action):
+        text = action.help or ''
+        if ('default' in text or not action.option_strings or
+                action.default in (None, False, argparse.SUPPRESS, [])):
+            return text
+        return text + ' (default: %(default)s)'
+
+
+def _node_help(command: str) -> str:
+    node = NODE_NAMES[command]
+    return (f'usage: impact_qp {command} [--ros-args -p NAME:=VALUE ... '
+            f'--params-file FILE ...]\n\nRun the {node} node (the same as '
+            f'`ros2 run impact_qp {command.replace("-", "_")}`); everything after the command '
+            f'goes to the node.\nIts parameters: impact_qp params-table --node {node}\n')
 
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:
@@ -147,15 +168,21 @@ def cmd_params_table(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from impact_qp import __version__
     parser = argparse.ArgumentParser(prog='impact_qp', description=__doc__.splitlines()[0])
+    parser.add_argument('--version', action='version', version=f'impact_qp {__version__}')
     sub = parser.add_subparsers(dest='command', required=True)
-    p = sub.add_parser('experiment', help='run one scenario end to end')
+    fmt = _HelpWithDefaults
+
+    def add(name, **kwargs):
+        return sub.add_parser(name, formatter_class=fmt, **kwargs)
+    p = add('experiment', help='run one scenario end to end')
     _add_run_options(p)
     p.add_argument('--seed', type=int, help='seed of the random wall position')
     p.add_argument('--wall-distance', type=float, help='fixed wall distance [m]')
     p.add_argument('--domain-id', type=int, help='ROS_DOMAIN_ID (default: random 1-100)')
     p.set_defaults(func=cmd_experiment)
-    p = sub.add_parser('sweep', help='run a scenario over N wall positions (Monte Carlo)')
+    p = add('sweep', help='run a scenario over N wall positions (Monte Carlo)')
     _add_run_options(p)
     p.set_defaults(mode='both')
     for action in p._actions:
@@ -166,7 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--jobs', type=int, help='runs at once (default: number of cores)')
     p.add_argument('--record', action='store_true', help='record a bag per run')
     p.set_defaults(func=cmd_sweep)
-    p = sub.add_parser('soak', help='long run of repeated impacts (reliability)')
+    p = add('soak', help='long run of repeated impacts (reliability)')
     p.add_argument('--out', required=True)
     p.add_argument('--sim-minutes', type=float, default=30.0)
     p.add_argument('--episode-s', type=float, default=3.0)
@@ -174,16 +201,18 @@ def build_parser() -> argparse.ArgumentParser:
                    choices=['feasibility', 'stabilization', 'max-impulse'])
     p.add_argument('--control-rate', type=float)
     p.set_defaults(func=cmd_soak)
-    p = sub.add_parser('plot', help="plot the paper's figures from a bag")
+    p = add('plot', help="plot the paper's figures from a bag")
     p.add_argument('bag')
     p.add_argument('--out', required=True)
     p.set_defaults(func=cmd_plot)
-    p = sub.add_parser('params-table', help='print the parameter table (Markdown)')
+    p = add('params-table', help='print the parameter table (Markdown)')
     p.add_argument('--node', help='only this node (impact_qp_controller, sim_bridge, '
                    'impact_qp_recorder), without the node column')
     p.set_defaults(func=cmd_params_table)
     sub.add_parser('bag-recover', help='recover a bag whose recorder was killed '
                    '(impact_qp bag-recover BAG)', add_help=False)
+    sub.add_parser('bag-info', help='what `ros2 bag info BAG` prints (impact_qp bag-info BAG)',
+                   add_help=False)
     for name in NODE_COMMANDS:
         sub.add_parser(name, help=f'run the {name} node (args go to the node, e.g. --ros-args)',
                        add_help=False)
@@ -192,12 +221,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Optional[List[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in NODE_COMMANDS and len(argv) > 1 and argv[1] in ('-h', '--help'):
+        print(_node_help(argv[0]), end='')
+        return 0
     if argv and argv[0] in NODE_COMMANDS:
         import importlib
         module = importlib.import_module(NODE_COMMANDS[argv[0]])
         return int(module.main([sys.argv[0]] + argv[1:]) or 0)
     if argv and argv[0] == 'bag-recover':
         return cmd_bag_recover(argv[1:])
+    if argv and argv[0] == 'bag-info':
+        from impact_qp.bag.info import main as bag_info_main
+        return bag_info_main(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)

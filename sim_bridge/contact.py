@@ -69,7 +69,7 @@ class ContactSensor:
     def tip_touching(self) -> bool:
         """The tip presses on the wall now."""
         pts = self.bullet.getContactPoints(self.robot, self.wall, self.tip_link, -1,
-                                       physicsClientId=self.client)
+                                           physicsClientId=self.client)
         return any(pt[9] > CONTACT_FORCE_EPS for pt in pts)
 
     def read(self, pts, q: Callable[[], np.ndarray],

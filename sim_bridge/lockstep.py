@@ -62,8 +62,8 @@ class CommandLedger:
     warnings through ``warn``."""
 
     def __init__(self, warn: Callable[[str], None]) -> None:
-        self.counters: Dict[str, int] = {key: 0 for key in COUNTERS}
-        self.ignore_reasons: Dict[str, int] = {key: 0 for key in IGNORE_REASONS}
+        self.counters: Dict[str, int] = dict.fromkeys(COUNTERS, 0)
+        self.ignore_reasons: Dict[str, int] = dict.fromkeys(IGNORE_REASONS, 0)
         self.reject_reasons: Dict[str, int] = {}
         self.last_reject_reason = ''
         self._log_reject = RateLimitedLog(warn, REJECT_LOG_PERIOD_S)

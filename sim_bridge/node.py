@@ -273,7 +273,7 @@ class SimBridgeNode(Node):
         return self.records.status(self.mode, self.paused, self.episode)
 
     def report(self) -> dict:
-        """The exit report (JSON-safe)."""
+        """Build the JSON-safe exit report."""
         return self.records.report(self.status(), self.exit_reason,
                                    self.loop.ms_per_step() if self.loop else None)
 

@@ -202,6 +202,6 @@ def effort_limits(override: Optional[Sequence[float]], urdf_effort: np.ndarray,
         i = int(np.argmax(looser))
         raise ConfigurationError(
             f'effort_limits[{i}] ({names[i]}) = {lim[i]:g} Nm is above the URDF limit '
-            f'{urdf_effort[i]:g} Nm: an override may only tighten the robot\'s limits; '
+            f"{urdf_effort[i]:g} Nm: an override may only tighten the robot's limits; "
             f'URDF effort: [{", ".join(f"{v:g}" for v in urdf_effort)}]')
     return lim

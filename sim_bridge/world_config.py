@@ -137,4 +137,3 @@ class WorldConfig:
         if int(self.impact_window_steps) < 1:
             raise ConfigurationError(
                 f'impact_window_steps must be >= 1, got {self.impact_window_steps}')
-

@@ -109,8 +109,8 @@ class Session:
                            GetParameters.Request(names=list(names))).values
         out = {}
         for name, value in zip(names, values):
-            param = Parameter.from_parameter_msg(type('P', (), {'name': name,
-                                                                 'value': value})())
+            msg = type('P', (), {'name': name, 'value': value})()
+            param = Parameter.from_parameter_msg(msg)
             v = param.value
             out[name] = (value.type, list(v) if isinstance(v, (list, tuple)) or
                          hasattr(v, 'tolist') else v)

@@ -113,8 +113,9 @@ def validate(spec: ParamSpec, value: Any) -> Any:
 
 
 def _check_range(spec: ParamSpec, value: float) -> None:
-    if (spec.low is not None and value < spec.low) or (spec.high is not None and
-                                                        value > spec.high):
+    below = spec.low is not None and value < spec.low
+    above = spec.high is not None and value > spec.high
+    if below or above:
         raise ConfigurationError(f'{spec.name} = {value} is out of range '
                                  f'[{spec.low}, {spec.high}]')
 
@@ -170,8 +171,8 @@ def load_param_file(path: str, node_name: str) -> Dict[str, Any]:
         section = data.get(key)
         if section is None:
             continue
-        if not isinstance(section, dict) or not isinstance(section.get('ros__parameters', {}),
-                                                          dict):
+        params = section.get('ros__parameters', {}) if isinstance(section, dict) else None
+        if not isinstance(section, dict) or not isinstance(params, dict):
             raise ConfigurationError(f'parameter file {p}: section {key!r} needs a '
                                      'ros__parameters mapping')
         out.update(section.get('ros__parameters') or {})

@@ -43,7 +43,7 @@ RECORDER_PARAMS: Tuple[ParamSpec, ...] = (
        're-checked every discovery_period s), minus exclude_topics. An entry /name:pkg/msg/Type '
        'is subscribed at once (reliable, volatile), before any publisher exists, so nothing '
        'its publishers send later is missed', live=False),
-    _p('exclude_topics', 'string_array', list(DEFAULT_EXCLUDE), "topics never recorded; pass "
+    _p('exclude_topics', 'string_array', list(DEFAULT_EXCLUDE), 'topics never recorded; pass '
        "[''] to exclude nothing", live=False),
     _p('output', 'string', '', 'bag directory to create (must not exist or be empty); default '
        'bag_<YYYYmmdd-HHMMSS> in the working directory', live=False),
