@@ -270,3 +270,35 @@ def test_separation_gate_keeps_a_receding_arm_feasible(speed):
     assert -gated.normal @ st.J @ (dq + out.ddq * DT) <= TOL       # still receding at t+1
     assert out.margins['separating_no_approach'] >= -TOL
     assert out.margins['eq20_impulsive_torque'] == float('inf')    # dropped while receding
+
+
+def test_fallback_is_damped_capped_rate_limited_and_never_drops_the_arm():
+    """τ = g(q) − clip(D q̇, ±r τ_max), moved from the previous command by at most
+    FALLBACK_RATE_PER_S τ_max dt; without any state, the previous (measured) torque is held."""
+    from impact_qp.controller import FALLBACK_RATE_PER_S
+    ctl = make('ur5', 'impact-aware')
+    lim = ctl.model.limits.tau_max
+    ratio = ctl.config.fallback_damping_max_ratio
+    q = np.array([0.0, -1.9, 2.0, -0.1, 1.5707963, 0.0])
+    st_rest = ctl.model.update(q, np.zeros(6))
+    # an absurd velocity: the damping part is capped, not the joints saturated
+    st_fast = ctl.model.update(q, np.full(6, 1e6))
+    tau = ctl.fallback_torque(st_fast, previous=st_fast.g)
+    step = FALLBACK_RATE_PER_S * ctl.config.dt * lim
+    damping = st_fast.g - tau
+    assert np.all(np.abs(damping) <= np.minimum(ratio * lim, step) + 1e-9), damping / lim
+    assert np.all(np.abs(tau) < lim)
+    # from zero torque (an arm that was dropped) it climbs to gravity at the rate limit
+    tau = np.zeros(6)
+    climbed = []
+    for _ in range(20):
+        tau = ctl.fallback_torque(st_rest, previous=tau)
+        climbed.append(tau.copy())
+    assert np.max(np.abs(np.diff(np.vstack([np.zeros(6)] + climbed), axis=0)) / lim) <= \
+        FALLBACK_RATE_PER_S * ctl.config.dt + 1e-9
+    np.testing.assert_allclose(climbed[-1], st_rest.g, atol=1e-9)
+    # no usable state ever: hold the measured effort, never zero torque under gravity
+    fresh = make('ur5', 'impact-aware')
+    held = fresh.fallback_torque(None, previous=st_rest.g)
+    np.testing.assert_allclose(held, st_rest.g, atol=1e-12)
+    assert np.linalg.norm(held) > 1.0
