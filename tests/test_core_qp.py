@@ -302,3 +302,15 @@ def test_fallback_is_damped_capped_rate_limited_and_never_drops_the_arm():
     held = fresh.fallback_torque(None, previous=st_rest.g)
     np.testing.assert_allclose(held, st_rest.g, atol=1e-12)
     assert np.linalg.norm(held) > 1.0
+
+
+@pytest.mark.parametrize('force,phase', [(57.0, 'contact'), (0.0, 'approach')])
+def test_a_start_with_the_tip_pressing_starts_in_the_contact_phase(force, phase):
+    """Started (or reset) while the measured wrench shows contact: the impact is behind, so
+    the first step is in the contact phase and regulates the force rather than approaching."""
+    ctl = make('ur5', 'impact-aware', contact=True)
+    q = np.array([0.0, -1.9, 2.0, -0.1, 1.5707963, 0.0])
+    f = force * ctl.normal             # the force of the wall on the tip, along n
+    out = ctl.step(0.0, q, np.zeros(6), f)
+    assert out.ok and out.phase == phase
+    assert ctl.impacts_detected == 0
