@@ -37,6 +37,13 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     --no-build-isolation -e "$root"
   echo "$want" > "$stamp"
 fi
+# setup.cfg puts the console scripts in lib/impact_qp (where `ros2 run` looks in a colcon
+# install); link them into .venv/bin too, so `.venv/bin/impact_qp` and an activated venv work.
+for exe in "$venv"/lib/impact_qp/*; do
+  [ -f "$exe" ] && [ -x "$exe" ] || continue
+  link="$venv/bin/$(basename "$exe")"
+  [ -e "$link" ] || ln -s "../lib/impact_qp/$(basename "$exe")" "$link"
+done
 
 if [ "${1:-}" = test ]; then
   shift
