@@ -273,7 +273,7 @@ def test_separation_gate_keeps_a_receding_arm_feasible(speed):
 def test_fallback_is_damped_capped_rate_limited_and_never_drops_the_arm():
     """τ = g(q) − clip(D q̇, ±r τ_max), moved from the previous command by at most
     FALLBACK_RATE_PER_S τ_max dt; without any state, the previous (measured) torque is held."""
-    from impact_qp.controller import FALLBACK_RATE_PER_S
+    from impact_qp.core.controller import FALLBACK_RATE_PER_S
     ctl = make('ur5', 'impact-aware')
     lim = ctl.model.limits.tau_max
     ratio = ctl.config.fallback_damping_max_ratio
