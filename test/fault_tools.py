@@ -1,14 +1,14 @@
 """Fault injectors run as third processes by the fault tests.
 
-``python tests/fault_tools.py feed``: publish /joint_states (frame_id ``feeder``) and the wrench at
+``python test/fault_tools.py feed``: publish /joint_states (frame_id ``feeder``) and the wrench at
 500 Hz, and answer every other /joint_states with a stamped zero command, until killed.
 
-``python tests/fault_tools.py stops MODULE N REPORT ARGS...``: import MODULE once, then N times
+``python test/fault_tools.py stops MODULE N REPORT ARGS...``: import MODULE once, then N times
 fork a child running ``MODULE.main(ARGS)``, send it SIGINT or SIGTERM (alternately) after a
 random 0.05-0.6 s (``{i}`` in ARGS becomes the start's number), and record its exit code and
 whether its output holds a traceback (JSON).
 
-``python tests/fault_tools.py flood RATE_HZ SECONDS REPORT``: republish /joint_states at
+``python test/fault_tools.py flood RATE_HZ SECONDS REPORT``: republish /joint_states at
 RATE_HZ for SECONDS: copies of the latest state received, one in five an older one (up to 20
 states back). It also publishes, from a second "controller", stamped answers to the latest
 state (source ``rogue``, zero torque) and bare zero commands, 100 per second each. It sleeps

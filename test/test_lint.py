@@ -1,6 +1,6 @@
 """The standard ament linters (ament_flake8, ament_pep257) over the package's Python files.
 
-The configuration (tests/ament_flake8.ini, and the pep257 ignore list below) says which rules
+The configuration (test/ament_flake8.ini, and the pep257 ignore list below) says which rules
 are off and why; everything else must pass.
 """
 
@@ -10,7 +10,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PATHS = [str(ROOT / p)
-         for p in ('impact_qp', 'sim_bridge', 'tests', 'launch', 'bench', 'setup.py')]
+         for p in ('impact_qp', 'sim_bridge', 'test', 'launch', 'bench', 'setup.py')]
 # Docstrings here open with prose that may continue on the next line and end on their own
 # line, with sections in the Google layout (Args:, Returns:), not numpy's underlined one:
 # D205, D209, D213, D400, D401, D403, D415 (summary line form) and D406, D407 (section
@@ -22,7 +22,7 @@ PEP257_IGNORE = ['D100', 'D101', 'D102', 'D103', 'D104', 'D105', 'D106', 'D107',
 
 def test_flake8():
     main_with_errors = pytest.importorskip('ament_flake8.main').main_with_errors
-    rc, errors = main_with_errors(argv=['--config', str(ROOT / 'tests' / 'ament_flake8.ini')]
+    rc, errors = main_with_errors(argv=['--config', str(ROOT / 'test' / 'ament_flake8.ini')]
                                   + PATHS)
     assert rc == 0, f'{len(errors)} flake8 errors:\n' + '\n'.join(errors[:50])
 

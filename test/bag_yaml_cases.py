@@ -1,6 +1,6 @@
-"""Fixed inputs of the metadata.yaml emitter test (tests/test_bag_yaml.py).
+"""Fixed inputs of the metadata.yaml emitter test (test/test_bag_yaml.py).
 
-``tests/data/legacy_metadata.yaml`` and ``tests/data/legacy_edge_cases.yaml`` hold what the
+``test/data/legacy_metadata.yaml`` and ``test/data/legacy_edge_cases.yaml`` hold what the
 hand-written YAML emitter of impact_qp.bag (before it became a package and used PyYAML) wrote
 for exactly these inputs, one YAML document per case, in this order. Changing an input here
 means the references no longer describe it: do not.

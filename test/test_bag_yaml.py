@@ -1,7 +1,7 @@
 """metadata.yaml written with PyYAML: the same document as the former hand-written emitter.
 
-The references in tests/data/ are what impact_qp.bag wrote, before it used PyYAML, for the
-fixed inputs of tests/bag_yaml_cases.py. rosbag2 (yaml-cpp) reads these documents; so does
+The references in test/data/ are what impact_qp.bag wrote, before it used PyYAML, for the
+fixed inputs of test/bag_yaml_cases.py. rosbag2 (yaml-cpp) reads these documents; so does
 rosbags, whose reader is checked on a bag written now.
 """
 
