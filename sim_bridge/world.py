@@ -13,7 +13,7 @@ directly. Conventions (shared with the controller):
   tool and the tip), in world axes, torque about the contact point. Contacts of other robot links
   with the wall act on the robot but are only counted, not put in the wrench.
 
-The pybullet settings follow the measurements of ``/work/shared/NOTES.md`` §3 (fixed step, no
+The pybullet settings (docs/sim_bridge.md, "pybullet set-up and calibration": fixed step, no
 sub-steps, contactERP = 0, contactSlop = 0, contact processing threshold ~0, restitution and
 friction split between the bodies so that Bullet's product equals the configured value, no
 damping, inertia from the URDF, velocity motors off, torque re-applied before every step).
@@ -158,7 +158,7 @@ class SimWorld:
         self.effort_limits = effort_limits(cfg.effort_limits, arm.urdf_effort, self.joint_names)
         q0 = self.spec.q0 if cfg.q0 is None else cfg.q0
         self.q0 = np.zeros(self.dof) if q0 is None else self._vector(q0, 'q0')
-        # Physics engine (NOTES §3).
+        # Physics engine (docs/sim_bridge.md, "pybullet set-up and calibration").
         p.setPhysicsEngineParameter(
             fixedTimeStep=self.dt, numSubSteps=0, numSolverIterations=int(cfg.solver_iterations),
             restitutionVelocityThreshold=float(cfg.restitution_velocity_threshold),

@@ -43,8 +43,8 @@ class WorldConfig:
         restitution: effective restitution coefficient of tip-wall contacts.
         friction: effective Coulomb friction coefficient of tip-wall contacts.
         restitution_velocity_threshold: Bullet applies no restitution to contacts approaching
-            slower than this [m/s]; needed so that a pressed tip does not micro-bounce (NOTES §3).
-            Impacts slower than it are fully inelastic.
+            slower than this [m/s]; needed so that a pressed tip does not micro-bounce
+            (docs/sim_bridge.md). Impacts slower than it are fully inelastic.
         contact_processing_threshold: Bullet solves contacts whose gap is below this [m].
         solver_iterations: sequential-impulse iterations per physics step.
         physics_rate_hz: physics steps per second (fixed step 1/rate).

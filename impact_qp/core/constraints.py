@@ -150,9 +150,9 @@ def position_limits_under_jump_eq16(layout: Layout, st: DynamicsState, lim: Join
                                     dt: float, literal: bool = False) -> Rows:
     """(16): joint position limits one step after an impact at t_{k+1}.
 
-    Corrected (default, shared/NOTES.md erratum of (12)/(15)): with q(t_{k+1}) = q + q̇ Δt and
-    the post-impact velocity q̇⁺ = q̇ + q̈ Δt + δq̇ held for one more period,
-    q_min ≤ q + 2 q̇ Δt + q̈ Δt² + δq̇ Δt ≤ q_max.
+    Corrected (default; the erratum of (12)/(15), docs/departures.md): with
+    q(t_{k+1}) = q + q̇ Δt and the post-impact velocity q̇⁺ = q̇ + q̈ Δt + δq̇ held for one more
+    period, q_min ≤ q + 2 q̇ Δt + q̈ Δt² + δq̇ Δt ≤ q_max.
 
     ``literal=True`` reproduces the paper's printed (16), where a sign slip cancels q̈:
     −δq̇ ≤ (q_max − q)/Δt and δq̇ ≤ −(q_min − q)/Δt.
@@ -192,8 +192,8 @@ def impulsive_torque_limits_eq20(layout: Layout, st: DynamicsState, n, c_max: fl
                                  T: Optional[np.ndarray] = None) -> Rows:
     """(20): δτ_min ≤ T (q̇ + q̈ Δt) ≤ δτ_max with T from (19), on q̈.
 
-    Erratum (shared/NOTES.md): the printed left-hand side of (20) shows q̇ where q̈ is meant; the
-    rows here are linear in q̈, with T q̈ Δt kept whole (like M q̈ in (9)). δt and Δt are separate.
+    Erratum (docs/departures.md): the printed left-hand side of (20) shows q̇ where q̈ is meant;
+    the rows here are linear in q̈, with T q̈ Δt kept whole (like M q̈ in (9)). δt and Δt are separate.
     With the paper's model T = −(1 + c̄)/δt · J_M† P_n J. ``T`` may pass the matrix of (19)
     already computed for the same arguments.
     """
