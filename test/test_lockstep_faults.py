@@ -9,6 +9,7 @@ must have lag 0, no step may fall back and the arm must be on task (pressing f* 
 """
 
 import collections
+import contextlib
 import json
 import signal
 import subprocess
@@ -164,69 +165,70 @@ def on_wall(w, proc, seconds=1.0, timeout_s=90):
     assert ok, f'no contact: {window(w, 0, w.sim_ns)}'
 
 
-def test_sigstop_controller_three_times_back_in_step(tmp_path):
-    """SIGSTOP/SIGCONT of the controller for 2 s, three times: back in step each time."""
+@contextlib.contextmanager
+def loop_on_the_wall(tmp_path):
+    """The bridge and the controller as processes, run until the arm presses on the wall;
+    yields (watcher, bridge, controller)."""
     args = params_file(tmp_path)
     w = Watcher()
     try:
         with node_process(SIM, args, tmp_path / 'bridge.log') as bridge, \
                 node_process(CTL, args, tmp_path / 'ctl.log') as ctl:
             on_wall(w, bridge)
-            figures = []
-            for _ in range(3):
-                ctl.send_signal(signal.SIGSTOP)
-                w.until(lambda: False, 2.0, bridge)
-                ctl.send_signal(signal.SIGCONT)
-                t_end = w.sim_ns
-                assert w.run_sim(1.6, 60, bridge), window(w, t_end, w.sim_ns)
-                figures.append(window(w, t_end + 1_000_000_000, t_end + 1_500_000_000))
-            print('after each stop:', figures)
-            assert_in_step_and_on_task(w, t_end, 'after the third SIGSTOP',
-                                       f'after each stop: {figures}')
-            for i, fig in enumerate(figures):
-                assert fig['lag_hist'] == {0: fig['steps']}, f'stop {i + 1}: {figures}'
-            assert ctl.poll() is None and bridge.poll() is None
+            yield w, bridge, ctl
     finally:
         w.close()
+
+
+def test_sigstop_controller_three_times_back_in_step(tmp_path):
+    """SIGSTOP/SIGCONT of the controller for 2 s, three times: back in step each time."""
+    with loop_on_the_wall(tmp_path) as (w, bridge, ctl):
+        figures = []
+        for _ in range(3):
+            ctl.send_signal(signal.SIGSTOP)
+            w.until(lambda: False, 2.0, bridge)
+            ctl.send_signal(signal.SIGCONT)
+            t_end = w.sim_ns
+            assert w.run_sim(1.6, 60, bridge), window(w, t_end, w.sim_ns)
+            figures.append(window(w, t_end + 1_000_000_000, t_end + 1_500_000_000))
+        print('after each stop:', figures)
+        assert_in_step_and_on_task(w, t_end, 'after the third SIGSTOP',
+                                   f'after each stop: {figures}')
+        for i, fig in enumerate(figures):
+            assert fig['lag_hist'] == {0: fig['steps']}, f'stop {i + 1}: {figures}'
+        assert ctl.poll() is None and bridge.poll() is None
 
 
 def test_joint_state_flood_and_rogue_commands(tmp_path):
     """A third process floods /joint_states at 10 kHz for 10 s (copies of recent states) and
     sends stamped and bare commands as a second controller: all ignored and counted."""
-    args = params_file(tmp_path)
-    w = Watcher()
     report = tmp_path / 'flood.json'
-    try:
-        with node_process(SIM, args, tmp_path / 'bridge.log') as bridge, \
-                node_process(CTL, args, tmp_path / 'ctl.log') as ctl:
-            on_wall(w, bridge)
-            t_start = w.sim_ns
-            flood = subprocess.Popen([sys.executable, str(HERE / 'fault_tools.py'), 'flood',
-                                      '10000', '10', str(report)])
-            try:
-                assert w.until(lambda: flood.poll() is not None, 60)
-            finally:
-                stop(flood)
-            t_end = w.sim_ns
-            counts = json.loads(report.read_text())
-            during = window(w, t_start, t_end)
-            assert w.run_sim(1.6, 60, bridge)
-            w.until(lambda: False, 0.3)
-            last = [b for b in w.bridge if 'commands_ignored' in b][-1:]
-            ctl_counters = [s['counters'] for s in w.status if 'counters' in s][-1]
-            extra = (f'flood {counts}; during {during}; bridge {last}; controller '
-                     f'{ctl_counters}')
-            print(extra)
-            assert counts['states'] > 20000, extra   # a real flood reached the graph
-            assert_in_step_and_on_task(w, t_end, 'after the flood', extra)
-            assert during['max_abs_dq'] < 2.0, extra
-            ignored = last[0]['ignore_reasons'] if last else {}
-            rogue = sum(ignored.get(k, 0) for k in ('unknown_source', 'stale', 'duplicate'))
-            assert rogue > 0.5 * counts['rogue_stamped'], extra
-            assert ignored.get('bare_superseded', 0) > 0.5 * counts['rogue_bare'], extra
-            assert ctl.poll() is None and bridge.poll() is None
-    finally:
-        w.close()
+    with loop_on_the_wall(tmp_path) as (w, bridge, ctl):
+        t_start = w.sim_ns
+        flood = subprocess.Popen([sys.executable, str(HERE / 'fault_tools.py'), 'flood',
+                                  '10000', '10', str(report)])
+        try:
+            assert w.until(lambda: flood.poll() is not None, 60)
+        finally:
+            stop(flood)
+        t_end = w.sim_ns
+        counts = json.loads(report.read_text())
+        during = window(w, t_start, t_end)
+        assert w.run_sim(1.6, 60, bridge)
+        w.until(lambda: False, 0.3)
+        last = [b for b in w.bridge if 'commands_ignored' in b][-1:]
+        ctl_counters = [s['counters'] for s in w.status if 'counters' in s][-1]
+        extra = (f'flood {counts}; during {during}; bridge {last}; controller '
+                 f'{ctl_counters}')
+        print(extra)
+        assert counts['states'] > 20000, extra   # a real flood reached the graph
+        assert_in_step_and_on_task(w, t_end, 'after the flood', extra)
+        assert during['max_abs_dq'] < 2.0, extra
+        ignored = last[0]['ignore_reasons'] if last else {}
+        rogue = sum(ignored.get(k, 0) for k in ('unknown_source', 'stale', 'duplicate'))
+        assert rogue > 0.5 * counts['rogue_stamped'], extra
+        assert ignored.get('bare_superseded', 0) > 0.5 * counts['rogue_bare'], extra
+        assert ctl.poll() is None and bridge.poll() is None
 
 
 def _restart_figures(w, t_restart, steps=400):
@@ -283,27 +285,20 @@ def test_controller_restart_on_the_wall_is_bumpless(tmp_path):
 
 def test_controller_reset_on_the_wall_is_bumpless(tmp_path):
     """~/reset of the controller pressing on the wall: no slam, still on task."""
-    args = params_file(tmp_path)
-    w = Watcher()
-    try:
-        with node_process(SIM, args, tmp_path / 'bridge.log') as bridge, \
-                node_process(CTL, args, tmp_path / 'ctl.log') as ctl:
-            on_wall(w, bridge)
-            client = w.node.create_client(Trigger, '/impact_qp_controller/reset')
-            assert client.wait_for_service(10.0)
-            future = client.call_async(Trigger.Request())
-            assert w.until(future.done, 10, ctl) and future.result().success
-            t_reset = w.sim_ns
-            assert w.run_sim(2.0, 60, bridge)
-            w.until(lambda: False, 0.3)
-            fig = _restart_figures(w, t_reset - PERIOD_NS)
-            print('controller reset:', fig)
-            _assert_bumpless(fig, 'controller reset on the wall')
-            assert_in_step_and_on_task(w, t_reset, 'after the controller reset',
-                                       f'reset {fig}')
-            assert ctl.poll() is None and bridge.poll() is None
-    finally:
-        w.close()
+    with loop_on_the_wall(tmp_path) as (w, bridge, ctl):
+        client = w.node.create_client(Trigger, '/impact_qp_controller/reset')
+        assert client.wait_for_service(10.0)
+        future = client.call_async(Trigger.Request())
+        assert w.until(future.done, 10, ctl) and future.result().success
+        t_reset = w.sim_ns
+        assert w.run_sim(2.0, 60, bridge)
+        w.until(lambda: False, 0.3)
+        fig = _restart_figures(w, t_reset - PERIOD_NS)
+        print('controller reset:', fig)
+        _assert_bumpless(fig, 'controller reset on the wall')
+        assert_in_step_and_on_task(w, t_reset, 'after the controller reset',
+                                   f'reset {fig}')
+        assert ctl.poll() is None and bridge.poll() is None
 
 
 def test_bridge_restart_back_in_step(tmp_path):
