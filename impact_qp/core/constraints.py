@@ -194,8 +194,8 @@ def impulsive_torque_limits_eq20(layout: Layout, st: DynamicsState, n, c_max: fl
 
     Erratum (docs/departures.md): the printed left-hand side of (20) shows q̇ where q̈ is meant;
     the rows here are linear in q̈, with T q̈ Δt kept whole (like M q̈ in (9)). δt and Δt are
-    separate. With the paper's model T = −(1 + c̄)/δt · J_M† P_n J. ``T`` may pass the matrix of (19)
-    already computed for the same arguments.
+    separate. With the paper's model T = −(1 + c̄)/δt · J_M† P_n J. ``T`` may pass the matrix of
+    (19) already computed for the same arguments.
     """
     if T is None:
         T = impulsive_torque_matrix_eq19(st.J, st.M_inv, n, c_max, delta_t, jump_model, G)
