@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """ament_python package impact_qp: core library, nodes, simulation bridge, config, launch."""
 
 from glob import glob

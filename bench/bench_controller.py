@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Per-step time of the impact-aware controller, and the same QPs under other solvers.
 
 Run: .venv/bin/python bench/bench_controller.py [--steps 3000]

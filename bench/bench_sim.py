@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Benchmarks of the simulation bridge (figures only, no thresholds).
 
 1. Physics steps per second of :class:`sim_bridge.world.SimWorld` (UR5, free motion and while

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """impact_qp: impact-aware task-space QP control (Wang & Kheddar, RSS 2019).
 
 Layout: :mod:`impact_qp.core` (the controller; no ROS), :mod:`impact_qp.nodes` (the ROS

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The ``impact_qp`` command: experiments, sweeps, plots, bag recovery and the nodes themselves.
 
 Nodes can be started without the ``ros2`` command (a pip install):

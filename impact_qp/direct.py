@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Closed loop of the core controller and the pybullet world in one process, without ROS.
 
 For tuning, tests and benchmarks: the same controller step and the same world as the ROS

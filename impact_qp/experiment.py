@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """``impact_qp experiment``: bridge, controller and recorder as separate processes over DDS.
 
 The runner writes one merged parameter file, starts the recorder (explicit topic list, so

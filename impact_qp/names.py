@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Names shared by the experiment runner and the modules that read its results.
 
 The ROS node names of one experiment and the runner's error live here, apart from

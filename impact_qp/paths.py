@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Where the package's installed data (config/, launch/) lives, installed or in a checkout."""
 
 from __future__ import annotations

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Human-readable table of a summary (the last thing ``impact_qp experiment`` prints)."""
 
 from __future__ import annotations

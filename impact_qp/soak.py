@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """``impact_qp soak``: long lockstep run of repeated impacts at random wall positions.
 
 The bridge and the controller run as separate processes for ``--sim-minutes`` of simulated time.

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Fixed-memory statistics for long runs (a node may run for hours)."""
 
 from __future__ import annotations

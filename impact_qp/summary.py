@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """``summary.json`` of one experiment, from the nodes' reports and the recorded bag (SI units).
 
 The prediction fields re-evaluate the core's impact model at the *measured* pre-impact state of

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """``impact_qp sweep``: one scenario over N wall positions (seeds), several runs at once.
 
 Each run is a full ``impact_qp experiment`` in its own process and ROS domain. The table (CSV

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Launch the simulation bridge, the impact-aware controller and the recorder.
 
 ros2 launch impact_qp impact_qp.launch.py scenario:=stabilization formulation:=impact-aware

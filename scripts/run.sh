@@ -1,4 +1,5 @@
 #!/usr/bin/env bash
+# SPDX-License-Identifier: BSD-3-Clause
 # Set up .venv in the checkout (once, and again whenever requirements.txt or setup.py change),
 # then run `impact_qp <args>`, or the test suite with `scripts/run.sh test [pytest args]`.
 set -euo pipefail

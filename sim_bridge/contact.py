@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Contact sensing: what the wall does to the robot in one physics step, from pybullet's points.
 
 The wrench is the wall's action on the tip (a force/torque sensor between the tool and the

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The arm's drive: what the bridge does with a command once it is the answer to apply.
 
 It checks the command's content (joint names, length, finite values, a torque within

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Impact events: the ground truth of each impact of the robot on the wall, and their metrics.
 
 An :class:`ImpactTracker` watches the physics steps of a :class:`sim_bridge.world.SimWorld`:

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The lockstep protocol of the bridge: which command answers which state, the bookkeeping of
 commands, and the loops that pace the simulation (lockstep, real time, the watchdog hold).
 

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """ROS 2 node ``sim_bridge``: the pybullet world of :mod:`sim_bridge.world` behind
 ros2_control-like topics, stepped in lockstep with a controller (or paced on the wall clock).
 

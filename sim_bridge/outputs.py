@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """What the bridge publishes: the wrench, ``/joint_states``, ``/clock``, the impact records and
 the status, and how many of each went out (before the first step, after it, and once every
 subscriber was matched: the counts a recorder's bag is checked against).

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The bridge's parameters, declared once as :class:`impact_qp.core.params.ParamSpec` rows.
 
 ROS-free. The node declares them through :class:`impact_qp.nodes.params.NodeParameters`, the

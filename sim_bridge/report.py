@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The bridge's records: the impact log, the status and the exit report, and the report file.
 
 ROS-free; the layouts are documented in ``docs/sim_bridge.md``.

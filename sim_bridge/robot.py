@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The simulated arm: its URDF with the contact tip appended, loaded into pybullet.
 
 The tip link hangs off ``contact_frame`` by a fixed joint, axes of that frame, placed so that

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """pybullet world of the simulation bridge: one torque-controlled arm, a tip and a static wall.
 
 ROS-free on purpose (no rclpy import), so tests, benchmarks and evaluation scripts can run it

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Everything that defines a simulated world: :class:`WorldConfig` and its checks.
 
 ROS-free and pybullet-free; the bridge node's parameters map onto these fields

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Fixed inputs of the metadata.yaml emitter test (test/test_bag_yaml.py).
 
 ``test/data/legacy_metadata.yaml`` and ``test/data/legacy_edge_cases.yaml`` hold what the

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Fault injectors run as third processes by the fault tests.
 
 ``python test/fault_tools.py feed``: publish /joint_states (frame_id ``feeder``) and the wrench at

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The whole arm's impulsive torque from a bag, independently of impact_qp's code.
 
 Only rosbags and Pinocchio: for each pair of consecutive /joint_states samples (q⁻, q̇⁻) →

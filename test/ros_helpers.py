@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Helpers for tests that start ROS processes: isolated domains and process groups."""
 
 from __future__ import annotations

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Bad configuration at start-up: a clear one-line error naming the problem, exit code != 0."""
 
 import subprocess

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Tests of impact_qp.bag: definitions, writing, reading back, truncation and recovery."""
 
 import os

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """`impact_qp bag-info BAG` prints what `ros2 bag info` prints, from the bag's metadata."""
 
 from rclpy.serialization import serialize_message

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """metadata.yaml written with PyYAML: the same document as the former hand-written emitter.
 
 The references in test/data/ are what impact_qp.bag wrote, before it used PyYAML, for the

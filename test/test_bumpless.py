@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Bumpless (re)start in the core: the QP's torque bounds become a window around the previous
 command (ImpactController.start_bumpless), in the closed loop without ROS.
 

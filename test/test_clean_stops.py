@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """SIGINT and SIGTERM end every node with exit 0 and no traceback, while messages flow.
 
 Each node is started (forked from a process that imported it once, to keep 100 starts within

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The paper's three experiments in the direct closed loop (controller + pybullet, no DDS).
 
 The same runs go through ROS processes in test_experiment.py; here many wall positions are cheap.

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The controller node as a separate process: bad input, stale state, parameter services.
 
 Every case is published from this (other) process over DDS. For each: the node keeps running,

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Robot model and impact model against finite differences and Pinocchio's impulse dynamics."""
 
 import subprocess

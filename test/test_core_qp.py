@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """QP solutions checked against the physics they encode, evaluated independently of assembly.
 
 Nothing here reuses the constraint rows: each limit is recomputed from its meaning (next-step

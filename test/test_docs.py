@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The docs say what the code does: the parameter tables are the generated ones, and every
 command the README shows at the start of a line exists."""
 

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """End to end: `impact_qp experiment` through real processes and DDS, summary numbers asserted.
 
 Each run starts the recorder, the simulation bridge and the controller as separate processes in

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The experiment's parameters: one description of the robot reaches both nodes."""
 
 import pytest

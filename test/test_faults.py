@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Faults between processes: the bridge or the controller dies in the middle of a run."""
 
 import json

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The standard ament linters (ament_flake8, ament_pep257) over the package's Python files.
 
 The configuration (test/ament_flake8.ini, and the pep257 ignore list below) says which rules
@@ -31,3 +32,16 @@ def test_pep257():
     main = pytest.importorskip('ament_pep257.main').main
     rc = main(argv=['--ignore'] + PEP257_IGNORE + ['--'] + PATHS)
     assert rc == 0, 'pep257 errors (printed above)'
+
+
+def test_every_source_file_carries_the_license_header():
+    import subprocess
+    files = subprocess.run(['git', 'ls-files', '*.py', '*.sh', '.ci/run'], cwd=str(ROOT),
+                           capture_output=True, text=True)
+    if files.returncode != 0:
+        pytest.skip('not a git checkout')
+    missing = [f for f in files.stdout.split()
+               if 'SPDX-License-Identifier: BSD-3-Clause' not in
+               ''.join((ROOT / f).read_text(encoding='utf-8').splitlines(True)[:2])]
+    assert not missing, f'{len(missing)} files without the license header: {missing[:10]}'
+    assert 'BSD 3-Clause' in (ROOT / 'LICENSE').read_text()

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Faults injected from outside into the running loop (bridge, controller and injectors as
 separate processes, the stabilization scenario): stalls, floods, restarts, resets.
 

@@ -1,8 +1,10 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The package installs the way ROS tools expect (colcon layout, ros2 run/launch lookups)."""
 
 import ast
 import importlib.util
 import os
+import re
 import runpy
 import shutil
 import subprocess
@@ -36,6 +38,25 @@ def colcon_install(tmp_path_factory):
                           cwd=work, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return work / 'install' / 'impact_qp'
+
+
+def test_colcon_test_runs_the_suite_in_a_workspace(colcon_install):
+    """`colcon test` finds the package's pytest suite in test/ and runs it, as ROS users do
+    (here one cheap file, `--pytest-args`, so the whole suite is not run twice)."""
+    colcon = shutil.which('colcon') or str(Path(sys.executable).parent / 'colcon')
+    work = colcon_install.parents[1]
+    env = dict(os.environ)
+    env['PATH'] = str(Path(sys.executable).parent) + os.pathsep + env.get('PATH', '')
+    proc = subprocess.run([colcon, 'test', '--base-paths', str(work / 'src'),
+                           '--build-base', str(work / 'build'),
+                           '--install-base', str(work / 'install'),
+                           '--event-handlers', 'console_direct+',
+                           '--pytest-args', 'test/test_core_model.py', '-q'],
+                          cwd=work, env=env, capture_output=True, text=True, timeout=900)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0, out[-3000:]
+    passed = re.search(r'(\d+) passed', out)
+    assert passed and int(passed.group(1)) >= 5, out[-3000:]
 
 
 def test_colcon_build_installs_the_ros_layout(colcon_install):

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Parameters that mean what they say (issue #16).
 
 - A rejected atomic set changes nothing: neither what GetParameters answers nor what the

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Tests of impact_qp.plot on synthetic bags written with impact_qp.bag.BagWriter."""
 
 import json

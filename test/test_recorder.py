@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """End-to-end tests of the recorder node, run as a separate process on an isolated ROS graph."""
 
 import itertools

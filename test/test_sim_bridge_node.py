@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Tests of the ``sim_bridge`` node, run as a separate OS process and driven over DDS."""
 
 import json

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Tests of the ROS-free pybullet world (sim_bridge.world): impacts, dynamics, wall, clipping."""
 
 import json

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The safety claim on the whole arm: every link's impacts, measured in the simulator.
 
 The paper's model has one contact point. Its bound (20) says nothing of other links; these

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Write, recover and index rosbag2-compatible MCAP bags without ROS.
 
 A bag is a directory holding ``metadata.yaml`` (rosbag2 metadata, version 9 as written by

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """``python -m impact_qp.bag BAG``: the same as ``impact_qp bag-recover BAG``."""
 
 import sys

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Message definitions and REP-2011 type hashes of message types, from installed files.
 
 The full definition text is built the way rosbag2_cpp's ``LocalMessageDefinitionSource``

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The error of the bag package."""
 
 from impact_qp.core.errors import ImpactQPError

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """``impact_qp bag-info BAG``: what ``ros2 bag info`` prints, from the bag's metadata.yaml.
 
 For users without rosbag2's C++ tools. The layout follows ``ros2 bag info`` (Jazzy): files,

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """rosbag2's ``metadata.yaml`` (version 9, as Jazzy writes it) and the offered-QoS YAML.
 
 The YAML is written in the style of yaml-cpp, which rosbag2 uses: block style, two-space

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Reading damaged bags back: recovery of a killed recorder's bag, metadata rebuild.
 
 ``impact_qp bag-recover BAG`` (:func:`main`) keeps every complete MCAP chunk, rewrites a valid

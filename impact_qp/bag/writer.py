@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The bag writer: a rosbag2 (Jazzy, MCAP storage) bag from serialized CDR messages.
 
 The MCAP file is written without user-space buffering, chunk by chunk, so a process killed with

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The control core of impact_qp: Pinocchio dynamics, the impact model, the constraint and task
 rows named after the paper's equations, the QP and the controller step.
 

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Every tunable of the controller, declared once: type, default, range, live or not, meaning.
 
 The ROS node declares its parameters from :data:`CONTROLLER_PARAMS`; the README's parameter table

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Constraints of the generic QP (10) and the impact-aware QP (23), one function per equation.
 
 Each function returns rows on the whole decision vector x (see :mod:`impact_qp.core.layout`): an

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The impact-aware task-space controller: one call per control step, no ROS.
 
 Each step: Pinocchio terms at the measured (q, q̇), impact detection from the controller's own

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """One error hierarchy for the whole package (core and nodes)."""
 
 

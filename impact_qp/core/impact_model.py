@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Discrete impact model of Wang & Kheddar (RSS 2019), Sec. III-A and IV-B/D.
 
 A rigid impact of duration δt at a point contact with surface normal n (unit, outward from the

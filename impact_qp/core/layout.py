@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The decision vector x = [q̈(t_k), δq̇(t_{k+1}), λ(t_k)] of the impact-aware QP (23).
 
 The same layout serves the generic QP (10): there δq̇ is still predicted by (22) (for reporting

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Collision geometry of the arm's links, as the controller's model knows it (no ROS, no I/O
 beyond reading the URDF's meshes).
 

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Parameter tables: what a node's parameters are, written once as :class:`ParamSpec` rows.
 
 ROS-free. Every node of the package (controller, simulation bridge, recorder) describes its

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Assembly of the generic QP (10) and the impact-aware QP (23), and their proxsuite solver.
 
 Both formulations share one decision vector and one row layout (see :mod:`impact_qp.core.layout`):

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Rigid-body terms of the arm from Pinocchio, one update per control step.
 
 Frames: every Jacobian here is ``pin.LOCAL_WORLD_ALIGNED`` (origin at the contact point, axes of

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Robot descriptions: example-robot-data names or URDF paths, prepared for Pinocchio and pybullet.
 
 The same prepared URDF text feeds the controller's Pinocchio model and the simulator, so the two

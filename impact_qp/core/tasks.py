@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Tasks of the QP objective, each a weighted least-squares or linear term on x.
 
 A least-squares task yields (A, b): its cost is w ‖A x − b‖² (the ‖e_f‖² of (10)). A linear task

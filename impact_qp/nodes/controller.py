@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """ROS 2 node ``impact_qp_controller``: joint states + wrench in, effort and q̈ commands out.
 
 It runs one :class:`impact_qp.core.controller.ImpactController` step per received joint state

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Wait on one subscription without the executor's per-call overhead, and drain others.
 
 ``SingleThreadedExecutor.spin_once`` rebuilds its wait set from every entity of the node

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Start-up handshake with a recorder: every output topic matched to every subscriber in view.
 
 ``get_subscription_count()`` counts the subscriptions a publisher has matched, whoever they

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Declare ROS parameters from :class:`impact_qp.core.params.ParamSpec` tables, and validate sets.
 
 Every node of the package goes through these functions: :func:`declare_all` at start-up,

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Record ROS 2 topics to a rosbag2-compatible MCAP bag (node ``impact_qp_recorder``).
 
 Messages are taken serialized (``raw=True``) and written unchanged, with

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """The paper's figures (Wang & Kheddar, RSS 2019, Sec. VI, Figs. 3-8) drawn from a recorded bag.
 
 :func:`plot_bag` reads one rosbag2 MCAP bag directory (``metadata.yaml`` and ``<name>_0.mcap``)

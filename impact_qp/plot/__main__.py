@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """``python -m impact_qp.plot BAG --out DIR``: the same as ``impact_qp plot BAG --out DIR``."""
 
 import sys

@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Drawing the paper's figures from the series of a bag, and the ``impact_qp plot`` command.
 
 Each ``_fig_*`` function draws one figure on its own :class:`~matplotlib.figure.Figure` (no

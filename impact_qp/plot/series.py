@@ -1,3 +1,4 @@
+# SPDX-License-Identifier: BSD-3-Clause
 """Reading a bag for the figures: the decoded messages and the series drawn from them.
 
 :func:`read_bag` reads one rosbag2 MCAP bag directory with the ``mcap`` reader and the
