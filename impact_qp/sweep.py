@@ -14,7 +14,7 @@ import os
 import subprocess
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
@@ -69,12 +69,28 @@ def run_sweep(scenario: str, modes: Sequence[str], seeds: int, out: str, *,
         futures = [pool.submit(_run_one, scenario, mode, seed, out_dir / f'{mode}_seed{seed}',
                                base_domain + (k % 50), record, opts)
                    for k, (mode, seed) in enumerate(tasks)]
-        for k, fut in enumerate(futures):
+        bar = None
+        if sys.stderr.isatty():
+            from tqdm import tqdm
+            bar = tqdm(total=len(tasks), desc=f'sweep {scenario}', unit='run', file=sys.stderr)
+        impacts, worst = 0, {}
+        for fut in as_completed(futures):
             row = fut.result()
             rows.append(row)
-            sys.stderr.write(f'[sweep {scenario}] {len(rows)}/{len(tasks)} done '
-                             f'({row["mode"]} seed {row["seed"]}: {row["status"]}), '
-                             f'{time.monotonic() - t0:.0f} s\n')
+            impacts += int(row.get('impact_count') or 0)
+            worst[row['mode']] = max(worst.get(row['mode'], 0.0),
+                                     float(row.get('max_impulsive_torque_ratio') or 0.0))
+            worst_text = ', '.join(f'{m} {v:.3f}' for m, v in sorted(worst.items()))
+            if bar is not None:
+                bar.set_postfix_str(f'impacts {impacts}, worst ratio {worst_text}', refresh=False)
+                bar.update(1)
+            else:
+                sys.stderr.write(f'[sweep {scenario}] {len(rows)}/{len(tasks)} done '
+                                 f'({row["mode"]} seed {row["seed"]}: {row["status"]}), '
+                                 f'impacts so far {impacts}, worst ratio {worst_text}, '
+                                 f'{time.monotonic() - t0:.0f} s\n')
+        if bar is not None:
+            bar.close()
     rows.sort(key=lambda r: (r['mode'], r['seed']))
     with open(out_dir / 'sweep.csv', 'w', newline='') as fh:
         writer = csv.DictWriter(fh, fieldnames=COLUMNS)
