@@ -169,3 +169,42 @@ def test_urdf_without_limits_names_the_joint_and_takes_the_override(tmp_path):
     np.testing.assert_allclose(ctl.model.limits.tau_max, 25.0)
     out = ctl.step(0.0, [0.0, -1.9, 2.0, -0.1, 1.5707963, 0.0], np.zeros(6))
     assert out.ok and np.all(np.abs(out.tau) <= 25.0 + 1e-9)
+
+
+def test_relative_mesh_paths_resolve_from_the_urdf_folder(tmp_path, monkeypatch):
+    """A user's URDF with meshes beside it (relative paths), run from another folder: the
+    controller's collision model and the simulator both load it; a missing mesh is an error
+    naming it."""
+    import os
+    import re
+    import shutil
+
+    from impact_qp.core.config import ControllerConfig
+    from impact_qp.core.controller import ImpactController
+    from impact_qp.core.robots import prepared_urdf_text, resolve_robot
+    from sim_bridge.world import SimWorld, WorldConfig
+    text = prepared_urdf_text(resolve_robot('ur5'))
+    arm = tmp_path / 'arm'
+    (arm / 'meshes').mkdir(parents=True)
+
+    def local(match):
+        src = match.group(2)
+        dst = arm / 'meshes' / (str(abs(hash(src))) + os.path.splitext(src)[1])
+        shutil.copyfile(src, dst)
+        return f'{match.group(1)}meshes/{dst.name}"'
+    text = re.sub(r'(<mesh\s+filename=")([^"]+)"', local, text)
+    assert 'filename="meshes/' in text
+    (arm / 'arm.urdf').write_text(text)
+    elsewhere = tmp_path / 'elsewhere'
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    ctl = ImpactController(ControllerConfig(robot=str(arm / 'arm.urdf'), contact_frame='tool0'))
+    assert ctl.link_geometry is not None and len(ctl.link_geometry.bodies) >= 5
+    with SimWorld(WorldConfig(robot=str(arm / 'arm.urdf'), contact_frame='tool0')) as world:
+        q, _ = world.state()
+        assert len(q) == 6
+    first = re.search(r'filename="(meshes/[^"]+)"', text).group(1)
+    (arm / first).unlink()
+    from impact_qp.core.errors import ImpactQPError
+    with pytest.raises(ImpactQPError, match=f'mesh .{re.escape(first)}. not found'):
+        ImpactController(ControllerConfig(robot=str(arm / 'arm.urdf'), contact_frame='tool0'))

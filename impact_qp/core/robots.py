@@ -145,11 +145,33 @@ def _resolve_package_uri(match: re.Match, urdf_dir: Path) -> str:
     return match.group(0)
 
 
+_FILENAME_RE = re.compile(r'(<mesh\b[^>]*?\bfilename\s*=\s*)(["\'])([^"\']+)(["\'])')
+
+
+def _absolute_mesh_path(match: re.Match, spec: RobotSpec) -> str:
+    """A mesh ``filename`` as an absolute path: ``file://`` stripped, a relative path taken
+    from the URDF's own folder (wherever the command runs); a mesh that is not there is an
+    error naming it."""
+    name = match.group(3)
+    if name.startswith('package://'):
+        raise UnknownRobotError(f'{spec.urdf_path}: mesh {name!r} not found: no package '
+                                f'{name.split("/")[2]!r} on AMENT_PREFIX_PATH and no such file '
+                                "beside the URDF's package folder")
+    path = Path(name[len('file://'):] if name.startswith('file://') else name)
+    if not path.is_absolute():
+        path = spec.urdf_path.parent / path
+    if not path.is_file():
+        raise UnknownRobotError(f'{spec.urdf_path}: mesh {name!r} not found (looked for {path})')
+    return f'{match.group(1)}{match.group(2)}{path.resolve()}{match.group(4)}'
+
+
 def prepared_urdf_text(spec: RobotSpec) -> str:
-    """URDF text with ``package://`` resolved and the spec's locked joints made fixed."""
+    """URDF text with ``package://``, ``file://`` and relative mesh paths made absolute and
+    the spec's locked joints made fixed."""
     text = spec.urdf_path.read_text()
     urdf_dir = spec.urdf_path.parent
     text = _PACKAGE_RE.sub(lambda m: _resolve_package_uri(m, urdf_dir), text)
+    text = _FILENAME_RE.sub(lambda m: _absolute_mesh_path(m, spec), text)
     for joint in spec.locked_joints:
         pattern = re.compile(r'(<joint\s+name="%s"\s+type=")(\w+)(")' % re.escape(joint))
         text, count = pattern.subn(r'\1fixed\3', text)
