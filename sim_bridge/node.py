@@ -254,6 +254,8 @@ class SimBridgeNode(Node):
             self.mode = 'stopped'
             try:
                 self.maybe_publish_status(force=True)
+                if self.running():
+                    self.outputs.flush()      # the run's last messages reach every reader
             except Exception:  # context may be gone already
                 pass
             self.write_report()

@@ -76,6 +76,19 @@ class BridgeOutputs:
         self.stepped = False
         self._ready_seen = False
 
+    def flush(self, timeout_s: float = 1.0) -> bool:
+        """Wait until every matched reliable reader has acknowledged what was published (the
+        last state and /clock of a run must reach the recorder before the process exits)."""
+        from rclpy.duration import Duration
+        ok = True
+        for pub in (self.pub_wrench, self.pub_joints, self.pub_clock, self.pub_impacts,
+                    self.pub_status):
+            try:
+                ok = pub.wait_for_all_acked(Duration(seconds=timeout_s)) and ok
+            except Exception:     # context gone, publisher destroyed: nothing left to wait on
+                ok = False
+        return ok
+
     def subscribers_ready(self) -> bool:
         """Every publisher has min_subscribers matched subscriptions (DDS discovery done) and,
         with wait_for_subscriber, that node is subscribed and matched on each."""
