@@ -16,13 +16,19 @@ import time
 from typing import Any, Callable, List, Optional, Tuple
 
 
+# A draining wake-up of SubscriptionWaiter hands over at most this many messages per
+# subscription, within this much wall time (the rest come at the next wake-up).
+DRAIN_MAX = 100_000
+DRAIN_BUDGET_S = 0.05
+
+
 class SubscriptionWaiter:
     """Block on subscriptions; hand each message to its callback (as the executor would).
 
     ``SubscriptionWaiter(node, sub, callback)`` takes one message per wake-up. Extra
     ``(subscription, callback)`` pairs are waited on as well; with ``drain`` every message
-    queued on a ready subscription is handed over in one wake-up, the subscriptions in the
-    order given.
+    queued on a ready subscription is handed over in one wake-up (within DRAIN_MAX and
+    DRAIN_BUDGET_S), the subscriptions in the order given.
     """
 
     def __init__(self, node, subscription, callback: Callable[[Any], None],
@@ -55,14 +61,10 @@ class SubscriptionWaiter:
                 if not ws.get_ready_entities('subscription'):
                     return False
                 taken = []
+                deadline = time.monotonic() + DRAIN_BUDGET_S
                 for sub, callback in self._subs:
-                    while True:
-                        msg = sub.handle.take_message(sub.msg_type, sub.raw)
-                        if msg is None:
-                            break
-                        taken.append((callback, msg[0]))
-                        if not self._drain:
-                            break
+                    msgs = _take_queued(sub, DRAIN_MAX if self._drain else 1, deadline)
+                    taken.extend((callback, msg) for msg in msgs)
                     if taken and not self._drain:
                         break
         except Exception:  # implementation mismatch or shutdown: the executor from now on
@@ -73,24 +75,32 @@ class SubscriptionWaiter:
         return bool(taken)
 
 
+def _take_queued(subscription, max_count: int, deadline: float,
+                 out: Optional[List[Any]] = None) -> List[Any]:
+    """The queued messages of a subscription, oldest first, appended to ``out``: at most
+    ``max_count`` and none once the monotonic ``deadline`` has passed, so that a publisher
+    as fast as the take (a flood) cannot hold the caller, its timers and its services, for
+    good. The caller holds ``subscription.handle``."""
+    out = [] if out is None else out
+    while len(out) < max_count:
+        taken = subscription.handle.take_message(subscription.msg_type, subscription.raw)
+        if taken is None:
+            break
+        out.append(taken[0])
+        if time.monotonic() > deadline:
+            break
+    return out
+
+
 def take_all(subscription, max_count: int = 1000, budget_s: float = 0.002) -> List[Any]:
-    """Take the queued messages of a subscription now, oldest first: at most ``max_count``
-    and for at most ``budget_s`` of wall time, so that a publisher as fast as the take (a
-    flood) cannot hold the caller, its timers and its services, for good."""
+    """Take the queued messages of a subscription now (see :func:`_take_queued`): at most
+    ``max_count``, for at most ``budget_s`` of wall time."""
     out: List[Any] = []
-    deadline = time.monotonic() + budget_s
     try:
-        while len(out) < max_count:
-            with subscription.handle:
-                taken = subscription.handle.take_message(subscription.msg_type,
-                                                         subscription.raw)
-            if taken is None:
-                return out
-            out.append(taken[0])
-            if time.monotonic() > deadline:
-                return out
+        with subscription.handle:
+            _take_queued(subscription, max_count, time.monotonic() + budget_s, out)
     except Exception:  # destroyed or unsupported: the executor delivers them instead
-        return out
+        pass
     return out
 
 
