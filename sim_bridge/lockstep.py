@@ -161,6 +161,10 @@ class AnswerMatcher:
         apply (its content is checked next), False if ignored (recorded in the ledger)."""
         ignore = self._ledger.ignore
         known = stamp in self._stamp_set
+        # Real-time mode: the newest answer applies, whatever state it answers; lockstep:
+        # only the answer to the latest state.
+        current = (stamp > self._applied_ns if self._realtime
+                   else stamp == self.pub_stamp_ns)
         if source != self.source:
             if not known:
                 ignore('unknown_stamp', f'stamp {stamp * 1e-9:.6f} s was never published '
@@ -169,8 +173,6 @@ class AnswerMatcher:
             if self.source is not None and not self.source_gone(now):
                 ignore('unknown_source', f'source {source!r} while {self.source!r} is active')
                 return False
-            current = (stamp > self._applied_ns if self._realtime
-                       else stamp == self.pub_stamp_ns)
             if self.source is not None and not current:
                 # A source takes over only with an answer to the latest state: one that
                 # answers old states (a replay, a stuck second controller) never captures the
@@ -190,16 +192,12 @@ class AnswerMatcher:
         if stamp > self._newest_answer_ns:
             self._newest_answer_ns = stamp
             self.alive += 1
-        if self._realtime:
-            # Real-time mode: the newest answer applies, whatever state it answers.
-            if stamp <= self._applied_ns:
-                ignore('stale', f'answer to {stamp * 1e-9:.6f} s after a newer one')
-                return False
-        elif stamp != self.pub_stamp_ns:
-            ignore('stale', f'answer to {stamp * 1e-9:.6f} s, the latest state is '
+        if not current:
+            ignore('stale', f'answer to {stamp * 1e-9:.6f} s after a newer one' if self._realtime
+                   else f'answer to {stamp * 1e-9:.6f} s, the latest state is '
                    f'{(self.pub_stamp_ns or 0) * 1e-9:.6f} s')
             return False
-        elif self.answered:
+        if not self._realtime and self.answered:
             ignore('duplicate', f'second answer to {stamp * 1e-9:.6f} s')
             return False
         self.answered = True

@@ -19,10 +19,12 @@ from impact_qp.bag.errors import BagError
 
 
 def _size(n_bytes: int) -> str:
-    value = float(n_bytes)
-    for unit in ('B', 'KiB', 'MiB', 'GiB'):
-        if value < 1024.0 or unit == 'GiB':
-            return f'{value:.1f} {unit}' if unit != 'B' else f'{int(value)} B'
+    if n_bytes < 1024:
+        return f'{n_bytes} B'
+    value = n_bytes / 1024.0
+    for unit in ('KiB', 'MiB'):
+        if value < 1024.0:
+            return f'{value:.1f} {unit}'
         value /= 1024.0
     return f'{value:.1f} GiB'
 

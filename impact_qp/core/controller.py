@@ -253,20 +253,22 @@ class ImpactController:
         move from the same previous command. Returns False (no window) when neither torque is
         known. A departure from the paper, which starts from rest with no torque history.
         """
-        start = None
-        for cand in (effort, self.last_tau):
-            if cand is None:
-                continue
-            cand = np.asarray(cand, dtype=float).reshape(-1)
-            if cand.shape == (self.n,) and np.all(np.isfinite(cand)):
-                start = cand
-                break
+        start = self._usable_torque(effort)
+        if start is None:
+            start = self._usable_torque(self.last_tau)
         if start is None:
             self._ramp = None
             return False
         lim = self.model.limits.tau_max
         self._ramp = {'prev': np.clip(start, -lim, lim), 't0': None}
         return True
+
+    def _usable_torque(self, tau) -> Optional[np.ndarray]:
+        """``tau`` as a flat array if it is one finite torque per joint, else None."""
+        if tau is None:
+            return None
+        tau = np.asarray(tau, dtype=float).reshape(-1)
+        return tau if tau.shape == (self.n,) and np.all(np.isfinite(tau)) else None
 
     @property
     def bumpless_active(self) -> bool:
@@ -577,11 +579,7 @@ class ImpactController:
         """
         lim = self.model.limits.tau_max
         st = st if st is not None else self.last_good_state
-        start = previous if previous is not None else self.last_tau
-        if start is not None:
-            start = np.asarray(start, dtype=float).reshape(-1)
-            if start.shape != (self.n,) or not np.all(np.isfinite(start)):
-                start = None
+        start = self._usable_torque(previous if previous is not None else self.last_tau)
         if st is None:
             tau = np.zeros(self.n) if start is None else start.copy()
         else:

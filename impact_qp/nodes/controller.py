@@ -162,7 +162,8 @@ class ControllerNode(Node):
         self._forward_wall = -math.inf            # last state not older than the answered one
         self._wrench_seen = False
         # Bumpless: pending after a start, a reset or a new time base (the core narrows its
-        # torque bounds around the measured effort from the next step); the previous command.
+        # torque bounds around the measured effort from the next step); the last command
+        # published (finite, unlike the core's last step output may be).
         self._ramp_pending = True
         self._prev_cmd: Optional[np.ndarray] = None
         self.counters: Dict[str, int] = {
