@@ -49,6 +49,18 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument('--out', required=True, help='output directory')
     p.add_argument('--duration', type=float, default=3.0, help='simulated time [s]')
     p.add_argument('--robot', help='example-robot-data name or URDF path (default: ur5)')
+    p.add_argument('--contact-frame', help='frame carrying the contact point (default: the '
+                   'registry default; required for a URDF path)')
+    p.add_argument('--contact-offset', type=float, nargs=3, metavar=('X', 'Y', 'Z'),
+                   help='contact point in the contact frame [m]')
+    p.add_argument('--tool-axis', type=float, nargs=3, metavar=('X', 'Y', 'Z'),
+                   help='direction the tool faces, in the contact frame (default 0 0 1)')
+    p.add_argument('--gravity', type=float, nargs=3, metavar=('X', 'Y', 'Z'),
+                   help='gravity in the world = the URDF root link [m/s^2] (default 0 0 -9.81)')
+    p.add_argument('--torque-limit', type=float, nargs='+', metavar='NM',
+                   help='torque limits per joint [Nm] (needed where the URDF has none)')
+    p.add_argument('--q0', type=float, nargs='+', metavar='RAD',
+                   help='start configuration [rad], model joint order')
     p.add_argument('--control-rate', type=float, help='control rate [Hz] (default 200)')
     p.add_argument('--physics-rate', type=float, help='physics rate [Hz] (default 1000)')
     p.add_argument('--params-file', help='ROS 2 parameter YAML keyed by node name '
@@ -70,7 +82,18 @@ def _param_options(args) -> dict:
     return dict(params_file=args.params_file, controller=parse_overrides(args.param),
                 bridge=parse_overrides(args.bridge_param), duration=args.duration,
                 robot=args.robot, control_rate=args.control_rate,
-                physics_rate=args.physics_rate, allow_unknown=args.allow_unknown)
+                physics_rate=args.physics_rate, allow_unknown=args.allow_unknown,
+                robot_description=_robot_description(args), q0=args.q0)
+
+
+def _robot_description(args) -> dict:
+    """The robot description options that were given, by parameter name (both nodes)."""
+    out = {}
+    for name in ('contact_frame', 'contact_offset', 'tool_axis', 'gravity', 'torque_limit'):
+        value = getattr(args, name, None)
+        if value is not None:
+            out[name] = value
+    return out
 
 
 def cmd_experiment(args) -> int:

@@ -123,8 +123,13 @@ def build_parameters(scenario: str, mode: str, *, params_file: Optional[str] = N
                      wall_distance: Optional[float] = None, duration: float = 3.0,
                      robot: Optional[str] = None, control_rate: Optional[float] = None,
                      physics_rate: Optional[float] = None,
-                     allow_unknown: bool = False) -> Dict[str, Dict[str, Any]]:
+                     allow_unknown: bool = False,
+                     robot_description: Optional[Dict[str, Any]] = None,
+                     q0: Optional[List[float]] = None) -> Dict[str, Dict[str, Any]]:
     """Merged parameters per node: scenario file < user file < options < overrides.
+
+    ``robot_description``: values of :data:`SHARED_PARAMETERS` (the experiment's
+    ``--contact-frame``, ``--tool-axis``, ...) given to both nodes; ``q0`` is the bridge's.
 
     An unknown node key or parameter name (see :func:`unknown_names`) raises
     ConfigurationError listing each with the nearest valid name, unless ``allow_unknown``
@@ -152,6 +157,15 @@ def build_parameters(scenario: str, mode: str, *, params_file: Optional[str] = N
     ctl['formulation'] = mode
     if robot:
         ctl['robot'] = brg['robot'] = robot
+    for name, value in (robot_description or {}).items():
+        if name not in SHARED_PARAMETERS:
+            raise ConfigurationError(f'{name} is not a robot description parameter; those '
+                                     f'are {", ".join(SHARED_PARAMETERS)}')
+        ctl[name] = brg[name] = value
+        ctl_user.add(name)
+        brg_user.add(name)
+    if q0 is not None:
+        brg['q0'] = [float(v) for v in q0]
     if control_rate:
         ctl['control_rate_hz'] = brg['control_rate_hz'] = float(control_rate)
     if physics_rate:
@@ -178,7 +192,8 @@ def build_parameters(scenario: str, mode: str, *, params_file: Optional[str] = N
 
 # What describes the robot and its contact, read by both nodes: given for one node (params
 # file, -p or -b), it reaches the other.
-SHARED_PARAMETERS = ('robot', 'contact_frame', 'contact_offset', 'control_rate_hz')
+SHARED_PARAMETERS = ('robot', 'contact_frame', 'contact_offset', 'tool_axis', 'gravity',
+                     'torque_limit', 'control_rate_hz')
 
 
 def _share_robot_description(ctl: Dict[str, Any], brg: Dict[str, Any], ctl_user: set,

@@ -143,7 +143,7 @@ def summarize(out_dir: Path, params: Dict[str, Dict[str, Any]], scenario: str, m
     ctl_report = _read_json(out_dir / 'controller_report.json', 'controller')
     cfg = controller_config(params[CONTROLLER])
     model = RobotModel.from_name(cfg.robot, cfg.contact_frame or None,
-                                 cfg.contact_offset or None)
+                                 cfg.contact_offset or None, cfg.tool_axis, cfg.gravity)
     from impact_qp.core.controller import ImpactController
     ctl = ImpactController(cfg, model)   # applies the limit overrides to `model`
     n = unit_normal(cfg.wall_normal)

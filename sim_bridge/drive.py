@@ -121,8 +121,8 @@ class Drive:
         if self._params['safe_mode'] == 'zero':
             return np.zeros(self.dof)
         damping = self._params['safe_damping_time_s']
-        gravity = self.world.config.gravity
-        return lambda q, dq: self.world.safe_torque(q, dq, damping, gravity)
+        # g(q) is zero in a world without gravity: compensation needs no switch.
+        return lambda q, dq: self.world.safe_torque(q, dq, damping)
 
     def hold_torque(self) -> np.ndarray:
         """The safe torque at the current state (model order): what the drive holds with."""

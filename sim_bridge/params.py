@@ -33,6 +33,9 @@ BRIDGE_PARAMS: Tuple[ParamSpec, ...] = (
        live=False),
     _p('contact_offset', 'double_array', [], 'contact point in contact_frame [m]; empty = '
        'robot default', live=False, constraints='3 values or empty'),
+    _p('tool_axis', 'double_array', [0.0, 0.0, 1.0], 'direction the tool faces, in '
+       'contact_frame (normalised): the tip shape lies behind the contact point along it',
+       live=False, length=3, constraints='nonzero'),
     _p('q0', 'double_array', [], 'start configuration [rad], model joint order; empty = robot '
        'default', live=False, constraints='one value per joint or empty'),
     _p('tip', 'string', 'sphere', 'tip shape: sphere | palm', live=False, choices=TIP_SHAPES),
@@ -61,9 +64,10 @@ BRIDGE_PARAMS: Tuple[ParamSpec, ...] = (
        low=1, high=10000),
     _p('physics_rate_hz', 'double', 1000.0, 'physics steps per second', live=False, low=10.0,
        high=100000.0, constraints='integer multiple of control_rate_hz'),
-    _p('gravity', 'bool', True, 'gravity on (-9.81 m/s^2 along world z)', live=False),
+    _p('gravity', 'double_array', [0.0, 0.0, -9.81], 'gravity in the world frame (the URDF '
+       'root link) [m/s^2]', live=False, length=3),
     _p('gui', 'bool', False, 'open the pybullet GUI (needs a display)', live=False),
-    _p('effort_limits', 'double_array', [], 'torque limits [Nm] in model joint order, each at '
+    _p('torque_limit', 'double_array', [], 'torque limits [Nm] in model joint order, each at '
        'most the URDF effort (any positive value where the URDF has none); empty = URDF '
        'effort', live=False,
        constraints='one positive value per joint, at most the URDF effort, or empty'),
@@ -147,6 +151,7 @@ def world_config(values: Mapping[str, Any]) -> WorldConfig:
     return WorldConfig(
         robot=values['robot'], contact_frame=values['contact_frame'] or None,
         contact_offset=list(values['contact_offset']) or None,
+        tool_axis=list(values['tool_axis']),
         q0=list(values['q0']) or None, tip=values['tip'], tip_radius=values['tip_radius'],
         tip_mass=values['tip_mass'], wall_normal=list(values['wall_normal']),
         wall_distance=None if wd < 0 else wd,
@@ -157,8 +162,8 @@ def world_config(values: Mapping[str, Any]) -> WorldConfig:
         restitution_velocity_threshold=values['restitution_velocity_threshold'],
         contact_processing_threshold=values['contact_processing_threshold'],
         solver_iterations=values['solver_iterations'],
-        physics_rate_hz=values['physics_rate_hz'], gravity=values['gravity'],
-        gui=values['gui'], effort_limits=list(values['effort_limits']) or None,
+        physics_rate_hz=values['physics_rate_hz'], gravity=list(values['gravity']),
+        gui=values['gui'], torque_limit=list(values['torque_limit']) or None,
         max_command_ratio=values['max_command_ratio'],
         impact_duration=values['impact_duration'],
         impact_window_steps=values['impact_window_steps'],

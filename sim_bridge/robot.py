@@ -1,24 +1,29 @@
 # SPDX-License-Identifier: BSD-3-Clause
 """The simulated arm: its URDF with the contact tip appended, loaded into pybullet.
 
-The tip link hangs off ``contact_frame`` by a fixed joint, axes of that frame, placed so that
-the front point of its shape along the frame's z axis *is* the contact point
-(``contact_offset``): a sphere of ``tip_radius``, or a thin palm box whose front face holds the
-point. :func:`load_arm` loads the result and reads the joint table and limits back from
-pybullet (the joint order of the whole bridge).
+The tip link hangs off ``contact_frame`` by a fixed joint, its z axis along ``tool_axis`` (the
+direction the tool faces, in that frame), placed so that the front point of its shape along
+that axis *is* the contact point (``contact_offset``): a sphere of ``tip_radius``, or a thin
+palm box whose front face holds the point. Links without an ``<inertial>`` get an explicit zero
+mass (pybullet would give them 1 kg). :func:`load_arm` loads the result and reads the joint
+table and limits back from pybullet (the joint order of the whole bridge).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
+import re
 import tempfile
 import xml.etree.ElementTree as ET
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
+import pinocchio as pin
 
 from impact_qp.core.errors import ConfigurationError
+from impact_qp.core.robot_model import limit_with_override, require_limit
 from impact_qp.core.robots import RobotSpec, prepared_urdf_text
 
 TIP_LINK = 'impact_qp_tip'
@@ -26,13 +31,55 @@ TIP_JOINT = 'impact_qp_tip_joint'
 TIP_SHAPES = ('sphere', 'palm')
 
 
+def _rpy_z_to(axis: Sequence[float]) -> Tuple[float, float, float]:
+    """URDF ``rpy`` of the smallest rotation taking +z to the unit vector ``axis``."""
+    a = np.asarray(axis, dtype=float)
+    a = a / np.linalg.norm(a)
+    z = np.array([0.0, 0.0, 1.0])
+    c = float(z @ a)
+    if c > 1.0 - 1e-12:
+        return (0.0, 0.0, 0.0)
+    if c < -1.0 + 1e-12:
+        return (math.pi, 0.0, 0.0)
+    k = np.cross(z, a)
+    k = k / np.linalg.norm(k)
+    rot = pin.AngleAxis(math.acos(max(-1.0, min(1.0, c))), k).matrix()
+    return tuple(float(v) for v in pin.rpy.matrixToRpy(rot))
+
+
+_MASSLESS = ('<inertial><mass value="0"/><origin xyz="0 0 0" rpy="0 0 0"/>'
+             '<inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/></inertial>')
+
+
+def _massless_where_no_inertial(urdf_text: str, root: ET.Element) -> str:
+    """Give every link without an ``<inertial>`` an explicit zero mass.
+
+    URDF says a link without one has no mass, and Pinocchio reads it so; pybullet gives it
+    1 kg and a unit inertia (with a warning on stderr only), so the simulated arm would carry
+    a kilogram the controller's model does not have.
+    """
+    for link in root.findall('link'):
+        if link.find('inertial') is not None:
+            continue
+        name = re.escape(link.get('name', ''))
+        urdf_text, count = re.subn(rf'<link\s+name\s*=\s*["\']{name}["\']\s*/>',
+                                   f'<link name="{link.get("name")}">{_MASSLESS}</link>',
+                                   urdf_text, count=1)
+        if not count:
+            urdf_text = re.sub(rf'(<link\s+name\s*=\s*["\']{name}["\'][^>]*>)',
+                               rf'\g<1>{_MASSLESS}', urdf_text, count=1)
+    return urdf_text
+
+
 def tip_urdf_text(urdf_text: str, contact_frame: str, contact_offset: Sequence[float],
                   tip: str, tip_radius: float, tip_mass: float,
-                  palm_size: Sequence[float]) -> Tuple[str, float]:
+                  palm_size: Sequence[float],
+                  tool_axis: Sequence[float] = (0.0, 0.0, 1.0)) -> Tuple[str, float]:
     """URDF text with the tip link and its fixed joint appended.
 
-    The tip link's frame is the centre of the tip shape, axes of ``contact_frame``; the contact
-    point is at ``(0, 0, front)`` in it. Returns the text and ``front`` [m].
+    The tip link's frame is the centre of the tip shape, its z axis along ``tool_axis`` (in
+    ``contact_frame``); the contact point is at ``(0, 0, front)`` in it. Returns the text and
+    ``front`` [m].
 
     Raises:
         ConfigurationError: the contact frame is neither a link nor a joint of the URDF.
@@ -55,7 +102,8 @@ def tip_urdf_text(urdf_text: str, contact_frame: str, contact_offset: Sequence[f
         raise ConfigurationError(
             f'contact frame {contact_frame!r} is neither a link nor a joint of the URDF; links: '
             f'{", ".join(sorted(n for n in links if n))}')
-    ox, oy, oz = (float(v) for v in contact_offset)
+    axis = np.asarray(tool_axis, dtype=float)
+    axis = axis / np.linalg.norm(axis)
     if tip == 'sphere':
         front = float(tip_radius)
         geometry = f'<sphere radius="{tip_radius!r}"/>'
@@ -68,6 +116,8 @@ def tip_urdf_text(urdf_text: str, contact_frame: str, contact_offset: Sequence[f
         ixx = tip_mass * (sy ** 2 + sz ** 2) / 12.0
         iyy = tip_mass * (sx ** 2 + sz ** 2) / 12.0
         izz = tip_mass * (sx ** 2 + sy ** 2) / 12.0
+    cx, cy, cz = (float(v) for v in np.asarray(contact_offset, dtype=float) - front * axis)
+    roll, pitch, yaw = _rpy_z_to(axis)
     extra = f"""
   <link name="{TIP_LINK}">
     <inertial>
@@ -81,9 +131,10 @@ def tip_urdf_text(urdf_text: str, contact_frame: str, contact_offset: Sequence[f
   <joint name="{TIP_JOINT}" type="fixed">
     <parent link="{parent}"/>
     <child link="{TIP_LINK}"/>
-    <origin xyz="{ox!r} {oy!r} {oz - front!r}" rpy="0 0 0"/>
+    <origin xyz="{cx!r} {cy!r} {cz!r}" rpy="{roll!r} {pitch!r} {yaw!r}"/>
   </joint>
 """
+    urdf_text = _massless_where_no_inertial(urdf_text, root)
     end = urdf_text.rfind('</robot>')
     if end < 0:
         raise ConfigurationError('prepared URDF has no closing </robot> tag')
@@ -131,7 +182,8 @@ def load_arm(bullet, client: int, spec: RobotSpec, tip: str, tip_radius: float,
     """
     p, cid = bullet, client
     text, front = tip_urdf_text(prepared_urdf_text(spec), spec.contact_frame,
-                                spec.contact_offset, tip, tip_radius, tip_mass, palm_size)
+                                spec.contact_offset, tip, tip_radius, tip_mass, palm_size,
+                                spec.tool_axis)
     tmpdir = tempfile.mkdtemp(prefix='sim_bridge_')
     path = os.path.join(tmpdir, f'{spec.name}_with_tip.urdf')
     try:
@@ -182,27 +234,15 @@ def load_arm(bullet, client: int, spec: RobotSpec, tip: str, tip_radius: float,
 
 def effort_limits(override: Optional[Sequence[float]], urdf_effort: np.ndarray,
                   names: Sequence[str]) -> np.ndarray:
-    """The torque limits [Nm]: the URDF's (infinite where it has none), or ``override``.
+    """The torque limits [Nm]: the URDF's, or ``override`` (parameter ``torque_limit``), read
+    as the controller reads them (:func:`impact_qp.core.robot_model.limit_with_override`).
 
     Raises:
-        ConfigurationError: the override has the wrong length, a value <= 0, or a value above
-            the URDF effort of its joint (an override may only tighten the limits).
+        ConfigurationError: the override has the wrong length, a value <= 0 or a value above
+            the URDF effort of its joint (an override may only tighten the limits), or a joint
+            has no limit at all (URDF effort 0 or missing, and no override).
 
     """
-    if override is None:
-        return np.where(urdf_effort > 0, urdf_effort, np.inf)  # no effort attribute: none
-    dof = len(names)
-    lim = np.asarray(override, dtype=float).reshape(-1)
-    if lim.shape != (dof,) or not np.all(lim > 0):
-        raise ConfigurationError(f'effort_limits needs {dof} positive values '
-                                 f'({", ".join(names)}), got {list(lim)}')
-    # Only tighter than the robot's: the URDF effort caps an override (where the URDF has one;
-    # a joint without an effort attribute accepts any positive value).
-    looser = (urdf_effort > 0) & (lim > urdf_effort)
-    if looser.any():
-        i = int(np.argmax(looser))
-        raise ConfigurationError(
-            f'effort_limits[{i}] ({names[i]}) = {lim[i]:g} Nm is above the URDF limit '
-            f"{urdf_effort[i]:g} Nm: an override may only tighten the robot's limits; "
-            f'URDF effort: [{", ".join(f"{v:g}" for v in urdf_effort)}]')
-    return lim
+    limits = limit_with_override('torque_limit', urdf_effort, override, names)
+    require_limit('torque_limit', limits, names)
+    return limits

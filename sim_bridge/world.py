@@ -35,7 +35,7 @@ from typing import Callable, Deque, Dict, List, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from impact_qp.core.errors import ConfigurationError, InputError
-from impact_qp.core.robots import RobotSpec, resolve_robot
+from impact_qp.core.robots import RobotSpec, mount_warning, resolve_robot
 from sim_bridge.contact import CONTACT_FORCE_EPS, ContactSensor, cross3
 from sim_bridge.impacts import ImpactEvent, ImpactTracker, json_safe
 from sim_bridge.robot import (TIP_JOINT, TIP_LINK, TIP_SHAPES, effort_limits, load_arm,
@@ -102,6 +102,10 @@ def _rotation_x_to(n: np.ndarray) -> Tuple[float, float, float, float]:
     return (axis[0] * h, axis[1] * h, axis[2] * h, math.cos(angle / 2.0))
 
 
+# The start-up check: a tool axis further than this from the direction into the wall is named.
+TOOL_FACING_WARN_DEG = 30.0
+
+
 class SimWorld:
     """A torque-controlled arm with a contact tip in front of a static wall (pybullet).
 
@@ -116,7 +120,8 @@ class SimWorld:
         self.config = config = dataclasses.replace(config or WorldConfig())
         config.validate()
         self.spec: RobotSpec = resolve_robot(config.robot, config.contact_frame,
-                                             config.contact_offset)
+                                             config.contact_offset, config.tool_axis,
+                                             config.gravity_vector())
         self.n_vec = np.asarray(config.wall_normal, dtype=float)
         self.n_vec = self.n_vec / np.linalg.norm(self.n_vec)
         self.dt = 1.0 / float(config.physics_rate_hz)
@@ -140,8 +145,20 @@ class SimWorld:
         if self.protruding_links:
             self.warnings.append(
                 f'links {", ".join(self.protruding_links)} reach past the contact point along '
-                'the tool z axis at q0: they touch a wall in front of the tool before the tip '
-                '(increase contact_offset z or set wall_collision=tip)')
+                'the tool axis at q0: they touch a wall in front of the tool before the tip '
+                '(move contact_offset further along tool_axis, or set wall_collision=tip)')
+        facing = self.tool_facing_angle()
+        if facing > TOOL_FACING_WARN_DEG:
+            axis = self.tool_axis_world()
+            self.warnings.append(
+                f'the tool axis points {facing:.0f} deg away from the wall at q0 (along '
+                f'[{", ".join(f"{v:.2f}" for v in axis)}] in the world; the wall is at '
+                f'-wall_normal = [{", ".join(f"{-v:.2f}" for v in self.n_vec)}]): another part '
+                'of the arm may touch first; set tool_axis (in contact_frame), q0 or '
+                'wall_normal')
+        mount = mount_warning(self.spec)
+        if mount:
+            self.warnings.append(mount)
         self.reset()
 
     # ------------------------------------------------------------------ construction
@@ -156,7 +173,7 @@ class SimWorld:
         self.joint_names: List[str] = arm.joint_names
         self.dof = len(arm.joint_names)
         self.q_min, self.q_max, self.dq_max = arm.q_min, arm.q_max, arm.dq_max
-        self.effort_limits = effort_limits(cfg.effort_limits, arm.urdf_effort, self.joint_names)
+        self.effort_limits = effort_limits(cfg.torque_limit, arm.urdf_effort, self.joint_names)
         q0 = self.spec.q0 if cfg.q0 is None else cfg.q0
         self.q0 = np.zeros(self.dof) if q0 is None else self._vector(q0, 'q0')
         # Physics engine (docs/sim_bridge.md, "pybullet set-up and calibration").
@@ -165,7 +182,7 @@ class SimWorld:
             restitutionVelocityThreshold=float(cfg.restitution_velocity_threshold),
             contactERP=0.0, contactSlop=0.0, deterministicOverlappingPairs=1,
             physicsClientId=cid)
-        p.setGravity(0.0, 0.0, -9.81 if cfg.gravity else 0.0, physicsClientId=cid)
+        p.setGravity(*self.spec.gravity, physicsClientId=cid)
         # Wall: static box whose face (local +x side) has the outward normal n.
         half = [0.05, cfg.wall_size / 2.0, cfg.wall_size / 2.0]
         shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=cid)
@@ -410,6 +427,17 @@ class SimWorld:
                                         physicsClientId=self._cid)[4:6]
         R = np.array(self._p.getMatrixFromQuaternion(orn)).reshape(3, 3)
         return np.array(pos) + self._front * R[:, 2]
+
+    def tool_axis_world(self) -> np.ndarray:
+        """The tool axis (the tip's z axis) in the world, current state."""
+        orn = self._p.getLinkState(self.robot, self._tip_link, computeForwardKinematics=1,
+                                   physicsClientId=self._cid)[5]
+        return np.array(self._p.getMatrixFromQuaternion(orn)).reshape(3, 3)[:, 2]
+
+    def tool_facing_angle(self) -> float:
+        """Angle between the tool axis and the direction into the wall (−n) [deg]."""
+        c = float(np.clip(-self.n_vec @ self.tool_axis_world(), -1.0, 1.0))
+        return math.degrees(math.acos(c))
 
     def contact_point_velocity(self) -> np.ndarray:
         """Linear velocity of the contact point in the world, current state [m/s]."""

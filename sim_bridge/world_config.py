@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Optional, Sequence, Tuple
+from typing import Optional, Sequence, Tuple, Union
 
 import numpy as np
 
 from impact_qp.core.errors import ConfigurationError
+from impact_qp.core.robots import DEFAULT_GRAVITY
 from sim_bridge.robot import TIP_SHAPES
 
 WALL_COLLISION_MODES = ('all', 'tip')
@@ -27,6 +28,8 @@ class WorldConfig:
         robot: example-robot-data name ('ur5', 'panda', ...) or a URDF path.
         contact_frame: frame carrying the contact point (None: the robot spec's).
         contact_offset: contact point in ``contact_frame`` [m] (None: the spec's).
+        tool_axis: direction the tool faces in ``contact_frame`` (None: +z); the tip's shape
+            lies behind the contact point along it.
         q0: start configuration [rad] in model joint order (None: the spec's q0).
         tip: 'sphere' (default) or 'palm' (thin flat box whose front face holds the contact
             point).
@@ -49,9 +52,11 @@ class WorldConfig:
         contact_processing_threshold: Bullet solves contacts whose gap is below this [m].
         solver_iterations: sequential-impulse iterations per physics step.
         physics_rate_hz: physics steps per second (fixed step 1/rate).
-        gravity: gravity on (-9.81 m/s² along world z) or off.
+        gravity: gravity in the world (the URDF's root link) [m/s²]; True is the default
+            (0, 0, -9.81) and False is none.
         gui: open the pybullet GUI (needs a display).
-        effort_limits: torque limits [Nm] (None: the URDF's effort attributes).
+        torque_limit: torque limits [Nm] (None: the URDF's effort attributes; required where
+            the URDF has none).
         max_command_ratio: a command above this multiple of the effort limit is absurd (the ROS
             node rejects it; the world only clips).
         impact_duration: δt of the paper [s]: ``average_force_N = impulse_Ns / impact_duration``.
@@ -65,6 +70,7 @@ class WorldConfig:
     robot: str = 'ur5'
     contact_frame: Optional[str] = None
     contact_offset: Optional[Sequence[float]] = None
+    tool_axis: Optional[Sequence[float]] = None
     q0: Optional[Sequence[float]] = None
     tip: str = 'sphere'
     tip_radius: float = 0.01
@@ -83,13 +89,24 @@ class WorldConfig:
     contact_processing_threshold: float = 1e-6
     solver_iterations: int = 50
     physics_rate_hz: float = 1000.0
-    gravity: bool = True
+    gravity: Union[bool, Sequence[float]] = DEFAULT_GRAVITY
     gui: bool = False
-    effort_limits: Optional[Sequence[float]] = None
+    torque_limit: Optional[Sequence[float]] = None
     max_command_ratio: float = 10.0
     impact_duration: float = 0.005
     impact_window_steps: int = 1
     link_mass_scale: float = 1.0
+
+    def gravity_vector(self) -> Tuple[float, float, float]:
+        """``gravity`` as a 3-vector [m/s²]."""
+        if self.gravity is True:
+            return DEFAULT_GRAVITY
+        if self.gravity is False:
+            return (0.0, 0.0, 0.0)
+        g = tuple(float(v) for v in self.gravity)
+        if len(g) != 3 or not all(math.isfinite(v) for v in g):
+            raise ConfigurationError(f'gravity must be 3 finite numbers, got {list(g)}')
+        return g
 
     def validate(self) -> None:
         """Raise :class:`ConfigurationError` naming the first invalid field."""
@@ -108,6 +125,12 @@ class WorldConfig:
                                      f'got {self.wall_collision!r}')
         if len(self.palm_size) != 3 or min(self.palm_size) <= 0:
             raise ConfigurationError(f'palm_size needs 3 positive values, got {self.palm_size}')
+        self.gravity_vector()
+        if self.tool_axis is not None:
+            axis = np.asarray(self.tool_axis, dtype=float).reshape(-1)
+            if axis.shape != (3,) or not np.all(np.isfinite(axis)) or np.linalg.norm(axis) < 1e-9:
+                raise ConfigurationError(
+                    f'tool_axis must be a finite nonzero 3-vector, got {list(self.tool_axis)}')
         n = np.asarray(self.wall_normal, dtype=float).reshape(-1)
         if n.shape != (3,) or not np.all(np.isfinite(n)) or np.linalg.norm(n) < 1e-9:
             raise ConfigurationError(

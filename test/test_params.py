@@ -289,9 +289,9 @@ def test_task_lists_are_bounded_unique_and_known(controller, value, text):
 
 def test_bridge_effort_limits_capped_at_the_urdf():
     from sim_bridge.world import SimWorld, WorldConfig
-    with pytest.raises(ConfigurationError, match=r'effort_limits\[0\].*URDF limit 150 Nm'):
-        SimWorld(WorldConfig(effort_limits=[1e3] * 6))
-    world = SimWorld(WorldConfig(effort_limits=[100.0, 100.0, 100.0, 20.0, 20.0, 20.0]))
+    with pytest.raises(ConfigurationError, match=r'torque_limit\[0\].*URDF limit 150 Nm'):
+        SimWorld(WorldConfig(torque_limit=[1e3] * 6))
+    world = SimWorld(WorldConfig(torque_limit=[100.0, 100.0, 100.0, 20.0, 20.0, 20.0]))
     try:
         assert world.effort_limits.tolist() == [100.0, 100.0, 100.0, 20.0, 20.0, 20.0]
     finally:
@@ -346,7 +346,7 @@ def test_every_parameter_readable_and_dump_load_round_trips(which, tmp_path):
                            'torque_limit:=[100.0, 100.0, 100.0, 20.0, 20.0, 20.0]', '-p',
                            'contact_offset:=[0.0, 0.0, 0.01]', '-p', 'solver_max_iter:=33'],
             'bridge': ['-p', 'restitution:=0.55', '-p', 'seed:=7', '-p',
-                       'effort_limits:=[100.0, 100.0, 100.0, 20.0, 20.0, 20.0]']}[which]
+                       'torque_limit:=[100.0, 100.0, 100.0, 20.0, 20.0, 20.0]']}[which]
     session = Session(node_class, args)
     node_name = session.node.get_name()
     try:
@@ -364,7 +364,7 @@ def test_every_parameter_readable_and_dump_load_round_trips(which, tmp_path):
     assert not differ, f'dump -> load changed: {differ}'
     changed = {'controller': ('desired_force', 'contact_tasks', 'torque_limit',
                               'contact_offset', 'solver_max_iter'),
-               'bridge': ('restitution', 'seed', 'effort_limits')}[which]
+               'bridge': ('restitution', 'seed', 'torque_limit')}[which]
     defaults = {s.name: s.default for s in specs}
     assert all(again[n][1] != defaults[n] for n in changed), {n: again[n] for n in changed}
 

@@ -50,6 +50,11 @@ CONTROLLER_PARAMS: Tuple[ParamSpec, ...] = (
        "registry's default", live=False),
     _p('contact_offset', 'double_array', [], 'contact point in contact_frame [m] (3 values; '
        'empty = registry default)', live=False),
+    _p('tool_axis', 'double_array', [0.0, 0.0, 1.0], 'direction the tool faces, in '
+       'contact_frame (normalised); the start-up check warns when it does not face the wall',
+       live=False, length=3, constraints='nonzero'),
+    _p('gravity', 'double_array', [0.0, 0.0, -9.81], 'gravity in the world frame (the URDF '
+       'root link) [m/s^2]', live=False, length=3),
     _p('joints', 'string_array', [], 'joint order of published commands; empty = model order',
        live=False),
     _p('control_rate_hz', 'double', 200.0, 'control rate; Δt = 1/rate [Hz]', live=False,
@@ -225,9 +230,9 @@ def check_consistency(values: Mapping[str, Any]) -> None:
                                  f's_min < s_max, got {band}')
     if any(v <= 0 for v in values['impulsive_torque_max']):
         raise ConfigurationError('impulsive_torque_max values must be > 0 Nm')
-    normal = values['wall_normal']
-    if math.sqrt(sum(v * v for v in normal)) < 1e-6:
-        raise ConfigurationError('wall_normal must be a nonzero vector')
+    for name in ('wall_normal', 'tool_axis'):
+        if math.sqrt(sum(v * v for v in values[name])) < 1e-6:
+            raise ConfigurationError(f'{name} must be a nonzero vector')
     for name in ('torque_limit', 'velocity_limit'):
         if any(v <= 0 for v in values[name]):
             raise ConfigurationError(f'{name} values must be > 0')

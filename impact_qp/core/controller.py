@@ -28,7 +28,9 @@ from impact_qp.core.impact_model import unit_normal
 from impact_qp.core.layout import Layout
 from impact_qp.core.link_geometry import LinkGeometry
 from impact_qp.core.qp import ImpactParameters, ProxQPSolver, assemble_problem
-from impact_qp.core.robot_model import DynamicsState, JointLimits, RobotModel
+from impact_qp.core.robots import mount_warning
+from impact_qp.core.robot_model import (DynamicsState, JointLimits, RobotModel,
+                                        limit_with_override, require_limit)
 
 # The fallback torque moves from the previous command by at most this fraction of each joint's
 # torque limit per second (0.1 of the limit per 5 ms period at 200 Hz).
@@ -80,8 +82,11 @@ class ImpactController:
         self.config = config or ControllerConfig()
         cfg = self.config
         self.model = model or RobotModel.from_name(
-            cfg.robot, cfg.contact_frame or None, cfg.contact_offset or None)
+            cfg.robot, cfg.contact_frame or None, cfg.contact_offset or None, cfg.tool_axis,
+            cfg.gravity)
         self.n = self.model.n
+        # Start-up warnings for the node to log (a rotated base under default gravity).
+        self.warnings: List[str] = [w for w in (mount_warning(self.model.spec),) if w]
         self.layout = Layout(self.n, cfg.friction_generators)
         self.link_geometry = self._load_link_geometry() if cfg.link_clearance else None
         self._n_clearance = 1 + (len(self.link_geometry.bodies) if self.link_geometry else 0)
@@ -104,7 +109,8 @@ class ImpactController:
         self.reset(counters=True)
 
     # ----------------------------------------------------------------- configuration
-    READ_ONLY = frozenset({'robot', 'contact_frame', 'contact_offset', 'joints',
+    READ_ONLY = frozenset({'robot', 'contact_frame', 'contact_offset', 'tool_axis', 'gravity',
+                           'joints',
                            'control_rate_hz', 'friction_generators', 'link_clearance'})
 
     def check(self, **values) -> ControllerConfig:
@@ -157,45 +163,14 @@ class ImpactController:
         q_min or a higher q_max than the URDF's is rejected with the URDF value in the reason.
         Where the URDF has no limit (0, missing or infinite), any valid override is accepted.
         """
-        urdf, names, unit = self.urdf_limits(), self.model.joint_names, {
-            'torque_limit': 'Nm', 'velocity_limit': 'rad/s', 'position_limit_lower': 'rad',
-            'position_limit_upper': 'rad'}
+        urdf, names = self.urdf_limits(), self.model.joint_names
         out = {}
         for name, key in (('torque_limit', 'tau_max'), ('velocity_limit', 'dq_max'),
                           ('position_limit_lower', 'q_min'),
                           ('position_limit_upper', 'q_max')):
-            value, ref = getattr(cfg, name), urdf[name]
-            if not value:
-                out[key] = ref
-                continue
-            arr = np.asarray(value, dtype=float)
-            if arr.shape != (self.n,):
-                raise ConfigurationError(
-                    f'{name} needs {self.n} values ({", ".join(names)}) or none (= URDF), got '
-                    f'{arr.size}: {list(value)}')
-            if name == 'position_limit_lower':
-                known = np.isfinite(ref) & (np.abs(ref) < 1e300)
-                looser = known & (arr < ref)
-            elif name == 'position_limit_upper':
-                known = np.isfinite(ref) & (np.abs(ref) < 1e300)
-                looser = known & (arr > ref)
-            else:
-                known = np.isfinite(ref) & (ref > 0) & (ref < 1e300)
-                looser = known & (arr > ref)
-            if looser.any():
-                i = int(np.argmax(looser))
-                bound = 'below' if name == 'position_limit_lower' else 'above'
-                raise ConfigurationError(
-                    f'{name}[{i}] ({names[i]}) = {arr[i]:g} {unit[name]} is {bound} the URDF '
-                    f"limit {ref[i]:g} {unit[name]}: an override may only tighten the robot's "
-                    f'limits; URDF {name}: [{", ".join(f"{v:g}" for v in ref)}]')
-            out[key] = arr
+            out[key] = limit_with_override(name, urdf[name], getattr(cfg, name), names)
         for key, name in (('tau_max', 'torque_limit'), ('dq_max', 'velocity_limit')):
-            bad = [j for j, v in zip(names, out[key]) if not (0 < v < 1e300)]
-            if bad:
-                raise ConfigurationError(
-                    f'no {name.replace("_", " ")} in the URDF for joint(s) {", ".join(bad)}: '
-                    f'give {name} ({self.n} values, {unit[name]}, joints {", ".join(names)})')
+            require_limit(name, out[key], names)
         if np.any(out['q_min'] >= out['q_max']):
             i = int(np.argmax(out['q_min'] >= out['q_max']))
             raise ConfigurationError(
@@ -300,7 +275,8 @@ class ImpactController:
         from impact_qp.core.robots import prepared_urdf_text
         return LinkGeometry(model.model, prepared_urdf_text(model.spec),
                             exclude_joint=frame.parentJoint,
-                            exclude_ahead_of=(frame.placement, self.config.clearance_margin))
+                            exclude_ahead_of=(frame.placement, self.config.clearance_margin),
+                            tool_axis=model.spec.tool_axis)
 
     def _clearance_rows(self, st: DynamicsState, touching: bool):
         """Link-clearance rows (departure, see constraints.link_clearance_velocity_damper).

@@ -97,14 +97,17 @@ class LinkGeometry:
     """Collision points of every moving link, from the URDF the model was built from."""
 
     def __init__(self, model: pin.Model, urdf_text: str, exclude_joint: Optional[int] = None,
-                 exclude_ahead_of: Optional[Tuple[pin.SE3, float]] = None) -> None:
+                 exclude_ahead_of: Optional[Tuple[pin.SE3, float]] = None,
+                 tool_axis: Tuple[float, float, float] = (0.0, 0.0, 1.0)) -> None:
         """Build from the URDF's collision shapes.
 
         ``exclude_ahead_of`` = (placement of the contact frame in joint ``exclude_joint``,
         depth): points of that joint's shapes less than ``depth`` behind the contact point
-        along the contact frame's z axis belong to the tool that carries the contact point and
-        are left out (they lead by design).
+        along ``tool_axis`` (in the contact frame, the direction the tool faces) belong to the
+        tool that carries the contact point and are left out (they lead by design).
         """
+        axis = np.asarray(tool_axis, dtype=float)
+        axis = axis / np.linalg.norm(axis)
         try:
             geom = pin.buildGeomFromUrdfString(model, urdf_text, pin.GeometryType.COLLISION)
         except (RuntimeError, ValueError) as exc:
@@ -123,7 +126,7 @@ class LinkGeometry:
             if exclude_ahead_of is not None and obj.parentJoint == exclude_joint:
                 placement, depth = exclude_ahead_of
                 local = (placement.rotation.T @ (pts - placement.translation).T).T
-                keep = local[:, 2] + radius < -depth
+                keep = local @ axis + radius < -depth
             if keep.any():
                 entry[0].append(pts[keep])
                 entry[1].append(np.full(int(keep.sum()), radius))

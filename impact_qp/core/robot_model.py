@@ -48,6 +48,64 @@ class JointLimits:
                                    tau_lower=np.maximum(self.tau_min, c - half_width))
 
 
+LIMIT_UNITS = {'torque_limit': 'Nm', 'velocity_limit': 'rad/s', 'position_limit_lower': 'rad',
+               'position_limit_upper': 'rad'}
+
+
+def _known(ref: np.ndarray, name: str) -> np.ndarray:
+    """Where the URDF gives the limit ``name`` (0 or missing torque/velocity: none)."""
+    finite = np.isfinite(ref) & (np.abs(ref) < 1e300)
+    return finite if name.startswith('position') else finite & (ref > 0)
+
+
+def limit_with_override(name: str, urdf: np.ndarray, override: Optional[Sequence[float]],
+                        joints: Sequence[str]) -> np.ndarray:
+    """One limit vector: the URDF's, or ``override`` (the controller's and the simulator's
+    rule alike).
+
+    ``name`` is the parameter: torque_limit, velocity_limit, position_limit_lower or
+    position_limit_upper. An override may only tighten a limit the URDF gives; where the URDF
+    has none (0, missing or infinite) any value is accepted. Raises ConfigurationError naming
+    the parameter, the joint, the value and the URDF's limits.
+    """
+    ref = np.asarray(urdf, dtype=float)
+    if override is None or len(override) == 0:
+        return ref.copy()
+    arr = np.asarray(override, dtype=float).reshape(-1)
+    unit = LIMIT_UNITS[name]
+    if arr.shape != ref.shape:
+        raise ConfigurationError(
+            f'{name} needs {ref.size} values ({", ".join(joints)}) or none (= URDF), got '
+            f'{arr.size}: {list(override)}')
+    if not np.all(np.isfinite(arr)):
+        raise ConfigurationError(f'{name} must be finite, got {arr.tolist()}')
+    if not name.startswith('position') and np.any(arr <= 0):
+        raise ConfigurationError(f'{name} values must be > 0 {unit}, got {arr.tolist()}')
+    if name == 'position_limit_lower':
+        looser = _known(ref, name) & (arr < ref)
+    else:
+        looser = _known(ref, name) & (arr > ref)
+    if looser.any():
+        i = int(np.argmax(looser))
+        bound = 'below' if name == 'position_limit_lower' else 'above'
+        raise ConfigurationError(
+            f'{name}[{i}] ({joints[i]}) = {arr[i]:g} {unit} is {bound} the URDF '
+            f"limit {ref[i]:g} {unit}: an override may only tighten the robot's "
+            f'limits; URDF {name}: [{", ".join(f"{v:g}" for v in ref)}]')
+    return arr
+
+
+def require_limit(name: str, values: np.ndarray, joints: Sequence[str]) -> None:
+    """Raise ConfigurationError naming the joints without a usable ``name`` (torque_limit or
+    velocity_limit) and the parameter that gives it."""
+    bad = [j for j, v in zip(joints, values) if not (0 < v < 1e300)]
+    if bad:
+        raise ConfigurationError(
+            f'no {name.replace("_", " ")} in the URDF for joint(s) {", ".join(bad)}: '
+            f'give {name} ({len(joints)} values, {LIMIT_UNITS[name]}, joints '
+            f'{", ".join(joints)})')
+
+
 @dataclasses.dataclass
 class DynamicsState:
     """Terms evaluated at one (q, q̇); read-only for everything downstream.
@@ -106,6 +164,8 @@ class RobotModel:
             self.model = pin.buildModelFromXML(prepared_urdf_text(spec))
         except (RuntimeError, ValueError) as exc:
             raise ConfigurationError(f'cannot build a model from {spec.urdf_path}: {exc}') from exc
+        # The world is the URDF's root link; gravity in it is the spec's (default −z).
+        self.model.gravity = pin.Motion(np.array(spec.gravity, dtype=float), np.zeros(3))
         if self.model.nq != self.model.nv:
             raise ConfigurationError(f'{spec.urdf_path}: only revolute/prismatic arms are '
                                      f'supported (nq={self.model.nq}, nv={self.model.nv})')
@@ -149,9 +209,12 @@ class RobotModel:
 
     @classmethod
     def from_name(cls, robot: str = 'ur5', contact_frame: Optional[str] = None,
-                  contact_offset: Optional[Sequence[float]] = None, **limits) -> 'RobotModel':
-        """Build from an example-robot-data name or a URDF path."""
-        return cls(resolve_robot(robot, contact_frame, contact_offset), **limits)
+                  contact_offset: Optional[Sequence[float]] = None,
+                  tool_axis: Optional[Sequence[float]] = None,
+                  gravity: Optional[Sequence[float]] = None, **limits) -> 'RobotModel':
+        """Build from an example-robot-data name or a URDF path (see :func:`resolve_robot`)."""
+        return cls(resolve_robot(robot, contact_frame, contact_offset, tool_axis, gravity),
+                   **limits)
 
     def _override(self, name: str, value, default: np.ndarray) -> np.ndarray:
         if value is None or len(value) == 0:

@@ -114,6 +114,8 @@ class ControllerNode(Node):
         install_callbacks(self, CONTROLLER_PARAMS, lambda changes: self.core.check(**changes),
                           lambda changes: self.core.configure(**changes))
         self.unknown_parameters = warn_unknown(self)
+        for message in self.core.warnings:
+            self.get_logger().warning(message)
 
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         # Outputs keep a deep history so a recorder acknowledging late loses nothing.
