@@ -211,6 +211,20 @@ def _share_robot_description(ctl: Dict[str, Any], brg: Dict[str, Any], ctl_user:
                 f'({brg[name]!r}): both nodes must describe the same robot; give it once')
 
 
+class _NoAliasDumper(yaml.SafeDumper):
+    """rcl's parameter-file parser refuses YAML aliases, which PyYAML writes for a value that
+    two nodes share (the same list object): write each value out in full."""
+
+    def ignore_aliases(self, data) -> bool:
+        return True
+
+
+def params_file_text(params: Dict[str, Dict[str, Any]]) -> str:
+    """A ROS 2 parameter file (``node: ros__parameters: ...``) of parameters per node."""
+    return yaml.dump({name: {'ros__parameters': values} for name, values in params.items()},
+                     Dumper=_NoAliasDumper, sort_keys=False)
+
+
 class Processes:
     """Child processes in their own process groups, with logs, stopped on every exit path."""
 
@@ -359,9 +373,7 @@ def run_experiment(scenario: str, mode: str, out: str, *, record: bool = True,
     for stale in ('controller_report.json', 'bridge_report.json', 'summary.json'):
         (out_dir / stale).unlink(missing_ok=True)
     params_yaml = out_dir / 'params.yaml'
-    params_yaml.write_text(yaml.safe_dump(
-        {name: {'ros__parameters': values} for name, values in params.items()},
-        sort_keys=False))
+    params_yaml.write_text(params_file_text(params))
     bag_dir = out_dir / 'bag'
     if record and bag_dir.exists():
         import shutil

@@ -21,10 +21,9 @@ from pathlib import Path
 from typing import Any, Dict, List
 
 import numpy as np
-import yaml
 
 from impact_qp.experiment import (BRIDGE, CONTROLLER, ExperimentError, Processes,
-                                  build_parameters)
+                                  build_parameters, params_file_text)
 
 
 def rss_kib(pid: int) -> int:
@@ -56,8 +55,7 @@ def run_soak(out: str, sim_minutes: float = 30.0, episode_s: float = 3.0,
     params[BRIDGE]['report_path'] = str(out_dir / 'bridge_report.json')
     params[CONTROLLER]['report_path'] = str(out_dir / 'controller_report.json')
     params_yaml = out_dir / 'params.yaml'
-    params_yaml.write_text(yaml.safe_dump({k: {'ros__parameters': v} for k, v in params.items()},
-                                          sort_keys=False))
+    params_yaml.write_text(params_file_text(params))
     env = dict(os.environ)
     env['ROS_DOMAIN_ID'] = env.get('IMPACT_QP_SOAK_DOMAIN', str(100 - os.getpid() % 20))
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'

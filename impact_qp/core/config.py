@@ -152,8 +152,9 @@ CONTROLLER_PARAMS: Tuple[ParamSpec, ...] = (
        low=0.0, high=1.0),
     _p('w_posture', 'double', 0.01, 'weight of the joint posture/damping task', low=0.0,
        high=1e6),
-    _p('kp_posture', 'double', 0.0, 'posture stiffness (0 = pure damping) [1/s²]', low=0.0,
-       high=1e4),
+    _p('kp_posture', 'double', 4.0, 'posture stiffness towards the configuration held at the '
+       'phase start (0 = pure damping) [1/s²]; it holds the null space of a redundant arm, '
+       "whose elbow otherwise drifts into a joint limit (the Panda's)", low=0.0, high=1e4),
     _p('kd_posture', 'double', 2.0, 'joint damping of the posture task [1/s]', low=0.0,
        high=1e4),
     _p('reg_ddq', 'double', 1e-4, 'regularisation of q̈ in xᵀQx', low=0.0, high=1e3),

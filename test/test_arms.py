@@ -1,0 +1,42 @@
+# SPDX-License-Identifier: BSD-3-Clause
+"""Every registered arm reaches the wall safely and holds the force (direct loop, no DDS).
+
+The ROS path of the same runs is in docs/robots.md; here the same controller and world run in
+one process so that all four arms fit in a CI minute.
+"""
+
+import numpy as np
+import pytest
+
+from impact_qp.core.config import ControllerConfig, load_param_file
+from impact_qp.direct import run_direct
+from impact_qp.experiment import CONTROLLER, SCENARIOS, config_file
+
+DURATION_S = 3.0
+
+
+def _config(scenario, robot):
+    values = load_param_file(str(config_file(SCENARIOS[scenario])), CONTROLLER)
+    values.pop('use_sim_time', None)
+    values['robot'] = robot
+    return ControllerConfig(**values)
+
+
+@pytest.mark.parametrize('robot', ['ur3', 'ur5', 'ur10', 'panda'])
+@pytest.mark.parametrize('wall_distance', [0.08, 0.188])
+def test_each_arm_strikes_within_its_bounds_and_holds_the_force(robot, wall_distance):
+    cfg = _config('stabilization', robot)
+    run = run_direct(cfg, DURATION_S, world_options=dict(wall_distance=wall_distance))
+    assert run.impacts, f'{robot}: the tip never touched the wall'
+    first = run.impacts[0]
+    assert first['tip_impact'] and not first['other_links_in_contact'], first['links']
+    assert all(ev['tip_impact'] and not ev['other_links_in_contact'] for ev in run.impacts)
+    bound = np.array(cfg.impulsive_torque_max * (6 if robot != 'panda' else 7))[:len(
+        first['whole_arm_impulsive_torque_Nm'])]
+    worst = max(float(np.max(np.abs(ev['whole_arm_impulsive_torque_Nm']) / bound))
+                for ev in run.impacts)
+    assert worst <= 1.02, f'{robot}: whole-arm impulsive torque {worst:.4f} x the bound'
+    assert sum(s != 'ok' for s in run.status) == 0
+    last = run.normal_force[run.t >= run.t[-1] - 0.5]
+    assert abs(last.mean() - cfg.desired_force) <= 0.02 * cfg.desired_force, last.mean()
+    assert last.min() > 0.5 * cfg.desired_force       # contact kept
