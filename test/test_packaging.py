@@ -122,8 +122,11 @@ class _LaunchDescription:
 
 
 _STANDINS = {name: type(name, (_Kept,), {}) for name in (
-    'DeclareLaunchArgument', 'IfCondition', 'UnlessCondition', 'LaunchConfiguration',
-    'PythonExpression', 'Node')}
+    'DeclareLaunchArgument', 'IfCondition', 'UnlessCondition', 'PythonExpression', 'Node',
+    'OpaqueFunction')}
+# A launch configuration performs to its argument's text (the context here is the arguments).
+_STANDINS['LaunchConfiguration'] = type('LaunchConfiguration', (_Kept,), {
+    'perform': lambda self, context: context.get(self.args[0], '')})
 # console_scripts of setup.py: what `ros2 run`/`ros2 launch` start for each executable
 EXECUTABLE_MODULES = {'sim_bridge': 'sim_bridge.node', 'controller': 'impact_qp.nodes.controller',
                       'recorder': 'impact_qp.nodes.recorder'}
@@ -137,7 +140,8 @@ def _launch_description(monkeypatch):
         monkeypatch.setitem(sys.modules, name, mod)
     c = _STANDINS
     module('launch', LaunchDescription=_LaunchDescription)
-    module('launch.actions', DeclareLaunchArgument=c['DeclareLaunchArgument'])
+    module('launch.actions', DeclareLaunchArgument=c['DeclareLaunchArgument'],
+           OpaqueFunction=c['OpaqueFunction'])
     module('launch.conditions', IfCondition=c['IfCondition'],
            UnlessCondition=c['UnlessCondition'])
     module('launch.substitutions', LaunchConfiguration=c['LaunchConfiguration'],
@@ -163,7 +167,13 @@ def _resolve(value, args):
 def _started_nodes(description, args):
     """{node name: (executable, parameters)} of the Node actions these arguments start."""
     out = {}
+    entities = []
     for entity in description.entities:
+        if isinstance(entity, _STANDINS['OpaqueFunction']):
+            entities += entity.kwargs['function'](args)      # what launch does at run time
+        else:
+            entities.append(entity)
+    for entity in entities:
         if not isinstance(entity, _STANDINS['Node']):
             continue
         condition = entity.kwargs.get('condition')
@@ -209,6 +219,28 @@ def test_launch_with_a_recorder_makes_the_nodes_wait_for_it(monkeypatch):
         unknown = set(waits) - declared[name] - {'use_sim_time'}
         assert not unknown, f'{name} has no parameter(s) {unknown}'
     assert _overrides(with_bag['impact_qp_controller'][1])['use_sim_time'] is True
+
+
+def test_launch_gives_the_robot_description_once_for_both_nodes(monkeypatch):
+    description = _launch_description(monkeypatch)
+    declared = {e.args[0] for e in description.entities
+                if isinstance(e, _STANDINS['DeclareLaunchArgument'])}
+    given = {'robot': '/robots/lab_arm.urdf', 'contact_frame': 'tool0',
+             'tool_axis': '[1, 0, 0]', 'gravity': '[0.0, -9.81, 0.0]',
+             'torque_limit': '[150, 150, 150, 28, 28, 28]'}
+    assert set(given) | {'contact_offset'} <= declared
+    nodes = _started_nodes(description, dict(LAUNCH_ARGS, record='false', **given))
+    bridge = _overrides(nodes['sim_bridge'][1])
+    controller = _overrides(nodes['impact_qp_controller'][1])
+    for name in given:
+        assert bridge[name] == controller[name], name
+    assert bridge['tool_axis'] == [1.0, 0.0, 0.0]           # doubles, as the parameter's type
+    assert bridge['torque_limit'] == [150.0, 150.0, 150.0, 28.0, 28.0, 28.0]
+    assert 'contact_offset' not in bridge                  # not given: the params file's
+    # Not given at all: nothing is added, the params file decides.
+    plain = _overrides(_started_nodes(description, dict(LAUNCH_ARGS, record='false'))[
+        'sim_bridge'][1])
+    assert not set(given) & set(plain)
 
 
 def _ros_args(name, parameters):
