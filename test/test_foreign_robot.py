@@ -136,7 +136,8 @@ def test_the_foreign_arm_hits_the_wall_and_holds_the_force(urdf, tmp_path):
     assert summary['max_impulsive_torque_ratio'] <= 1.02
     assert abs(summary['post_impact_force_mean_N'] - 57.0) <= 0.02 * 57.0
     # The first contact is the closed form of (19)-(20) from the controller's model.
-    v, v_max = summary['first_contact_velocity_mps'], summary['closed_form_max_normal_velocity_mps']
+    v = summary['first_contact_velocity_mps']
+    v_max = summary['closed_form_max_normal_velocity_mps']
     assert abs(v - v_max) <= 0.02 * v_max
     for log in ('sim_bridge.log', 'controller.log'):
         text = (out / 'logs' / log).read_text()
