@@ -185,8 +185,6 @@ def build_parameters(scenario: str, mode: str, *, params_file: Optional[str] = N
     brg.setdefault('wait_for_subscriber', '')
     # The bridge publishes /clock and must not wait on sim time itself.
     brg['use_sim_time'] = False
-    if brg.get('wall_normal') != ctl.get('wall_normal'):
-        brg['wall_normal'] = ctl.get('wall_normal', [-1.0, 0.0, 0.0])
     return {CONTROLLER: ctl, BRIDGE: brg}
 
 
@@ -194,13 +192,16 @@ def build_parameters(scenario: str, mode: str, *, params_file: Optional[str] = N
 # file, -p or -b), it reaches the other.
 SHARED_PARAMETERS = ('robot', 'contact_frame', 'contact_offset', 'tool_axis', 'gravity',
                      'torque_limit', 'control_rate_hz')
+# Read by both nodes too, but not the robot's: the wall's outward normal (the controller knows
+# the surface's orientation, not its position).
+BOTH_NODES = SHARED_PARAMETERS + ('wall_normal',)
 
 
 def _share_robot_description(ctl: Dict[str, Any], brg: Dict[str, Any], ctl_user: set,
                              brg_user: set) -> None:
     """Copy each shared parameter the user gave for one node only to the other; refuse two
     different values."""
-    for name in SHARED_PARAMETERS:
+    for name in BOTH_NODES:
         if name in ctl_user and name not in brg_user:
             brg[name] = ctl[name]
         elif name in brg_user and name not in ctl_user:
