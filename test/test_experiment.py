@@ -211,10 +211,12 @@ def test_max_impulse_beats_statics(tmp_path_factory):
 def test_a_dead_node_fails_the_experiment_with_a_message(tmp_path):
     proc = subprocess.run([sys.executable, '-m', 'impact_qp.cli', 'experiment', '--scenario',
                            'feasibility', '--out', str(tmp_path), '--duration', '1', '--quiet',
-                           '-p', 'torque_limit:=[1e9, 1e9, 1e9, 1e9, 1e9, 1e9]', '--no-record'],
+                           '-p', 'velocity_limit:=[1e9, 1e9, 1e9, 1e9, 1e9, 1e9]',
+                           '--no-record'],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0
-    # the controller refuses limits looser than the URDF's at start-up; the bridge is fine
+    # the controller refuses limits looser than the URDF's at start-up (velocity_limit is the
+    # controller's alone; torque_limit would reach the bridge too); the bridge is fine
     assert 'controller' in proc.stderr and 'URDF limit' in proc.stderr, proc.stderr[-2000:]
 
 
