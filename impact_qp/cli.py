@@ -101,7 +101,19 @@ def cmd_sweep(args) -> int:
     modes = ['generic', 'impact-aware'] if args.mode == 'both' else [args.mode]
     build_parameters(args.scenario, modes[0], **_param_options(args))   # bad names: exit 1
     run_sweep(args.scenario, modes, args.seeds, args.out, jobs=args.jobs,
-              first_seed=args.first_seed, record=args.record, **_param_options(args))
+              first_seed=args.first_seed, record=args.record, scheduler=args.scheduler,
+              **_param_options(args))
+    return 0
+
+
+def cmd_study(args) -> int:
+    from impact_qp.experiment import parse_overrides
+    from impact_qp.study.runner import run_study
+    modes = ['generic', 'impact-aware'] if args.mode == 'both' else [args.mode]
+    run_study(args.scenario, modes, args.samples, args.uncertainty, args.out, seed=args.seed,
+              path=args.path, duration=args.duration, controller=parse_overrides(args.param),
+              scheduler=args.scheduler, workers=args.workers, interval=args.interval,
+              timeout_s=args.timeout, plots=not args.no_plots)
     return 0
 
 
@@ -191,9 +203,39 @@ def build_parser() -> argparse.ArgumentParser:
             action.choices = ['generic', 'impact-aware', 'both']
     p.add_argument('--seeds', type=int, default=20)
     p.add_argument('--first-seed', type=int, default=0)
-    p.add_argument('--jobs', type=int, help='runs at once (default: number of cores)')
+    p.add_argument('--jobs', type=int, help='Dask LocalCluster workers (default: number of '
+                   'cores)')
+    p.add_argument('--scheduler', metavar='ADDRESS', help='run on this Dask scheduler (e.g. '
+                   'tcp://host:8786) instead of a LocalCluster')
     p.add_argument('--record', action='store_true', help='record a bag per run')
     p.set_defaults(func=cmd_sweep)
+    p = add('study', help='Monte-Carlo study under simulator-side model error (Dask)')
+    p.add_argument('--scenario', required=True,
+                   choices=['feasibility', 'stabilization', 'max-impulse'])
+    p.add_argument('--mode', default='both', choices=['generic', 'impact-aware', 'both'])
+    p.add_argument('--samples', type=int, required=True, help='samples per mode')
+    p.add_argument('--uncertainty', required=True, metavar='YAML',
+                   help='distributions file (config/uncertainty.yaml; docs/study.md)')
+    p.add_argument('--seed', type=int, default=0, help='seed of the draws')
+    p.add_argument('--out', required=True, help='output directory (a study there with the '
+                   'same inputs is resumed)')
+    p.add_argument('--path', default='direct', choices=['direct', 'ros'],
+                   help='direct: controller and world in one process, no DDS; ros: one '
+                   'impact_qp experiment per sample')
+    p.add_argument('--duration', type=float, default=3.0, help='simulated time per sample [s]')
+    p.add_argument('-p', '--param', action='append', default=[], metavar='NAME:=VALUE',
+                   help='controller parameter override for every sample (repeatable), e.g. '
+                   'a margin: -p impulsive_torque_max:=[180.0]')
+    p.add_argument('--scheduler', metavar='ADDRESS', help='run on this Dask scheduler (e.g. '
+                   'tcp://host:8786) instead of a LocalCluster')
+    p.add_argument('--workers', type=int, help='Dask LocalCluster workers (default: number of '
+                   'cores)')
+    p.add_argument('--interval', default='clopper-pearson', choices=['clopper-pearson',
+                                                                     'wilson'],
+                   help='95 %% confidence intervals of the proportions')
+    p.add_argument('--timeout', type=float, help='wall-clock limit per ROS-path sample [s]')
+    p.add_argument('--no-plots', action='store_true', help='do not write plots')
+    p.set_defaults(func=cmd_study)
     p = add('soak', help='long run of repeated impacts (reliability)')
     p.add_argument('--out', required=True)
     p.add_argument('--sim-minutes', type=float, default=30.0)

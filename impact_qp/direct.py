@@ -9,7 +9,7 @@ physics steps), but no DDS in between.
 from __future__ import annotations
 
 import dataclasses
-from typing import Dict, List, Optional
+from typing import Callable, Dict, List, Optional, Union
 
 import numpy as np
 
@@ -38,18 +38,26 @@ class DirectRun:
 
 def run_direct(config: ControllerConfig, duration: float = 3.0, physics_rate: float = 1000.0,
                world_options: Optional[Dict] = None,
-               bumpless_from: Optional[np.ndarray] = None) -> DirectRun:
+               bumpless_from: Union[None, np.ndarray, Callable[..., np.ndarray]] = None,
+               world_config=None) -> DirectRun:
     """Run the controller against a :class:`sim_bridge.world.SimWorld` for ``duration`` s.
 
     ``bumpless_from``: start as the node does after a (re)start, continuous with this joint
-    torque (:meth:`ImpactController.start_bumpless`); None: the paper's start."""
+    torque (:meth:`ImpactController.start_bumpless`), or with ``bumpless_from(world)`` (e.g.
+    the torque the bridge holds the arm with before the first command, as the ROS path
+    does); None: the paper's start. ``world_config``: a complete
+    :class:`sim_bridge.world.WorldConfig` (then ``world_options`` and ``physics_rate`` are
+    not used)."""
     from sim_bridge.world import SimWorld, WorldConfig
     opts = dict(robot=config.robot, wall_normal=tuple(config.wall_normal),
                 physics_rate_hz=physics_rate)
     opts.update(world_options or {})
-    world = SimWorld(WorldConfig(**opts))
+    world = SimWorld(world_config or WorldConfig(**opts))
+    physics_rate = float(world.config.physics_rate_hz)
     try:
         ctl = ImpactController(config)
+        if callable(bumpless_from):
+            bumpless_from = bumpless_from(world)
         if bumpless_from is not None:
             ctl.start_bumpless(bumpless_from)
         ratio = int(round(physics_rate / config.control_rate_hz))

@@ -292,6 +292,13 @@ def _bag_metrics(summary: Dict[str, Any], bag_dir: Path, model: RobotModel, n: n
     t = np.array([m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for _, m in wrench])
     f_n = np.array([n @ np.array([m.wrench.force.x, m.wrench.force.y, m.wrench.force.z])
                     for _, m in wrench])
+    force_metrics(summary, t, f_n, cfg)
+
+
+def force_metrics(summary: Dict[str, Any], t: np.ndarray, f_n: np.ndarray,
+                  cfg: ControllerConfig) -> None:
+    """The stabilization fields of ``summary`` from the measured normal force ``f_n`` [N]
+    at the times ``t`` [s] (the wrench messages of the bag, or a direct run's series)."""
     summary['desired_force_N'] = cfg.desired_force
     if t.size == 0:
         return

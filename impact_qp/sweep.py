@@ -1,7 +1,10 @@
 # SPDX-License-Identifier: BSD-3-Clause
 """``impact_qp sweep``: one scenario over N wall positions (seeds), several runs at once.
 
-Each run is a full ``impact_qp experiment`` in its own process and ROS domain. The table (CSV
+Each run is a full ``impact_qp experiment`` in its own process and ROS domain (leased for the
+run, :func:`impact_qp.study.engine.ros_domain`), one Dask task
+(:func:`impact_qp.study.engine.run_tasks`: a LocalCluster sized to the cores, or an existing
+cluster with ``scheduler``). The table (CSV
 and JSON) lists first-contact velocity and worst impulsive-torque ratio per seed and mode; the
 figure plots both per seed, for each formulation asked for.
 """
@@ -10,11 +13,8 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import subprocess
 import sys
-import time
-from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
@@ -22,6 +22,14 @@ COLUMNS = ('mode', 'seed', 'status', 'wall_distance_m', 'first_contact_velocity_
            'closed_form_max_normal_velocity_mps', 'max_impulsive_torque_ratio', 'impact_count',
            'qp_failures', 'fallback_steps', 'max_torque_ratio', 'jump_prediction_error_median',
            'real_time_factor', 'wall_time_s')
+
+
+def _run_task(task: Dict[str, Any]) -> Dict[str, Any]:
+    """A Dask task: one (mode, seed) of a sweep, on a ROS domain leased for the run."""
+    from impact_qp.study.engine import ros_domain
+    with ros_domain() as domain_id:
+        return _run_one(task['scenario'], task['mode'], task['seed'], Path(task['out']),
+                        domain_id, task['record'], task['opts'])
 
 
 def _run_one(scenario: str, mode: str, seed: int, out: Path, domain_id: int, record: bool,
@@ -56,41 +64,31 @@ def _run_one(scenario: str, mode: str, seed: int, out: Path, domain_id: int, rec
 
 def run_sweep(scenario: str, modes: Sequence[str], seeds: int, out: str, *,
               jobs: Optional[int] = None, first_seed: int = 0, record: bool = False,
-              **opts) -> List[Dict[str, Any]]:
-    """Run every (mode, seed); write sweep.csv, sweep.json and sweep.png into out."""
+              scheduler: Optional[str] = None, **opts) -> List[Dict[str, Any]]:
+    """Run every (mode, seed) as Dask tasks (``jobs`` LocalCluster workers, default one per
+    core, or the cluster of ``scheduler``); write sweep.csv, sweep.json and sweep.png."""
+    from impact_qp.study.engine import run_tasks
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    jobs = jobs or os.cpu_count() or 1
-    tasks = [(m, first_seed + i) for m in modes for i in range(seeds)]
-    base_domain = 1 + (os.getpid() % 50)
-    t0 = time.monotonic()
-    rows: List[Dict[str, Any]] = []
-    with ThreadPoolExecutor(max_workers=jobs) as pool:
-        futures = [pool.submit(_run_one, scenario, mode, seed, out_dir / f'{mode}_seed{seed}',
-                               base_domain + (k % 50), record, opts)
-                   for k, (mode, seed) in enumerate(tasks)]
-        bar = None
-        if sys.stderr.isatty():
-            from tqdm import tqdm
-            bar = tqdm(total=len(tasks), desc=f'sweep {scenario}', unit='run', file=sys.stderr)
-        impacts, worst = 0, {}
-        for fut in as_completed(futures):
-            row = fut.result()
-            rows.append(row)
-            impacts += int(row.get('impact_count') or 0)
-            worst[row['mode']] = max(worst.get(row['mode'], 0.0),
-                                     float(row.get('max_impulsive_torque_ratio') or 0.0))
-            worst_text = ', '.join(f'{m} {v:.3f}' for m, v in sorted(worst.items()))
-            if bar is not None:
-                bar.set_postfix_str(f'impacts {impacts}, worst ratio {worst_text}', refresh=False)
-                bar.update(1)
-            else:
-                sys.stderr.write(f'[sweep {scenario}] {len(rows)}/{len(tasks)} done '
-                                 f'({row["mode"]} seed {row["seed"]}: {row["status"]}), '
-                                 f'impacts so far {impacts}, worst ratio {worst_text}, '
-                                 f'{time.monotonic() - t0:.0f} s\n')
-        if bar is not None:
-            bar.close()
+    tasks = [{'scenario': scenario, 'mode': m, 'seed': first_seed + i,
+              'out': str((out_dir / f'{m}_seed{first_seed + i}').resolve()), 'record': record,
+              'opts': opts} for m in modes for i in range(seeds)]
+    tally = {'impacts': 0, 'worst': {}}
+
+    def on_result(row: Dict[str, Any]) -> str:
+        tally['impacts'] += int(row.get('impact_count') or 0)
+        worst = tally['worst']
+        worst[row['mode']] = max(worst.get(row['mode'], 0.0),
+                                 float(row.get('max_impulsive_torque_ratio') or 0.0))
+        return (f'impacts {tally["impacts"]}, worst ratio ' +
+                ', '.join(f'{m} {v:.3f}' for m, v in sorted(worst.items())))
+
+    def on_error(task: Dict[str, Any], exc: BaseException) -> Dict[str, Any]:
+        return {'mode': task['mode'], 'seed': task['seed'],
+                'status': f'failed ({type(exc).__name__}: {exc})'}
+
+    rows = run_tasks(_run_task, tasks, on_result, scheduler=scheduler, workers=jobs,
+                     label=f'sweep {scenario}', unit='run', on_error=on_error)
     rows.sort(key=lambda r: (r['mode'], r['seed']))
     with open(out_dir / 'sweep.csv', 'w', newline='') as fh:
         writer = csv.DictWriter(fh, fieldnames=COLUMNS)

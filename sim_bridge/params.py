@@ -16,6 +16,7 @@ from typing import Any, Dict, Mapping, Tuple
 from impact_qp.core.errors import ConfigurationError
 from impact_qp.core.params import ParamSpec, _p, by_name, check_not_above
 from sim_bridge.robot import TIP_SHAPES
+from sim_bridge.uncertainty import UNCERTAINTY_NAMES, UNCERTAINTY_PARAMS
 from sim_bridge.world_config import WALL_COLLISION_MODES, WorldConfig
 
 TIMINGS = ('lockstep', 'realtime')
@@ -108,7 +109,7 @@ BRIDGE_PARAMS: Tuple[ParamSpec, ...] = (
        'in view is matched; empty = no such wait', live=False),
     _p('status_period_s', 'double', 0.1, 'wall-time period of /sim_bridge/status [s]',
        low=0.001, high=3600.0),
-)
+) + UNCERTAINTY_PARAMS   # --- the simulator's model errors and sensing (docs/study.md) ---
 
 BRIDGE_PARAMS_BY_NAME: Dict[str, ParamSpec] = by_name(BRIDGE_PARAMS)
 
@@ -162,4 +163,5 @@ def world_config(values: Mapping[str, Any]) -> WorldConfig:
         max_command_ratio=values['max_command_ratio'],
         impact_duration=values['impact_duration'],
         impact_window_steps=values['impact_window_steps'],
-        link_mass_scale=values['link_mass_scale'])
+        link_mass_scale=values['link_mass_scale'],
+        **{name: values[name] for name in UNCERTAINTY_NAMES})

@@ -40,6 +40,7 @@ from sim_bridge.contact import CONTACT_FORCE_EPS, ContactSensor, cross3
 from sim_bridge.impacts import ImpactEvent, ImpactTracker, json_safe
 from sim_bridge.robot import (TIP_JOINT, TIP_LINK, TIP_SHAPES, effort_limits, load_arm,
                               tip_urdf_text)
+from sim_bridge import uncertainty
 from sim_bridge.world_config import WALL_COLLISION_MODES, WorldConfig
 
 __all__ = ['CONTACT_FORCE_EPS', 'ImpactEvent', 'MAX_KEPT_IMPACTS', 'SimWorld', 'StepResult',
@@ -119,6 +120,11 @@ class SimWorld:
                                              config.contact_offset)
         self.n_vec = np.asarray(config.wall_normal, dtype=float)
         self.n_vec = self.n_vec / np.linalg.norm(self.n_vec)
+        # The simulator's errors (sim_bridge.uncertainty): the sensors see the nominal normal's
+        # bias, the wall face has the true (possibly tilted) one.
+        self.wall_normal_nominal = self.n_vec
+        self.n_vec = uncertainty.tilted_normal(self.n_vec, config.wall_tilt_deg,
+                                               config.wall_tilt_azimuth_deg)
         self.dt = 1.0 / float(config.physics_rate_hz)
         p = pybullet
         self._cid = p.connect(p.GUI if config.gui else p.DIRECT)
@@ -147,14 +153,17 @@ class SimWorld:
     # ------------------------------------------------------------------ construction
     def _build(self) -> None:
         p, cid, cfg = self._p, self._cid, self.config
-        arm = load_arm(p, cid, self.spec, cfg.tip, cfg.tip_radius, cfg.tip_mass,
-                       cfg.palm_size)
+        with uncertainty.urdf_with_com_error(self.spec, cfg.link_com_error) as spec:
+            arm = load_arm(p, cid, spec, cfg.tip, cfg.tip_radius, cfg.tip_mass, cfg.palm_size)
         self.robot, self._front = arm.body, arm.front
         self._joint_idx: List[int] = arm.joint_indices
         self._tip_link = arm.tip_link
         self._link_names: Dict[int, str] = arm.link_names
         self.joint_names: List[str] = arm.joint_names
         self.dof = len(arm.joint_names)
+        self.sensors = uncertainty.SensorModel(cfg, self.wall_normal_nominal, self.dof)
+        self.delay = uncertainty.CommandDelay(cfg.control_delay_steps, lambda q, dq: (
+            self.safe_torque(q, dq, uncertainty.HOLD_DAMPING_TIME_S, cfg.gravity)))
         self.q_min, self.q_max, self.dq_max = arm.q_min, arm.q_max, arm.dq_max
         self.effort_limits = effort_limits(cfg.effort_limits, arm.urdf_effort, self.joint_names)
         q0 = self.spec.q0 if cfg.q0 is None else cfg.q0
@@ -181,11 +190,15 @@ class SimWorld:
                          spinningFriction=0.0, linearDamping=0.0, angularDamping=0.0,
                          contactProcessingThreshold=float(cfg.contact_processing_threshold),
                          physicsClientId=cid)
+        uncertainty.apply_wall_compliance(p, cid, self.wall, cfg.wall_stiffness,
+                                          cfg.wall_damping)
         self._contact = ContactSensor(p, cid, self.robot, self.wall, self._tip_link, self.dof)
         self._impact_tracker = ImpactTracker(self._link_names, self._tip_link)
         self._apply_contact_coefficients()
         if cfg.link_mass_scale != 1.0:
             self._scale_inertia(float(cfg.link_mass_scale))
+        uncertainty.apply_link_errors(p, cid, self.robot, 1.0 + cfg.link_mass_error,
+                                      1.0 + cfg.link_inertia_error)
         if cfg.wall_collision == 'tip':
             for link in range(-1, p.getNumJoints(self.robot, physicsClientId=cid)):
                 if link != self._tip_link:
@@ -305,6 +318,7 @@ class SimWorld:
                                                 physicsClientId=self._cid)
         self.wall_distance = wall_distance
         self.impacts.clear()
+        self.delay.clear()
         self._reset_contact_tracking()
         return wall_distance
 
@@ -394,7 +408,13 @@ class SimWorld:
         self._qdq = (q, dq)
 
     def state(self) -> Tuple[np.ndarray, np.ndarray]:
-        """(q, q̇) of the actuated joints [rad, rad/s] (copies)."""
+        """(q, q̇) of the actuated joints as the encoders report them [rad, rad/s] (copies):
+        the true state plus the configured joint noise (:meth:`true_state` without it)."""
+        q, dq = self.sensors.joint_state(self._steps_total, self._q, self._dq)
+        return q.copy(), dq.copy()
+
+    def true_state(self) -> Tuple[np.ndarray, np.ndarray]:
+        """(q, q̇) of the actuated joints without sensor noise [rad, rad/s] (copies)."""
         return self._q.copy(), self._dq.copy()
 
     def _positions(self) -> np.ndarray:
@@ -474,7 +494,9 @@ class SimWorld:
         """Apply τ (clipped to the effort limits) and take ``n_physics_steps`` physics steps.
 
         ``tau`` is a vector in :attr:`joint_names` order, held over the steps, or a callable
-        ``tau(q, dq)`` evaluated before every physics step. The contact wrench is averaged
+        ``tau(q, dq)`` evaluated before every physics step. With ``control_delay_steps`` k, a
+        vector τ is applied k calls later (:class:`sim_bridge.uncertainty.CommandDelay`). The
+        contact wrench is averaged
         over the steps of this call (:meth:`contact_wrench`). Velocity and position-limit
         statistics are sampled at the end of each call and at impacts.
 
@@ -497,6 +519,7 @@ class SimWorld:
         m_sum = np.zeros(3)
         gen_sum = np.zeros(self.dof)
         applied = forces = mask = None
+        tau = self.delay.push(tau)
         if not callable(tau):
             applied, mask = self.clip_torque(self._vector(tau, 'tau'))
             forces = applied.tolist()
@@ -572,12 +595,14 @@ class SimWorld:
     def contact_wrench(self, last_physics_step: bool = False) -> Tuple[np.ndarray, np.ndarray]:
         """(force, torque) of the wall on the tip, world axes, torque about the contact point.
 
-        Averaged over the physics steps of the last :meth:`step` call, or the last physics
-        step's value with ``last_physics_step`` [N, Nm].
+        Averaged over the physics steps of the last :meth:`step` call, with the configured
+        sensor noise and bias on the force (what the tip's sensor reports); or the last physics
+        step's exact value with ``last_physics_step`` [N, Nm].
         """
         if last_physics_step:
             return self._last_force.copy(), self._last_torque.copy()
-        return self._avg_force.copy(), self._avg_torque.copy()
+        force = self.sensors.force(self._steps_total, self._avg_force)
+        return force.copy(), self._avg_torque.copy()
 
     @property
     def last_applied_torque(self) -> np.ndarray:

@@ -15,12 +15,13 @@ import numpy as np
 
 from impact_qp.core.errors import ConfigurationError
 from sim_bridge.robot import TIP_SHAPES
+from sim_bridge.uncertainty import check as check_uncertainty, UncertaintyFields
 
 WALL_COLLISION_MODES = ('all', 'tip')
 
 
 @dataclasses.dataclass
-class WorldConfig:
+class WorldConfig(UncertaintyFields):
     """Everything that defines a :class:`sim_bridge.world.SimWorld`.
 
     Attributes:
@@ -59,6 +60,10 @@ class WorldConfig:
             lasts) whose contact impulse makes one impact event.
         link_mass_scale: every link's mass and rotational inertia are multiplied by this in
             the simulator only (1.1 = the controller's model is 10 % light): a model error.
+
+    The base :class:`sim_bridge.uncertainty.UncertaintyFields` adds the other simulator-side
+    errors (link masses, inertias and centres of mass, wall tilt and compliance, sensor noise,
+    control delay), one field per parameter of :data:`sim_bridge.uncertainty.UNCERTAINTY_PARAMS`.
 
     """
 
@@ -138,3 +143,4 @@ class WorldConfig:
         if int(self.impact_window_steps) < 1:
             raise ConfigurationError(
                 f'impact_window_steps must be >= 1, got {self.impact_window_steps}')
+        check_uncertainty(self)
