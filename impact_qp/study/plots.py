@@ -10,6 +10,7 @@ from typing import Any, Dict, List, Sequence
 
 import numpy as np
 
+FLOOR = 0.01     # where a run without impact (ratio 0) is drawn on the log axes
 STYLE = {'generic': dict(marker='x', color='tab:red'),
          'impact-aware': dict(marker='o', color='tab:blue')}
 
@@ -35,7 +36,7 @@ def plot_study(out: Path, rows: List[Dict[str, Any]], params: Sequence[str],
         for ax, name in zip(axes.flat, varied):
             for mode in modes:
                 sel = _ok(rows, mode)
-                ax.plot([r[name] for r in sel], [r['safety_ratio'] for r in sel],
+                ax.plot([r[name] for r in sel], [max(r['safety_ratio'], FLOOR) for r in sel],
                         linestyle='none', markersize=3, alpha=0.6, label=mode,
                         **STYLE.get(mode, {}))
             ax.axhline(1.0, color='k', linestyle=':', linewidth=1)
@@ -53,21 +54,24 @@ def plot_study(out: Path, rows: List[Dict[str, Any]], params: Sequence[str],
         plt.close(fig)
         files['safety_vs_parameters'] = 'safety_vs_parameters.png'
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    every = [max(r['safety_ratio'], FLOOR) for r in rows if r.get('status') == 'ok']
+    bins = np.logspace(np.log10(min(every, default=FLOOR) * 0.95),
+                       np.log10(max(every, default=1.0) * 1.05), 50)
     for mode in modes:
-        ratios = np.sort([r['safety_ratio'] for r in _ok(rows, mode)])
+        # A run without impact (ratio 0) is drawn at FLOOR.
+        ratios = np.sort([max(r['safety_ratio'], FLOOR) for r in _ok(rows, mode)])
         if not ratios.size:
             continue
         style = STYLE.get(mode, {})
-        ax1.hist(ratios, bins=np.logspace(np.log10(max(ratios.min(), 1e-3) * 0.95),
-                                          np.log10(ratios.max() * 1.05), 40),
-                 alpha=0.6, color=style.get('color'), label=f'{mode} (N = {ratios.size})')
+        ax1.hist(ratios, bins=bins, alpha=0.6, color=style.get('color'),
+                 label=f'{mode} (N = {ratios.size})')
         ax2.step(ratios, np.arange(1, ratios.size + 1) / ratios.size, where='post',
                  color=style.get('color'), label=mode)
     for ax in (ax1, ax2):
         ax.axvline(1.0, color='k', linestyle=':', linewidth=1, label='bound')
         ax.axvline(1.05, color='grey', linestyle='--', linewidth=1, label='1.05')
         ax.set_xscale('log')
-        ax.set_xlabel('whole-arm impulsive-torque ratio |δτ| / bound')
+        ax.set_xlabel(f'whole-arm impulsive-torque ratio |δτ| / bound (no impact: {FLOOR:g})')
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8)
     ax1.set_ylabel('samples')

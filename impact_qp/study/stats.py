@@ -79,6 +79,8 @@ def mode_statistics(rows: List[Dict[str, Any]], params: Sequence[str], scenario:
     for r in ok:
         outcomes[str(r.get('outcome'))] = outcomes.get(str(r.get('outcome')), 0) + 1
     out['outcomes'] = outcomes
+    # The task done as well: the tip struck first, no QP failure (summary 'outcome' ok).
+    out['p_outcome_ok'] = proportion(outcomes.get('ok', 0), n, method)
     if scenario == 'stabilization':
         errors = [r.get('post_impact_force_error_ratio') for r in ok]
         held = sum(1 for e in errors if e is not None and e <= FORCE_TOLERANCE)
