@@ -86,7 +86,7 @@ class Cluster:
             if n < 1:
                 raise ConfigurationError(f'need at least 1 worker, got {n}')
             self.local = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                      dashboard_address=None, silence_logs=logging.ERROR)
+                                      dashboard_address=':0', silence_logs=logging.ERROR)
             self.client = Client(self.local)
             self.description = f'Dask LocalCluster, {n} worker process(es)'
 

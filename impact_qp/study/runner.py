@@ -28,7 +28,8 @@ PATHS = ('direct', 'ros')
 RESULTS = 'samples.jsonl'
 CONFIG = 'study_config.json'
 ROW_TAIL = ('safety_ratio',) + SUMMARY_FIELDS + ('first_impact_average_force_N', 'path',
-                                                 'wall_time_s', 'task_wall_time_s', 'host')
+                                                 'wall_time_s', 'task_wall_time_s', 'host',
+                                                 'worker')
 
 
 def nominal_bound(scenario: str, mode: str, params_file: Optional[str] = None) -> List[float]:
@@ -130,7 +131,15 @@ def run_study(scenario: str, modes: Sequence[str], samples: int, uncertainty: st
         print(f'study: resuming in {out_dir}: {len(done)} of the runs asked for are done, '
               f'{len(tasks)} to go')
     worst: Dict[str, float] = {}
-    with open(out_dir / RESULTS, 'a') as store:
+    results = out_dir / RESULTS
+    if results.is_file() and results.stat().st_size:
+        with open(results, 'rb') as fh:
+            fh.seek(-1, os.SEEK_END)
+            cut = fh.read(1) != b'\n'
+        if cut:     # the last record was cut by an interruption: it starts a line of its own
+            with open(results, 'a') as fh:
+                fh.write('\n')
+    with open(results, 'a') as store:
         def on_result(row: Dict[str, Any]) -> str:
             row = dict(row, **_parameters_of(dists, seed, row['sample']))
             store.write(json.dumps(row, default=float) + '\n')

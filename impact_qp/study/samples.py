@@ -176,5 +176,15 @@ def run_sample(task: Dict[str, Any]) -> Dict[str, Any]:
         where = f' at {os.path.basename(last[0].filename)}:{last[0].lineno}' if last else ''
         row = dict(key, status=f'error: {type(exc).__name__}: {exc}{where}')
     row['host'] = os.uname().nodename
+    row['worker'] = _worker_name()
     row['task_wall_time_s'] = time.monotonic() - t0
     return row
+
+
+def _worker_name() -> Optional[str]:
+    """The name of the Dask worker running this task (None outside one)."""
+    try:
+        from distributed import get_worker
+        return str(get_worker().name)
+    except (ImportError, ValueError):
+        return None
