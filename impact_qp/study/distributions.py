@@ -37,7 +37,7 @@ OPTIONAL_KEYS: Dict[str, Tuple[str, ...]] = {'normal': ('low', 'high')}
 NOT_DRAWN = ('physics_rate_hz', 'control_rate_hz', 'duration_s', 'command_timeout_s',
              'max_missed_commands', 'startup_timeout_s', 'min_subscribers', 'status_period_s',
              'max_command_ratio', 'safe_damping_time_s', 'seed', 'noise_seed',
-             'solver_iterations', 'impact_window_steps', 'impact_duration')
+             'solver_iterations', 'impact_duration')
 
 
 def drawable_specs() -> Dict[str, Any]:

@@ -85,6 +85,21 @@ def mode_statistics(rows: List[Dict[str, Any]], params: Sequence[str], scenario:
         errors = [r.get('post_impact_force_error_ratio') for r in ok]
         held = sum(1 for e in errors if e is not None and e <= FORCE_TOLERANCE)
         out['p_force_within_5pct'] = proportion(held, n, method)
+    # Parameters drawn from a few values (a delay of 0 or 1 period): the figures per value.
+    by_value: Dict[str, Dict[str, Any]] = {}
+    for p in params:
+        values = sorted({r.get(p) for r in ok if r.get(p) is not None})
+        if 1 < len(values) <= 5:
+            by_value[p] = {}
+            for v in values:
+                sel = np.array([float(r['safety_ratio']) for r in ok if r.get(p) == v])
+                by_value[p][str(v)] = {
+                    'p_ratio_le_1.05': proportion(int(np.sum(sel <= 1.05)), sel.size, method),
+                    'worst_safety_ratio': float(sel.max()),
+                    'p_outcome_ok': proportion(sum(1 for r in ok if r.get(p) == v
+                                                   and r.get('outcome') == 'ok'), sel.size,
+                                               method)}
+    out['by_value'] = by_value
     out['spearman_safety_ratio'] = {
         p: spearman([r[p] for r in ok if r.get(p) is not None],
                     [r['safety_ratio'] for r in ok if r.get(p) is not None]) for p in params}
