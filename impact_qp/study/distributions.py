@@ -1,16 +1,11 @@
 # SPDX-License-Identifier: BSD-3-Clause
 """The distributions file of a study: one distribution per bridge parameter, and the draws.
 
-Format (YAML; docs/study.md)::
-
-    parameters:
-      link_mass_error: {dist: uniform, low: -0.1, high: 0.1}
-      restitution: {dist: normal, mean: 0.8, std: 0.05}     # clipped to [0, 1]
-      control_delay_steps: {dist: fixed, value: 1}
-
-Every name must be a numeric parameter of the bridge that describes the world
-(:data:`NOT_DRAWN` lists those a study sets itself), every value must lie in the parameter's
-range. Draws are reproducible per (seed, sample, parameter): sample ``i`` gets the same values
+The file (YAML, docs/study.md) maps each parameter name, under the top-level key
+``parameters``, to ``{dist: uniform, low, high}``, ``{dist: normal, mean, std}`` (clipped to
+``low``/``high``, by default the parameter's range) or ``{dist: fixed, value}``. Every name
+must be a numeric parameter of the bridge that describes the world (:data:`NOT_DRAWN` lists
+those a study sets itself), every value must lie in the parameter's range. Draws are reproducible per (seed, sample, parameter): sample ``i`` gets the same values
 in every mode, whatever other parameters the file lists and however many samples are asked.
 """
 
