@@ -5,8 +5,9 @@ The file (YAML, docs/study.md) maps each parameter name, under the top-level key
 ``parameters``, to ``{dist: uniform, low, high}``, ``{dist: normal, mean, std}`` (clipped to
 ``low``/``high``, by default the parameter's range) or ``{dist: fixed, value}``. Every name
 must be a numeric parameter of the bridge that describes the world (:data:`NOT_DRAWN` lists
-those a study sets itself), every value must lie in the parameter's range. Draws are reproducible per (seed, sample, parameter): sample ``i`` gets the same values
-in every mode, whatever other parameters the file lists and however many samples are asked.
+those a study sets itself), every value must lie in the parameter's range. Draws are
+reproducible per (seed, sample, parameter): sample ``i`` gets the same values in every mode,
+whatever other parameters the file lists and however many samples are asked.
 """
 
 from __future__ import annotations
