@@ -136,7 +136,7 @@ def cmd_study(args) -> int:
     run_study(args.scenario, modes, args.samples, args.uncertainty, args.out, seed=args.seed,
               path=args.path, duration=args.duration, controller=parse_overrides(args.param),
               scheduler=args.scheduler, workers=args.workers, interval=args.interval,
-              timeout_s=args.timeout, plots=not args.no_plots)
+              timeout_s=args.timeout, plots=not args.no_plots, known=args.controller_knows)
     return 0
 
 
@@ -228,6 +228,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--first-seed', type=int, default=0)
     p.add_argument('--jobs', type=int, help='Dask LocalCluster workers (default: number of '
                    'cores)')
+    p.add_argument('--controller-knows', action='append', default=[], metavar='NAME',
+                   help='give the controller the drawn value of this parameter of both nodes '
+                   '(repeatable), e.g. control_delay_steps: a latency measured on the robot')
     p.add_argument('--scheduler', metavar='ADDRESS', help='run on this Dask scheduler (e.g. '
                    'tcp://host:8786) instead of a LocalCluster')
     p.add_argument('--record', action='store_true', help='record a bag per run')
@@ -249,6 +252,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('-p', '--param', action='append', default=[], metavar='NAME:=VALUE',
                    help='controller parameter override for every sample (repeatable), e.g. '
                    'a margin: -p impulsive_torque_max:=[180.0]')
+    p.add_argument('--controller-knows', action='append', default=[], metavar='NAME',
+                   help='give the controller the drawn value of this parameter of both nodes '
+                   '(repeatable), e.g. control_delay_steps: a latency measured on the robot')
     p.add_argument('--scheduler', metavar='ADDRESS', help='run on this Dask scheduler (e.g. '
                    'tcp://host:8786) instead of a LocalCluster')
     p.add_argument('--workers', type=int, help='Dask LocalCluster workers (default: number of '

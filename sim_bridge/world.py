@@ -180,7 +180,7 @@ class SimWorld:
         self.dof = len(arm.joint_names)
         self.sensors = uncertainty.SensorModel(cfg, self.wall_normal_nominal, self.dof)
         self.delay = uncertainty.CommandDelay(cfg.control_delay_steps, lambda q, dq: (
-            self.safe_torque(q, dq, uncertainty.HOLD_DAMPING_TIME_S, cfg.gravity)))
+            self.safe_torque(q, dq, uncertainty.HOLD_DAMPING_TIME_S)))
         self.q_min, self.q_max, self.dq_max = arm.q_min, arm.q_max, arm.dq_max
         self.effort_limits = effort_limits(cfg.torque_limit, arm.urdf_effort, self.joint_names)
         q0 = self.spec.q0 if cfg.q0 is None else cfg.q0

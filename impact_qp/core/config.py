@@ -57,6 +57,10 @@ CONTROLLER_PARAMS: Tuple[ParamSpec, ...] = (
        'root link) [m/s^2]', live=False, length=3),
     _p('joints', 'string_array', [], 'joint order of published commands; empty = model order',
        live=False),
+    _p('control_delay_steps', 'int', 0, 'control periods between a state and the moment its '
+       'command acts on the arm; k > 0 plans from the state k periods ahead, rolled forward '
+       'through the commands in flight (not in the paper; docs/departures.md)', live=False,
+       low=0, high=100),
     _p('control_rate_hz', 'double', 200.0, 'control rate; Δt = 1/rate [Hz]', live=False,
        low=10.0, high=5000.0),
     _p('friction_generators', 'int', 4, 'N_c, generators of the friction cone (fixes the QP '

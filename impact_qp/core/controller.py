@@ -11,11 +11,12 @@ here raises on a bad measurement or returns NaN.
 
 from __future__ import annotations
 
+import collections
 import copy
 import dataclasses
 import math
 import time
-from typing import Dict, List, Optional, Sequence
+from typing import Deque, Dict, List, Optional, Sequence
 
 import numpy as np
 
@@ -28,6 +29,7 @@ from impact_qp.core.impact_model import unit_normal
 from impact_qp.core.layout import Layout
 from impact_qp.core.link_geometry import LinkGeometry
 from impact_qp.core.qp import ImpactParameters, ProxQPSolver, assemble_problem
+from impact_qp.core.delay import state_after_delay
 from impact_qp.core.robots import mount_warning
 from impact_qp.core.robot_model import (DynamicsState, JointLimits, RobotModel,
                                         limit_with_override, require_limit)
@@ -106,11 +108,14 @@ class ImpactController:
         self.last_tau: Optional[np.ndarray] = None
         # Bumpless window: {'prev': last command, 't0': first step's time} or None.
         self._ramp: Optional[dict] = None
+        # Commands sent but not yet acting (control_delay_steps of them, oldest first).
+        self._in_flight: Deque[np.ndarray] = collections.deque(
+            maxlen=max(1, cfg.control_delay_steps))
         self.reset(counters=True)
 
     # ----------------------------------------------------------------- configuration
     READ_ONLY = frozenset({'robot', 'contact_frame', 'contact_offset', 'tool_axis', 'gravity',
-                           'joints',
+                           'control_delay_steps', 'joints',
                            'control_rate_hz', 'friction_generators', 'link_clearance'})
 
     def check(self, **values) -> ControllerConfig:
@@ -209,6 +214,9 @@ class ImpactController:
         self._admittance: Optional[T.AdmittanceTask] = None
         self._task_cache = {}
         self.solver.reset()
+        # The simulator empties its delay line on a reset too, and holds until it refills.
+        self._in_flight.clear()
+        self._delay_wall: Optional[float] = None      # the wall's reach s for the roll-forward
         if counters or not self.counters:
             self.impacts_detected = 0
             self.counters = {'steps': 0, 'qp_failures': 0, 'qp_cold_retries': 0,
@@ -414,6 +422,38 @@ class ImpactController:
     def step(self, t: float, q: Sequence[float], dq: Sequence[float],
              f_measured: Optional[Sequence[float]] = None) -> StepOutput:
         """One control step at time t [s] from the measured state and contact force.
+
+        With ``control_delay_steps`` k > 0 (the commands reach the arm k periods late), the
+        step plans from the state at t + kΔt instead, rolled forward through the k commands
+        still in flight (:func:`impact_qp.core.delay.state_after_delay`; not in the paper).
+        """
+        k = self.config.control_delay_steps
+        if k > 0 and len(self._in_flight) == k:
+            try:
+                qa = np.asarray(q, dtype=float).reshape(-1)
+                dqa = np.asarray(dq, dtype=float).reshape(-1)
+                fa = np.zeros(3) if f_measured is None else \
+                    np.asarray(f_measured, dtype=float).reshape(-1)
+                self.model.check_state(qa, dqa)
+                if fa.shape == (3,) and np.all(np.isfinite(fa)):
+                    if float(self._n @ fa) > self.config.contact_force_threshold:
+                        st = self.model.update(qa, dqa, checked=True)
+                        reach = float(-self._n @ st.p)
+                        self._delay_wall = reach if self._delay_wall is None else \
+                            max(self._delay_wall, reach)
+                    q, dq = state_after_delay(self.model, qa, dqa, self._in_flight,
+                                              self.config.dt, self._n, self._delay_wall)
+                    t = t + k * self.config.dt
+            except InputError:
+                pass                      # the step below reports the bad state
+        out = self._step_now(t, q, dq, f_measured)
+        if k > 0:
+            self._in_flight.append(np.array(out.tau, dtype=float))
+        return out
+
+    def _step_now(self, t: float, q: Sequence[float], dq: Sequence[float],
+                  f_measured: Optional[Sequence[float]] = None) -> StepOutput:
+        """One control step at time t [s] from the (measured or predicted) state.
 
         f_measured is the force the environment exerts on the robot at the contact point, in
         world axes [N]. A malformed measurement is reported (status 'fallback:bad_input') with

@@ -56,11 +56,28 @@ def _git_commit() -> Optional[str]:
 
 
 def _inputs(scenario: str, modes: Sequence[str], dists, seed: int, path: str,
-            duration: float, controller: Dict[str, Any]) -> Dict[str, Any]:
+            duration: float, controller: Dict[str, Any],
+            known: Sequence[str] = ()) -> Dict[str, Any]:
     """What defines the runs of a study (a resumed study must have the same)."""
-    return {'scenario': scenario, 'modes': list(modes), 'seed': int(seed), 'path': path,
-            'duration_s': float(duration), 'controller_overrides': dict(controller),
-            'distributions': {name: d.as_dict() for name, d in dists.items()}}
+    out = {'scenario': scenario, 'modes': list(modes), 'seed': int(seed), 'path': path,
+           'duration_s': float(duration), 'controller_overrides': dict(controller),
+           'distributions': {name: d.as_dict() for name, d in dists.items()}}
+    if known:
+        out['controller_knows'] = sorted(known)
+    return out
+
+
+def _check_known(known: Sequence[str], dists) -> None:
+    """Each name of ``--controller-knows`` is drawn and is a controller parameter too."""
+    from impact_qp.core.config import CONTROLLER_PARAMS
+    controller_names = {spec.name for spec in CONTROLLER_PARAMS}
+    for name in known:
+        if name not in dists:
+            raise ConfigurationError(f'--controller-knows {name}: the distributions file does '
+                                     f'not draw {name}')
+        if name not in controller_names:
+            raise ConfigurationError(f'--controller-knows {name}: the controller has no '
+                                     f'parameter {name}')
 
 
 def _load_done(out: Path, inputs: Dict[str, Any]) -> Dict[tuple, Dict[str, Any]]:
@@ -90,8 +107,13 @@ def run_study(scenario: str, modes: Sequence[str], samples: int, uncertainty: st
               *, seed: int = 0, path: str = 'direct', duration: float = 3.0,
               controller: Optional[Dict[str, Any]] = None, scheduler: Optional[str] = None,
               workers: Optional[int] = None, interval: str = 'clopper-pearson',
-              timeout_s: Optional[float] = None, plots: bool = True) -> Dict[str, Any]:
-    """Run (or resume) the study; write its outputs into ``out``; return study.json's dict."""
+              timeout_s: Optional[float] = None, plots: bool = True,
+              known: Sequence[str] = ()) -> Dict[str, Any]:
+    """Run (or resume) the study; write its outputs into ``out``; return study.json's dict.
+
+    ``known``: parameters of both nodes whose drawn value the controller is given too in
+    each sample (``--controller-knows``), e.g. a control delay measured on the robot.
+    """
     from impact_qp.experiment import MODES, SCENARIOS, build_parameters
     if scenario not in SCENARIOS:
         raise ConfigurationError(f'unknown scenario {scenario!r}; choose one of '
@@ -105,6 +127,7 @@ def run_study(scenario: str, modes: Sequence[str], samples: int, uncertainty: st
         raise ConfigurationError(f'--samples must be >= 1, got {samples}')
     controller = dict(controller or {})
     dists = dist_mod.load(uncertainty)
+    _check_known(known, dists)
     # Names and values the experiment would refuse are refused here, before any run.
     first = dist_mod.draw(dists, seed, 0)
     params = build_parameters(scenario, modes[0], controller=controller, bridge=first,
@@ -114,7 +137,7 @@ def run_study(scenario: str, modes: Sequence[str], samples: int, uncertainty: st
     bound = nominal_bound(scenario, modes[0])
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    inputs = _inputs(scenario, modes, dists, seed, path, duration, controller)
+    inputs = _inputs(scenario, modes, dists, seed, path, duration, controller, known)
     done = _load_done(out_dir, inputs)
     (out_dir / CONFIG).write_text(json.dumps({'inputs': inputs}, indent=1))
     tasks = []
@@ -122,9 +145,11 @@ def run_study(scenario: str, modes: Sequence[str], samples: int, uncertainty: st
         for i in range(samples):
             if (mode, i) in done:
                 continue
+            drawn = dist_mod.draw(dists, seed, i)
+            told = dict(controller, **{name: drawn[name] for name in known})
             tasks.append({'scenario': scenario, 'mode': mode, 'sample': i, 'path': path,
-                          'duration': float(duration), 'controller': controller,
-                          'bridge': dist_mod.draw(dists, seed, i), 'nominal_bound': bound,
+                          'duration': float(duration), 'controller': told,
+                          'bridge': drawn, 'nominal_bound': bound,
                           'out': str(out_dir.resolve()), 'timeout_s': timeout_s})
     total = samples * len(modes)
     if done:
