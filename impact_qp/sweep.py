@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
-COLUMNS = ('mode', 'seed', 'status', 'wall_distance_m', 'first_contact_velocity_mps',
+COLUMNS = ('mode', 'seed', 'status', 'outcome', 'wall_distance_m', 'first_contact_velocity_mps',
            'closed_form_max_normal_velocity_mps', 'max_impulsive_torque_ratio', 'impact_count',
            'qp_failures', 'fallback_steps', 'max_torque_ratio', 'jump_prediction_error_median',
            'real_time_factor', 'wall_time_s')
@@ -45,17 +45,23 @@ def _run_one(scenario: str, mode: str, seed: int, out: Path, domain_id: int, rec
                       ('--physics-rate', 'physics_rate'), ('--params-file', 'params_file')):
         if opts.get(key):
             argv += [flag, str(opts[key])]
-    for key, value in (opts.get('controller') or {}).items():
+    # The robot's description reaches both nodes from either one (experiment's shared rule).
+    controller = dict(opts.get('controller') or {}, **(opts.get('robot_description') or {}))
+    for key, value in controller.items():
         argv += ['-p', f'{key}:={json.dumps(value)}']
+    if opts.get('q0') is not None:
+        argv += ['-b', f'q0:={json.dumps(list(opts["q0"]))}']
     for key, value in (opts.get('bridge') or {}).items():
         argv += ['-b', f'{key}:={json.dumps(value)}']
     out.mkdir(parents=True, exist_ok=True)
     with open(out / 'experiment.log', 'w') as log:
         code = subprocess.call(argv, stdout=log, stderr=subprocess.STDOUT)
-    row: Dict[str, Any] = {'mode': mode, 'seed': seed, 'status': 'ok' if code == 0 else
+    # Exit 3: the run ended, with no result (no impact, or another link first).
+    done = code in (0, 3)
+    row: Dict[str, Any] = {'mode': mode, 'seed': seed, 'status': 'ok' if done else
                            f'failed (exit {code}, see {out / "experiment.log"})'}
     summary_path = out / 'summary.json'
-    if code == 0 and summary_path.is_file():
+    if done and summary_path.is_file():
         summary = json.loads(summary_path.read_text())
         for key in COLUMNS[3:]:
             row[key] = summary.get(key)
@@ -103,8 +109,21 @@ def run_sweep(scenario: str, modes: Sequence[str], seeds: int, out: str, *,
         print(f'{scenario} {mode}: {agg["runs_ok"]}/{agg["runs"]} runs ok, first contact '
               f'{agg["first_contact_velocity_min"]}-{agg["first_contact_velocity_max"]} m/s, '
               f'worst impulsive-torque ratio {agg["worst_impulsive_torque_ratio"]} '
-              f'(seed {agg["worst_seed"]}), QP failures {agg["qp_failures_total"]}')
+              f'(seed {agg["worst_seed"]}), QP failures {agg["qp_failures_total"]}, outcomes '
+              + ', '.join(f'{k} {v}' for k, v in agg['outcomes'].items()))
     return rows
+
+
+def outcome_counts(rows) -> Dict[str, int]:
+    """{outcome: runs} (ok, qp_failure, no_impact, other_link_first; 'failed' for a run
+    that ended without a summary), in that order, zeros left out."""
+    counts: Dict[str, int] = {}
+    for row in rows:
+        key = row.get('outcome') if row.get('status') == 'ok' else 'failed'
+        counts[key or 'failed'] = counts.get(key or 'failed', 0) + 1
+    order = ('ok', 'qp_failure', 'no_impact', 'other_link_first', 'failed')
+    return {k: counts[k] for k in sorted(counts, key=lambda k: (order.index(k)
+                                                                if k in order else 9, k))}
 
 
 def _aggregate(rows: List[Dict[str, Any]]) -> Dict[str, Dict[str, Any]]:
@@ -122,6 +141,7 @@ def _aggregate(rows: List[Dict[str, Any]]) -> Dict[str, Dict[str, Any]]:
             'first_contact_velocity_max': max(v) if v else None,
             'worst_impulsive_torque_ratio': worst[0], 'worst_seed': worst[1],
             'qp_failures_total': sum(int(r.get('qp_failures') or 0) for r in ok),
+            'outcomes': outcome_counts(r for r in rows if r['mode'] == mode),
         }
     return out
 
