@@ -44,6 +44,8 @@ RECORDED_TOPICS = (
     ('/impact_qp_controller/status', 'std_msgs/msg/String'),
     ('/sim_bridge/impacts', 'std_msgs/msg/String'),
     ('/sim_bridge/status', 'std_msgs/msg/String'),
+    ('/robot_description', 'std_msgs/msg/String'),
+    ('/impact_qp/markers', 'visualization_msgs/msg/MarkerArray'),
 )
 
 

@@ -43,6 +43,7 @@ from sim_bridge.outputs import PUBLISHER_DEPTH, BridgeOutputs
 from sim_bridge.params import (BRIDGE_PARAMS, CONTACT_PARAMS, WALL_RANGE_PARAMS,
                                bridge_param_specs, check_consistency, substeps, world_config)
 from sim_bridge.report import BridgeRecords, write_report
+from sim_bridge.viz_outputs import ViewerOutputs
 from sim_bridge.world import SimWorld, StepResult
 
 __all__ = ['NODE_NAME', 'SimBridgeNode', 'bridge_param_specs', 'main']
@@ -94,6 +95,9 @@ class SimBridgeNode(Node):
                                 f'{os.urandom(3).hex()}')
         self.outputs = BridgeOutputs(self, self.joints, self.state_source_id,
                                      p['min_subscribers'], p['wait_for_subscriber'])
+        # /robot_description and /impact_qp/markers (docs/visualize.md)
+        self.viewer = ViewerOutputs(self, self.world, p, p['min_subscribers'],
+                                    p['wait_for_subscriber'])
         reliable = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
                               history=HistoryPolicy.KEEP_LAST, depth=PUBLISHER_DEPTH)
         topic = ACCELERATION_TOPIC if self.drive.acceleration else EFFORT_TOPIC
@@ -212,6 +216,7 @@ class SimBridgeNode(Node):
         q, dq = world.state()
         self.outputs.state(stamp_ns, self._p['wrench_frame'], force, torque, q[perm], dq[perm],
                            self.drive.tau_last[perm])
+        self.viewer.after_state(stamp_ns)
 
     def maybe_publish_status(self, force: bool = False) -> None:
         now = time.monotonic()
@@ -256,6 +261,7 @@ class SimBridgeNode(Node):
                 self.maybe_publish_status(force=True)
                 if self.running():
                     self.outputs.flush()      # the run's last messages reach every reader
+                    self.viewer.flush()
             except Exception:  # context may be gone already
                 pass
             self.write_report()

@@ -110,6 +110,17 @@ BRIDGE_PARAMS: Tuple[ParamSpec, ...] = (
        low=0.001, high=3600.0),
 )
 
+# What the bridge shows viewers (sim_bridge/viz_outputs.py, docs/visualize.md).
+VIEWER_PARAMS: Tuple[ParamSpec, ...] = (
+    _p('marker_rate_hz', 'double', 30.0, '/impact_qp/markers per second of sim time; 0 = no '
+       'markers', live=False, low=0.0, high=1000.0),
+    _p('marker_force_scale', 'double', 0.005, 'length of the force and predicted-impulse '
+       'arrows [m/N]', low=1e-6, high=1.0),
+    _p('marker_status_topic', 'string', '/impact_qp_controller/status', 'controller status '
+       'read for the predicted-impulse arrow; empty = no arrow', live=False),
+)
+BRIDGE_PARAMS = BRIDGE_PARAMS + VIEWER_PARAMS
+
 BRIDGE_PARAMS_BY_NAME: Dict[str, ParamSpec] = by_name(BRIDGE_PARAMS)
 
 

@@ -57,6 +57,9 @@ RECORDER_PARAMS: Tuple[ParamSpec, ...] = (
        low=0.0, high=3600.0),
     _p('discovery_period', 'double', 0.25, 'seconds (wall clock) between checks of the ROS '
        'graph for new topics', live=False, low=0.01, high=60.0),
+    _p('transient_local_topics', 'string_array', ['/robot_description', '/tf_static'],
+       'typed entries of topics subscribed transient local (latched by convention), so the '
+       'sample published before the match is recorded too', live=False),
     _p('queue_depth', 'int', 1000, 'subscription history depth (keep last), large enough for '
        '1 kHz topics', live=False, low=1, high=100000),
 )
@@ -107,6 +110,7 @@ class RecorderNode(Node):
         self._wanted_topics = {self.resolve_topic_name(t.split(':', 1)[0])
                                for t in self._topics if t}
         self._exclude = set(values['exclude_topics']) - {''}
+        self._latched = set(values['transient_local_topics']) - {''}
         output = values['output'] or time.strftime('bag_%Y%m%d-%H%M%S')
         self._depth = values['queue_depth']
         self.writer = BagWriter(output, chunk_size=values['chunk_size'],
@@ -160,11 +164,15 @@ class RecorderNode(Node):
             return
         # Without publishers (a typed entry of `topics`): reliable and volatile, which matches
         # every reliable publisher whatever its durability; the offered QoS stored is then the
-        # subscription's own (the publishers are not known yet).
+        # subscription's own (the publishers are not known yet). The transient_local_topics
+        # (/robot_description, /tf_static) are subscribed transient local instead: a volatile
+        # reader would miss the one sample published before it matched.
         reliable = all(p.qos_profile.reliability == ReliabilityPolicy.RELIABLE
                        for p in publishers)
         transient = bool(publishers) and all(
             p.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in publishers)
+        if not publishers and topic in self._latched:
+            transient = True    # a latched topic's publisher offers transient local
         qos = QoSProfile(
             history=HistoryPolicy.KEEP_LAST, depth=self._depth,
             reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
