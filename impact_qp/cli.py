@@ -19,6 +19,8 @@ NODE_COMMANDS = {
     'sim_bridge': 'sim_bridge.node',
     'recorder': 'impact_qp.nodes.recorder',
 }
+# Subcommands with their own parser (docs/visualize.md).
+VIEWER_COMMANDS = {'bag-tf': 'impact_qp.viz.bag_tf', 'render': 'impact_qp.viz.render'}
 NODE_NAMES = {'controller': 'impact_qp_controller', 'sim-bridge': 'sim_bridge',
               'sim_bridge': 'sim_bridge', 'recorder': 'impact_qp_recorder'}
 
@@ -61,6 +63,8 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    'file, -p or -b names an unknown node or parameter (each node then warns)')
     p.add_argument('--no-record', action='store_true', help='do not record a bag')
     p.add_argument('--no-plots', action='store_true', help='do not write plots')
+    p.add_argument('--no-video', action='store_true', help='do not write the video '
+                   '(experiment: OUT/impact.mp4, docs/visualize.md)')
     p.add_argument('--timeout', type=float, help='wall-clock limit [s]')
     p.add_argument('--quiet', action='store_true', help='no progress lines')
 
@@ -84,6 +88,11 @@ def cmd_experiment(args) -> int:
     if not args.no_record and not args.no_plots:
         from impact_qp.plot import plot_bag
         plot_bag(f'{args.out}/bag', f'{args.out}/plots')
+    if not args.no_record and not args.no_video:
+        from impact_qp.viz.render import render
+        video = render(f'{args.out}/bag', f'{args.out}/impact.mp4')
+        print(f'video: {video.path} ({video.frames} frames, {video.slow_frames} in slow '
+              f'motion; {video.seconds:.1f} s)')
     print(format_summary(summary))
     print(f'summary: {args.out}/summary.json')
     if summary.get('outcome') in ('no_impact', 'other_link_first'):
@@ -214,6 +223,10 @@ def build_parser() -> argparse.ArgumentParser:
                    '(impact_qp bag-recover BAG)', add_help=False)
     sub.add_parser('bag-info', help='what `ros2 bag info BAG` prints (impact_qp bag-info BAG)',
                    add_help=False)
+    sub.add_parser('bag-tf', help='write /tf and /tf_static into a bag (impact_qp bag-tf BAG)',
+                   add_help=False)
+    sub.add_parser('render', help='a video of a run from its bag (impact_qp render BAG '
+                   '--out FILE.mp4)', add_help=False)
     for name in NODE_COMMANDS:
         sub.add_parser(name, help=f'run the {name} node (args go to the node, e.g. --ros-args)',
                        add_help=False)
@@ -234,6 +247,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     if argv and argv[0] == 'bag-info':
         from impact_qp.bag.info import main as bag_info_main
         return bag_info_main(argv[1:])
+    if argv and argv[0] in VIEWER_COMMANDS:
+        import importlib
+        return int(importlib.import_module(VIEWER_COMMANDS[argv[0]]).main(argv[1:]) or 0)
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)

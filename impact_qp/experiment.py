@@ -323,8 +323,12 @@ class _Monitor:
 
 def run_experiment(scenario: str, mode: str, out: str, *, record: bool = True,
                    domain_id: Optional[int] = None, timeout_s: Optional[float] = None,
-                   quiet: bool = False, **param_options) -> Dict[str, Any]:
+                   quiet: bool = False, tf: bool = True,
+                   **param_options) -> Dict[str, Any]:
     """Run one experiment end to end; return the summary (also written to out/summary.json).
+
+    With ``record`` and ``tf``, ``impact_qp bag-tf`` then writes /tf and /tf_static into the
+    bag.
 
     Raises ExperimentError naming the node that died or timed out, with its log tail.
     """
@@ -407,6 +411,10 @@ def run_experiment(scenario: str, mode: str, out: str, *, record: bool = True,
         procs.kill_all()
         monitor.close()
     wall_time = time.monotonic() - t_wall0
+    if record and tf:
+        # /tf and /tf_static for viewers, from the recorded joint states (docs/visualize.md)
+        from impact_qp.viz.bag_tf import add_tf
+        add_tf(str(bag_dir))
     from impact_qp.summary import summarize
     summary = summarize(out_dir, params, scenario, mode, wall_time,
                         bag_dir if record else None)

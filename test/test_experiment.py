@@ -42,8 +42,9 @@ def test_the_results_table_does_not_round_a_ratio_to_its_threshold():
     assert rows['first contact velocity'] == '-'
 
 
-def experiment(tmp_path_factory, scenario, mode, duration, seed, *extra):
+def experiment(tmp_path_factory, scenario, mode, duration, seed, *extra, video=False):
     out = tmp_path_factory.mktemp(f'{scenario}_{mode}')
+    extra = extra if video else extra + ('--no-video',)
     proc = subprocess.run([sys.executable, '-m', 'impact_qp.cli', 'experiment', '--scenario',
                            scenario, '--mode', mode, '--out', str(out), '--duration',
                            str(duration), '--seed', str(seed), '--quiet', *extra],
@@ -117,7 +118,8 @@ def aware(tmp_path_factory):
 
 @pytest.fixture(scope='module')
 def stabilization(tmp_path_factory):
-    return experiment(tmp_path_factory, 'stabilization', 'impact-aware', 3.0, 0)   # README
+    return experiment(tmp_path_factory, 'stabilization', 'impact-aware', 3.0, 0,  # README
+                      video=True)
 
 
 def _ur5_urdf():
@@ -198,6 +200,33 @@ def test_plots_read_from_the_bag_alone(stabilization):
     assert series['contact_force']['force_normal'] == n_wrench
     assert series['contact_force']['f_qp_normal'] == n_full_status
     assert series['contact_velocity']['impacts'] == len(data['/sim_bridge/impacts'])
+
+
+def test_the_default_run_can_be_watched(stabilization):
+    """The bag holds what RViz2 and Foxglove need, and impact.mp4 shows the arm reach the
+    wall (docs/visualize.md)."""
+    import imageio_ffmpeg
+    from rosbags.highlevel import AnyReader
+    out, s = stabilization
+    counts = {}
+    with AnyReader([out / 'bag']) as reader:
+        types = {c.topic: c.msgtype for c in reader.connections}
+        for connection, _t, raw in reader.messages():
+            if connection.topic in ('/robot_description', '/tf', '/tf_static',
+                                    '/impact_qp/markers'):
+                reader.deserialize(raw, connection.msgtype)
+            counts[connection.topic] = counts.get(connection.topic, 0) + 1
+    assert types['/tf'] == types['/tf_static'] == 'tf2_msgs/msg/TFMessage'
+    assert types['/impact_qp/markers'] == 'visualization_msgs/msg/MarkerArray'
+    assert counts['/robot_description'] == 1 and counts['/tf_static'] == 1
+    assert counts['/tf'] == 1 + round(3.0 * 200)         # one per stamp: start + every step
+    assert abs(counts['/impact_qp/markers'] - 3.0 * 30) <= 2
+    reader = imageio_ffmpeg.read_frames(str(out / 'impact.mp4'))
+    next(reader)
+    frames = sum(1 for _ in reader)
+    assert s['tip_impacts'] >= 1
+    # 30 frames per s of sim time, 5 times as many in the 0.3 s around an impact
+    assert frames >= 3.0 * 30 + 0.3 * 30 * 4, frames
 
 
 def test_max_impulse_beats_statics(tmp_path_factory):

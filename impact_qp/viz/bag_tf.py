@@ -178,7 +178,7 @@ def tf_messages(urdf_text: str, states) -> Tuple[Dict[int, Dict[str, Any]], Dict
         kin.set_positions(names, positions)
         stamp = {'sec': stamp_ns // 1_000_000_000, 'nanosec': stamp_ns % 1_000_000_000}
         dynamic[index] = {'transforms': [_transform_dict(stamp, *t)
-                                            for t in kin.transforms(moving)]}
+                                         for t in kin.transforms(moving)]}
     return dynamic, {'transforms': statics}
 
 

@@ -32,7 +32,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from impact_qp.core.errors import ConfigurationError, ImpactQPError
-from impact_qp.viz.markers import MARKERS_TOPIC, NS_WALL
+from impact_qp.viz.markers import FORCE_DRAW_MIN_N, MARKERS_TOPIC, NS_POINT, NS_WALL
 from impact_qp.viz.urdf import local_urdf, quaternion_matrix
 
 ROBOT_DESCRIPTION_TOPIC = '/robot_description'
@@ -41,6 +41,7 @@ WRENCH_TOPIC = '/force_torque_sensor_broadcaster/wrench'
 STATUS_TOPIC = '/impact_qp_controller/status'
 IMPACTS_TOPIC = '/sim_bridge/impacts'
 FORMATS = ('.mp4', '.gif', '.webp')
+FORCE_SCALE = 0.005     # m/N, the bridge's default marker_force_scale
 
 
 @dataclasses.dataclass
@@ -54,8 +55,8 @@ class RenderOptions:
     width: int = 640
     height: int = 360
     wall_view_size: float = 0.8
-    camera_yaw: float = 30.0
-    camera_pitch: float = 15.0
+    camera_yaw: float = 12.0
+    camera_pitch: float = 12.0
     max_frames: Optional[int] = None
     quality: int = 7
     jobs: Optional[int] = None      # worker processes; None: one per core
@@ -76,6 +77,8 @@ class Replay:
     impacts_t: List[float]
     walls: List[Tuple[float, np.ndarray, Tuple[float, ...], Tuple[float, ...]]]
     normal: np.ndarray
+    contact_t: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+    contact_p: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
 
 
 def _stamp_s(header) -> float:
@@ -97,6 +100,7 @@ def read_replay(bag_dir: str) -> Replay:
     urdf = None
     names: List[str] = []
     js_t, js_q, w_t, w_f, s_t, s_vn, impacts, walls = [], [], [], [], [], [], [], []
+    c_t, c_p = [], []
     normal = None
     topics = [ROBOT_DESCRIPTION_TOPIC, JOINT_STATES_TOPIC, WRENCH_TOPIC, STATUS_TOPIC,
               IMPACTS_TOPIC, MARKERS_TOPIC]
@@ -133,6 +137,10 @@ def read_replay(bag_dir: str) -> Replay:
                     continue
             else:
                 for marker in msg.markers:
+                    if marker.ns == NS_POINT and marker.action == 0:
+                        c_t.append(_stamp_s(marker.header))
+                        pos = marker.pose.position
+                        c_p.append((pos.x, pos.y, pos.z))
                     if marker.ns == NS_WALL and marker.action == 0:
                         p, o, s = marker.pose.position, marker.pose.orientation, marker.scale
                         pose = (np.array([p.x, p.y, p.z]), (o.x, o.y, o.z, o.w),
@@ -151,7 +159,8 @@ def read_replay(bag_dir: str) -> Replay:
     return Replay(urdf, names, np.asarray(js_t)[order], np.asarray(js_q, float)[order],
                   np.asarray(w_t, float), np.asarray(w_f, float).reshape(-1, 3),
                   np.asarray(s_t, float), np.asarray(s_vn, float), sorted(impacts), walls,
-                  normal / np.linalg.norm(normal))
+                  normal / np.linalg.norm(normal), np.asarray(c_t, float),
+                  np.asarray(c_p, float).reshape(-1, 3))
 
 
 def _same_wall(a, b) -> bool:
@@ -208,7 +217,7 @@ class SceneRenderer:
             raise
 
     def _build(self) -> None:
-        p, cid, replay, opts = self.p, self.cid, self.replay, self.opts
+        p, cid, replay = self.p, self.cid, self.replay
         text = local_urdf(replay.urdf)
         with tempfile.TemporaryDirectory(prefix='impact_qp_render_') as tmp:
             path = os.path.join(tmp, 'robot.urdf')
@@ -217,7 +226,7 @@ class SceneRenderer:
             try:
                 self.robot = p.loadURDF(path, useFixedBase=True, physicsClientId=cid)
             except p.error as exc:
-                raise ConfigurationError(f'pybullet cannot load the bag\'s robot description: '
+                raise ConfigurationError("pybullet cannot load the bag's robot description: "
                                          f'{exc}') from exc
         self.joint_index: Dict[str, int] = {}
         for j in range(p.getNumJoints(self.robot, physicsClientId=cid)):
@@ -289,11 +298,21 @@ class SceneRenderer:
                      math.sin(pitch) * z)
         fov = 45.0
         radius = max(0.5 * np.linalg.norm(hi - lo), 0.3)
-        distance = 1.15 * radius / math.tan(math.radians(fov) / 2.0)
+        distance = 0.95 * radius / math.tan(math.radians(fov) / 2.0)
         eye = target + distance * direction
         self.view = p.computeViewMatrix(eye.tolist(), target.tolist(), z.tolist())
         self.projection = p.computeProjectionMatrixFOV(fov, opts.width / opts.height, 0.05,
                                                        distance * 4.0)
+        # pybullet's matrices are column-major
+        self.clip = (np.reshape(self.projection, (4, 4)).T @ np.reshape(self.view, (4, 4)).T)
+
+    def pixel(self, point: Sequence[float]) -> Optional[Tuple[float, float]]:
+        """Image coordinates of a world point (None behind the camera)."""
+        x = self.clip @ np.append(np.asarray(point, float), 1.0)
+        if x[3] <= 1e-9:
+            return None
+        return ((x[0] / x[3] + 1.0) / 2.0 * self.opts.width,
+                (1.0 - x[1] / x[3]) / 2.0 * self.opts.height)
 
     def image(self, t: float, segmentation: bool = False):
         """RGB (H, W, 3) uint8 at sim time t, and the segmentation mask (body ids) when
@@ -314,6 +333,42 @@ class SceneRenderer:
             self.p.disconnect(physicsClientId=self.cid)
         except Exception:   # noqa: B902 - already gone
             pass
+
+
+def draw_force(rgb: np.ndarray, scene: SceneRenderer, t: float,
+               scale: float = FORCE_SCALE) -> np.ndarray:
+    """The measured force at sim time t as a red arrow from the contact point (``scale``
+    m/N, as the markers draw it); the image unchanged below 0.5 N or without markers."""
+    replay = scene.replay
+    if not replay.wrench_t.size or not replay.contact_t.size:
+        return rgb
+    force = replay.wrench_f[_latest(replay.wrench_t, t)]
+    if np.linalg.norm(force) < FORCE_DRAW_MIN_N:
+        return rgb
+    start = replay.contact_p[_latest(replay.contact_t, t)]
+    a, b = scene.pixel(start), scene.pixel(start + scale * force)
+    if a is None or b is None:
+        return rgb
+    from PIL import Image, ImageDraw
+    image = Image.fromarray(rgb)
+    draw = ImageDraw.Draw(image)
+    width = max(2, scene.opts.height // 90)
+    d = np.subtract(b, a)
+    length = float(np.hypot(*d))
+    if length < 1.0:
+        return rgb
+    u = d / length
+    head = min(length, 5.0 * width)
+    base = np.asarray(b) - head * u
+    normal = np.array([-u[1], u[0]]) * head * 0.5
+    draw.line([tuple(a), tuple(base)], fill=(220, 25, 25), width=width)
+    draw.polygon([tuple(b), tuple(base + normal), tuple(base - normal)], fill=(220, 25, 25))
+    return np.asarray(image)
+
+
+def frame_image(scene: SceneRenderer, t: float) -> np.ndarray:
+    """The rendered scene at sim time t with the force arrow."""
+    return draw_force(scene.image(t), scene, t)
 
 
 class Overlay:
@@ -428,7 +483,7 @@ def _init_worker(replay: Replay, opts: RenderOptions) -> None:
 
 
 def _worker_image(t: float) -> np.ndarray:
-    return _WORKER['scene'].image(t)
+    return frame_image(_WORKER['scene'], t)
 
 
 def _images(replay: Replay, opts: RenderOptions, times: np.ndarray):
@@ -439,7 +494,7 @@ def _images(replay: Replay, opts: RenderOptions, times: np.ndarray):
         scene = SceneRenderer(replay, opts)
         try:
             for t in times:
-                yield scene.image(float(t))
+                yield frame_image(scene, float(t))
         finally:
             scene.close()
         return
