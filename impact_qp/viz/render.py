@@ -240,6 +240,7 @@ class SceneRenderer:
                                        basePosition=[0.0, 0.0, -0.006], physicsClientId=cid)
         self.wall = None
         self._wall_index: Optional[int] = None
+        self._background = None
         self._camera()
 
     def _set_wall(self, t: float) -> None:
@@ -314,19 +315,55 @@ class SceneRenderer:
         return ((x[0] / x[3] + 1.0) / 2.0 * self.opts.width,
                 (1.0 - x[1] / x[3]) / 2.0 * self.opts.height)
 
-    def image(self, t: float, segmentation: bool = False):
-        """RGB (H, W, 3) uint8 at sim time t, and the segmentation mask (body ids) when
-        asked."""
+    def _render(self, segmentation: bool = False):
         p, opts = self.p, self.opts
-        self.set_time(t)
         flags = 0 if segmentation else p.ER_NO_SEGMENTATION_MASK
-        _w, _h, rgba, _depth, seg = p.getCameraImage(
+        _w, _h, rgba, depth, seg = p.getCameraImage(
             opts.width, opts.height, self.view, self.projection, renderer=p.ER_TINY_RENDERER,
             flags=flags, lightDirection=[0.4, -0.6, 1.0], shadow=0, physicsClientId=self.cid)
-        rgb = np.reshape(np.asarray(rgba, dtype=np.uint8), (opts.height, opts.width, 4))[..., :3]
+        shape = (opts.height, opts.width)
+        rgb = np.reshape(np.asarray(rgba, dtype=np.uint8), shape + (4,))[..., :3]
+        return rgb, np.reshape(np.asarray(depth, dtype=np.float32), shape), \
+            (np.reshape(np.asarray(seg), shape) if segmentation else None)
+
+    def _away(self, bodies: Sequence[int]):
+        """Move ``bodies`` out of the view; returns their poses to put them back."""
+        p, cid = self.p, self.cid
+        poses = [p.getBasePositionAndOrientation(b, physicsClientId=cid) for b in bodies]
+        for b in bodies:
+            p.resetBasePositionAndOrientation(b, [0.0, 0.0, 1e4], [0, 0, 0, 1],
+                                              physicsClientId=cid)
+        return poses
+
+    def _back(self, bodies: Sequence[int], poses) -> None:
+        for b, (position, orientation) in zip(bodies, poses):
+            self.p.resetBasePositionAndOrientation(b, position, orientation,
+                                                   physicsClientId=self.cid)
+
+    def image(self, t: float, segmentation: bool = False):
+        """RGB (H, W, 3) uint8 at sim time t, and the segmentation mask (body ids) when
+        asked.
+
+        The floor and the wall change only at a reset: they are drawn once (colour and
+        depth), and each frame draws the arm alone and keeps its pixels where it is nearer
+        than them (a fill of the large wall and floor costs as much as the arm's meshes).
+        """
+        self.set_time(t)
         if segmentation:
-            return rgb, np.reshape(np.asarray(seg), (opts.height, opts.width))
-        return rgb
+            rgb, _depth, seg = self._render(True)
+            return rgb, seg
+        statics = [b for b in (self.floor, self.wall) if b is not None]
+        if self._background is None or self._background[0] != self._wall_index:
+            poses = self._away([self.robot])
+            rgb, depth, _ = self._render()
+            self._back([self.robot], poses)
+            self._background = (self._wall_index, rgb, depth)
+        _index, bg_rgb, bg_depth = self._background
+        poses = self._away(statics)
+        rgb, depth, _ = self._render()
+        self._back(statics, poses)
+        arm = depth < np.minimum(bg_depth, 1.0)
+        return np.where(arm[..., None], rgb, bg_rgb)
 
     def close(self) -> None:
         try:
