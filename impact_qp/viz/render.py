@@ -42,6 +42,10 @@ STATUS_TOPIC = '/impact_qp_controller/status'
 IMPACTS_TOPIC = '/sim_bridge/impacts'
 FORMATS = ('.mp4', '.gif', '.webp')
 FORCE_SCALE = 0.005     # m/N, the bridge's default marker_force_scale
+# A frame is drawn again only if a joint moved more than this since the last one drawn: 5e-4 rad
+# moves a point 1 m away by 0.5 mm, a fifth of a pixel of the default view (about 2.5 mm a
+# pixel); an arm pressing on the wall hardly moves.
+STILL_RAD = 5e-4
 
 
 @dataclasses.dataclass
@@ -241,6 +245,7 @@ class SceneRenderer:
         self.wall = None
         self._wall_index: Optional[int] = None
         self._background = None
+        self._last = None
         self._camera()
 
     def _set_wall(self, t: float) -> None:
@@ -347,11 +352,17 @@ class SceneRenderer:
         The floor and the wall change only at a reset: they are drawn once (colour and
         depth), and each frame draws the arm alone and keeps its pixels where it is nearer
         than them (a fill of the large wall and floor costs as much as the arm's meshes).
+        While no joint moves by more than ``STILL_RAD``, the last picture is returned.
         """
         self.set_time(t)
         if segmentation:
             rgb, _depth, seg = self._render(True)
             return rgb, seg
+        q = self.replay.js_q[_latest(self.replay.js_t, t)]
+        last = self._last
+        if last is not None and last[0] == self._wall_index and \
+                np.max(np.abs(q - last[1]), initial=0.0) <= STILL_RAD:
+            return last[2]      # the arm has not moved: the same picture
         statics = [b for b in (self.floor, self.wall) if b is not None]
         if self._background is None or self._background[0] != self._wall_index:
             poses = self._away([self.robot])
@@ -363,7 +374,9 @@ class SceneRenderer:
         rgb, depth, _ = self._render()
         self._back(statics, poses)
         arm = depth < np.minimum(bg_depth, 1.0)
-        return np.where(arm[..., None], rgb, bg_rgb)
+        image = np.where(arm[..., None], rgb, bg_rgb)
+        self._last = (self._wall_index, q.copy(), image)
+        return image
 
     def close(self) -> None:
         try:
