@@ -114,8 +114,10 @@ BRIDGE_PARAMS: Tuple[ParamSpec, ...] = (
 VIEWER_PARAMS: Tuple[ParamSpec, ...] = (
     _p('marker_rate_hz', 'double', 30.0, '/impact_qp/markers per second of sim time; 0 = no '
        'markers', live=False, low=0.0, high=1000.0),
-    _p('marker_force_scale', 'double', 0.005, 'length of the force and predicted-impulse '
-       'arrows [m/N]', low=1e-6, high=1.0),
+    _p('marker_force_scale', 'double', 0.005, 'length of the measured-force arrow [m/N]',
+       low=1e-6, high=1.0),
+    _p('marker_impulse_scale', 'double', 0.1, 'length of the predicted-impulse arrow [m/(N s)]',
+       low=1e-6, high=100.0),
     _p('marker_status_topic', 'string', '/impact_qp_controller/status', 'controller status '
        'read for the predicted-impulse arrow; empty = no arrow', live=False),
 )

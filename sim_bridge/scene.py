@@ -81,7 +81,7 @@ class SceneReader:
         shape = p.getCollisionShapeData(wall, -1, physicsClientId=cid)[0]
         return np.array(centre), tuple(quat), tuple(float(v) for v in shape[3])
 
-    def state(self, predicted_force: Optional[np.ndarray] = None) -> SceneState:
+    def state(self, predicted_impulse: Optional[np.ndarray] = None) -> SceneState:
         """The scene now (force: the wall's on the tip, averaged over the last control step,
         as the bridge publishes it)."""
         world = self.world
@@ -91,4 +91,4 @@ class SceneReader:
             time_ns=int(world.time_ns), link_poses=self.link_poses(), wall_center=centre,
             wall_quat=quat, wall_size=size, contact_point=world.contact_point(),
             force=force, in_contact=world.in_contact, normal=world.n,
-            normal_velocity=world.normal_velocity(), predicted_force=predicted_force)
+            normal_velocity=world.normal_velocity(), predicted_impulse=predicted_impulse)

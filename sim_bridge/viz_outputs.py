@@ -16,8 +16,9 @@ The predicted-impulse arrow needs the controller's prediction: the bridge subscr
 in the middleware, and the controller's reliable publisher never waits for this reader) and
 decodes the last one received only when it draws. The arrow is then F̄ = (Jᵀ)⁺ Δτ with the
 simulator's contact Jacobian at the state drawn (:func:`impact_qp.viz.markers.
-predicted_impulsive_force`); a status more than ``STATUS_MAX_AGE_S`` of sim time older than
-the state is not drawn.
+predicted_impulsive_force`), times δt (``impact_duration``, which the scenarios set equal to
+the controller's ``impact_duration_s``) for the impulse; a status more than
+``STATUS_MAX_AGE_S`` of sim time older than the state is not drawn.
 """
 
 from __future__ import annotations
@@ -66,7 +67,8 @@ class ViewerOutputs:
             MarkerArray, MARKERS_TOPIC,
             QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
                        history=HistoryPolicy.KEEP_LAST, depth=MARKERS_DEPTH))
-        self.builder = MarkerBuilder(self.scene.tree.visuals, params['marker_force_scale'])
+        self.builder = MarkerBuilder(self.scene.tree.visuals, params['marker_force_scale'],
+                                     params['marker_impulse_scale'])
         self.period_ns = max(1, int(round(1e9 / rate)))
         topic = params['marker_status_topic']
         if topic:
@@ -129,9 +131,12 @@ class ViewerOutputs:
         status = self._status()
         if status is not None and isinstance(status.get('t'), (int, float)) and \
                 0.0 <= world.time - status['t'] <= STATUS_MAX_AGE_S:
-            predicted = predicted_impulsive_force(status, world.joint_names,
-                                                  world.contact_jacobian())
+            force = predicted_impulsive_force(status, world.joint_names,
+                                              world.contact_jacobian())
+            if force is not None:   # F̄ over δt: the controller's δt, the bridge's equal one
+                predicted = force * float(self._params['impact_duration'])
         self.builder.force_scale = float(self._params['marker_force_scale'])
+        self.builder.impulse_scale = float(self._params['marker_impulse_scale'])
         return self.builder.marker_array(self.scene.state(predicted))
 
     def flush(self, timeout_s: float = 1.0) -> bool:

@@ -153,6 +153,18 @@ def test_predicted_impulse_arrow_is_the_controllers_prediction(world):
         is None
     assert predicted_impulsive_force(dict(status, status='fallback:qp'), world.joint_names,
                                      J) is None
+    # the arrow: the impulse F̄ δt from the contact point, impulse_scale m per N s
+    from sim_bridge.scene import SceneReader
+    scene = SceneReader(world)
+    impulse = f_bar * 0.005
+    markers = MarkerBuilder(scene.tree.visuals, impulse_scale=0.2).markers(
+        scene.state(impulse))
+    arrow = _by_ns(markers)[NS_IMPULSE][0]
+    start, end = (np.array([q.x, q.y, q.z]) for q in arrow.points)
+    assert arrow.action == arrow.ADD
+    assert np.allclose(start, world.contact_point(), atol=1e-12)
+    assert np.allclose(end - start, 0.2 * impulse, atol=1e-12)
+    assert 'predicted impulse 0.20 N s' in _by_ns(markers)['label'][0].text
 
 
 @pytest.fixture(scope='module')

@@ -90,8 +90,9 @@ def write_direct_bag(bag_dir: Path, duration: float = 1.0,
                          serialize_message(String(data=json.dumps(status))), ns)
             if ns >= next_marker:
                 next_marker = (ns // period_ns + 1) * period_ns
-                predicted = predicted_impulsive_force(status, world.joint_names,
-                                                      world.contact_jacobian())
+                force = predicted_impulsive_force(status, world.joint_names,
+                                                  world.contact_jacobian())
+                predicted = None if force is None else force * config.impact_duration_s
                 writer.write('/impact_qp/markers',
                              serialize_message(builder.marker_array(scene.state(predicted))),
                              ns)

@@ -10,9 +10,10 @@ Namespaces (``ns``), every marker in the ``world`` frame (= the robot's base fra
 ``contact_force``      an arrow from the contact point along the measured force of the
                        wall on the tip, ``force_scale`` m per N (deleted below 0.5 N)
 ``predicted_impulse``  an arrow from the contact point along the controller's predicted
-                       impulsive force (:func:`predicted_impulsive_force`), same scale,
-                       drawn only while the controller is in its approach phase
-``label``              a text: sim time, measured normal force, normal velocity
+                       impulse F̄ δt (:func:`predicted_impulsive_force`), ``impulse_scale``
+                       m per N s, drawn only while the controller is in its approach phase
+``label``              a text: sim time, measured normal force, normal velocity (and the
+                       predicted impulse while there is one)
 ``links``              one mesh (or primitive) per visual of every link, at its pose, so a
                        viewer shows the arm without TF
 =====================  =============================================================
@@ -33,6 +34,7 @@ from impact_qp.viz.urdf import quaternion_matrix, quaternion_xyzw, rpy_matrix, V
 FRAME = 'world'
 MARKERS_TOPIC = '/impact_qp/markers'
 FORCE_DRAW_MIN_N = 0.5
+IMPULSE_DRAW_MIN_NS = 1e-3
 NS_WALL, NS_POINT, NS_FORCE, NS_IMPULSE, NS_LABEL, NS_LINKS = (
     'wall', 'contact_point', 'contact_force', 'predicted_impulse', 'label', 'links')
 _GREY = (0.75, 0.75, 0.78, 1.0)
@@ -54,7 +56,7 @@ class SceneState:
         in_contact: the tip touches the wall.
         normal: the wall's outward unit normal.
         normal_velocity: approach velocity v_n = -nᵀṗ of the contact point [m/s].
-        predicted_force: the controller's predicted impulsive force [N], or None.
+        predicted_impulse: the controller's predicted impulse on the tip [N s], or None.
 
     """
 
@@ -68,7 +70,7 @@ class SceneState:
     in_contact: bool
     normal: np.ndarray
     normal_velocity: float = 0.0
-    predicted_force: Optional[np.ndarray] = None
+    predicted_impulse: Optional[np.ndarray] = None
 
 
 def visual_pose(link_pose: Pose, visual: Visual) -> Pose:
@@ -127,11 +129,12 @@ class MarkerBuilder:
     """
 
     def __init__(self, visuals: Sequence[Visual], force_scale: float = 0.005,
-                 frame: str = FRAME) -> None:
+                 impulse_scale: float = 0.1, frame: str = FRAME) -> None:
         from visualization_msgs.msg import Marker
         self._Marker = Marker
         self.visuals = list(visuals)
         self.force_scale = float(force_scale)
+        self.impulse_scale = float(impulse_scale)
         self.frame = frame
 
     def _marker(self, ns: str, kind: int, stamp, marker_id: int = 0):
@@ -143,14 +146,14 @@ class MarkerBuilder:
         return m
 
     def _arrow(self, ns: str, stamp, start: np.ndarray, vector: Optional[np.ndarray],
-               rgba: Sequence[float]):
+               scale: float, smallest: float, rgba: Sequence[float]):
         from geometry_msgs.msg import Point
         m = self._marker(ns, self._Marker.ARROW, stamp)
         if vector is None or not np.all(np.isfinite(vector)) or \
-                np.linalg.norm(vector) < FORCE_DRAW_MIN_N:
+                np.linalg.norm(vector) < smallest:
             m.action = self._Marker.DELETE
             return m
-        end = np.asarray(start, float) + self.force_scale * np.asarray(vector, float)
+        end = np.asarray(start, float) + scale * np.asarray(vector, float)
         m.points = [Point(x=float(a), y=float(b), z=float(c)) for a, b, c in (start, end)]
         _scale(m.scale, (0.012, 0.024, 0.03))
         _color(m.color, rgba)
@@ -174,13 +177,16 @@ class MarkerBuilder:
         _color(point.color, (1.0, 0.1, 0.1, 1.0) if scene.in_contact else (1.0, 0.85, 0.0, 1.0))
         out.append(point)
         out.append(self._arrow(NS_FORCE, stamp, scene.contact_point, scene.force,
-                               (0.9, 0.1, 0.1, 1.0)))
-        out.append(self._arrow(NS_IMPULSE, stamp, scene.contact_point, scene.predicted_force,
-                               (1.0, 0.55, 0.0, 0.9)))
+                               self.force_scale, FORCE_DRAW_MIN_N, (0.9, 0.1, 0.1, 1.0)))
+        out.append(self._arrow(NS_IMPULSE, stamp, scene.contact_point, scene.predicted_impulse,
+                               self.impulse_scale, IMPULSE_DRAW_MIN_NS, (1.0, 0.55, 0.0, 0.9)))
         label = self._marker(NS_LABEL, M.TEXT_VIEW_FACING, stamp)
         f_n = float(np.dot(scene.normal, scene.force))
         label.text = (f't = {scene.time_ns * 1e-9:.3f} s   f_n = {f_n:.1f} N   '
                       f'v_n = {scene.normal_velocity:.3f} m/s')
+        if scene.predicted_impulse is not None:
+            impulse = float(np.linalg.norm(scene.predicted_impulse))
+            label.text += f'   predicted impulse {impulse:.2f} N s'
         _pose(label.pose, np.asarray(scene.contact_point, float) + (0.0, 0.0, 0.15),
               (0, 0, 0, 1))
         label.scale.z = 0.04
