@@ -32,7 +32,7 @@ def _run_one(scenario: str, mode: str, seed: int, out: Path, domain_id: int, rec
     if not record:
         argv.append('--no-record')
     else:
-        argv.append('--no-plots')
+        argv += ['--no-plots', '--no-video']
     for flag, key in (('--robot', 'robot'), ('--control-rate', 'control_rate'),
                       ('--physics-rate', 'physics_rate'), ('--params-file', 'params_file')):
         if opts.get(key):

@@ -130,76 +130,76 @@ def _mcap_file(bag_dir: str) -> str:
     return os.path.join(bag_dir, files[0])
 
 
-def _read_inputs(path: str):
-    """The robot description and the joint states ((log_time, index, stamp_ns, names,
-    positions), in log-time order) of an MCAP file."""
+def _stamp(ns: int) -> Dict[str, int]:
+    return {'sec': ns // 1_000_000_000, 'nanosec': ns % 1_000_000_000}
+
+
+def _header_ns(msg) -> int:
+    return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+
+
+def _read_inputs(path: str) -> Tuple[Optional[str], Optional[int]]:
+    """The robot description and the stamp of the first joint state of an MCAP file."""
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
-    description = None
-    states = []
+    description, first = None, None
     with open(path, 'rb') as stream:
         reader = make_reader(stream, decoder_factories=[DecoderFactory()])
-        for _schema, channel, message, decoded in reader.iter_decoded_messages(
-                topics=[ROBOT_DESCRIPTION_TOPIC, JOINT_STATES_TOPIC]):
-            if channel.topic == ROBOT_DESCRIPTION_TOPIC:
-                description = description or decoded.data
-                continue
-            stamp = decoded.header.stamp
-            states.append((message.log_time, len(states),
-                           int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec),
-                           list(decoded.name), list(decoded.position)))
-    return description, states
+        for topic in (ROBOT_DESCRIPTION_TOPIC, JOINT_STATES_TOPIC):
+            for _schema, _channel, _message, decoded in reader.iter_decoded_messages(
+                    topics=[topic]):
+                if topic == ROBOT_DESCRIPTION_TOPIC:
+                    description = decoded.data
+                else:
+                    first = _header_ns(decoded)
+                break
+    return description, first
 
 
-def tf_messages(urdf_text: str, states) -> Tuple[Dict[int, Dict[str, Any]], Dict[str, Any]]:
-    """The /tf messages (keyed by the joint state's index in log-time order) and the
-    /tf_static one.
-
-    ``states``: (log_time, index, stamp_ns, names, positions) in log-time order; a state
-    whose stamp is not newer than the last one drawn gives no /tf (tf2 refuses a repeated
-    stamp).
-    """
-    kin = Kinematics(urdf_text)
-    moving, fixed = kin.tree.moving_joints, kin.tree.fixed_joints
-    first_stamp = {'sec': 0, 'nanosec': 0}
-    if states:
-        ns = states[0][2]
-        first_stamp = {'sec': ns // 1_000_000_000, 'nanosec': ns % 1_000_000_000}
-    statics = [_transform_dict(first_stamp, *t) for t in kin.transforms(fixed)]
+def static_message(kin: Kinematics, stamp_ns: int) -> Dict[str, Any]:
+    """The /tf_static TFMessage: every fixed joint, and world -> root when the root link has
+    another name."""
+    stamp = _stamp(stamp_ns)
+    transforms = [_transform_dict(stamp, *t) for t in kin.transforms(kin.tree.fixed_joints)]
     if kin.tree.root != WORLD_FRAME:
-        statics.insert(0, _transform_dict(first_stamp, WORLD_FRAME, kin.tree.root, (0, 0, 0),
-                                          (0, 0, 0, 1)))
-    dynamic: Dict[int, Dict[str, Any]] = {}
-    last = None
-    for _log_time, index, stamp_ns, names, positions in states:
-        if last is not None and stamp_ns <= last:
-            continue
-        last = stamp_ns
-        kin.set_positions(names, positions)
-        stamp = {'sec': stamp_ns // 1_000_000_000, 'nanosec': stamp_ns % 1_000_000_000}
-        dynamic[index] = {'transforms': [_transform_dict(stamp, *t)
-                                         for t in kin.transforms(moving)]}
-    return dynamic, {'transforms': statics}
+        transforms.insert(0, _transform_dict(stamp, WORLD_FRAME, kin.tree.root, (0, 0, 0),
+                                             (0, 0, 0, 1)))
+    return {'transforms': transforms}
+
+
+def tf_message(kin: Kinematics, stamp_ns: int, names: Sequence[str],
+               positions: Sequence[float]) -> Dict[str, Any]:
+    """The /tf TFMessage of one joint state: every moving joint, parent -> child link."""
+    kin.set_positions(names, positions)
+    stamp = _stamp(stamp_ns)
+    return {'transforms': [_transform_dict(stamp, *t)
+                           for t in kin.transforms(kin.tree.moving_joints)]}
 
 
 def add_tf(bag_dir: str, *, compression: str = 'zstd') -> TfResult:
     """Write /tf and /tf_static into the bag at ``bag_dir`` (see the module's docstring).
+
+    One pass over the messages, in log-time order (memory does not grow with the bag): each
+    joint state newer than the last one drawn is followed by its /tf (tf2 refuses a repeated
+    stamp: the bridge's republished start state gives one).
 
     Raises:
         BagError: no single ``<name>_0.mcap``, no ``/robot_description`` or no joint state.
 
     """
     from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
     start = time.monotonic()
     bag_dir = os.path.abspath(bag_dir)
     path = _mcap_file(bag_dir)
-    description, states = _read_inputs(path)
+    description, first_ns = _read_inputs(path)
     if not description:
         raise BagError(f'{bag_dir}: no {ROBOT_DESCRIPTION_TOPIC} message (recorded by '
                        'impact_qp experiment from the bridge)')
-    if not states:
+    if first_ns is None:
         raise BagError(f'{bag_dir}: no {JOINT_STATES_TOPIC} message')
-    dynamic, static = tf_messages(description, states)
+    kin = Kinematics(description)
+    static = static_message(kin, first_ns)
     encode = tf_message_encoder()
     tmp_dir = bag_dir.rstrip(os.sep) + _TMP_SUFFIX
     if os.path.exists(tmp_dir):
@@ -207,6 +207,9 @@ def add_tf(bag_dir: str, *, compression: str = 'zstd') -> TfResult:
     stem = os.path.basename(path)[:-len('_0.mcap')]
     definition = ('ros2msg', tf_message_definition())
     type_hash = tf_message_type_hash()
+    frames = {t['child_frame_id'] for t in static['transforms']} | \
+        {t['header']['frame_id'] for t in static['transforms']}
+    count = 0
     try:
         writer = BagWriter(tmp_dir, stem, compression=compression)
         with open(path, 'rb') as stream:
@@ -225,9 +228,11 @@ def add_tf(bag_dir: str, *, compression: str = 'zstd') -> TfResult:
                              type_description_hash=type_hash, definition=definition)
             writer.add_topic(TF_TOPIC, TF_MESSAGE_TYPE, _qos('volatile', 100),
                              type_description_hash=type_hash, definition=definition)
+            decoders: Dict[int, Any] = {}
+            factory = DecoderFactory()
+            last_ns = None
             static_written = False
-            state_index = 0
-            for _schema, channel, message in reader.iter_messages(log_time_order=True):
+            for schema, channel, message in reader.iter_messages(log_time_order=True):
                 if channel.topic in (TF_TOPIC, TF_STATIC_TOPIC):
                     continue
                 if not static_written:
@@ -235,20 +240,26 @@ def add_tf(bag_dir: str, *, compression: str = 'zstd') -> TfResult:
                     static_written = True
                 writer.write(channel.topic, message.data, message.log_time,
                              message.publish_time)
-                if channel.topic == JOINT_STATES_TOPIC:
-                    if state_index in dynamic:
-                        writer.write(TF_TOPIC, encode(dynamic[state_index]),
-                                     message.log_time, message.publish_time)
-                    state_index += 1
+                if channel.topic != JOINT_STATES_TOPIC:
+                    continue
+                if schema.id not in decoders:
+                    decoders[schema.id] = factory.decoder_for(channel.message_encoding, schema)
+                state = decoders[schema.id](message.data)
+                stamp_ns = _header_ns(state)
+                if last_ns is not None and stamp_ns <= last_ns:
+                    continue
+                last_ns = stamp_ns
+                tf = tf_message(kin, stamp_ns, list(state.name), list(state.position))
+                if count == 0:
+                    frames |= {t['child_frame_id'] for t in tf['transforms']}
+                writer.write(TF_TOPIC, encode(tf), message.log_time, message.publish_time)
+                count += 1
         writer.close()
         os.replace(writer.mcap_path, path)
         os.replace(writer.metadata_path, os.path.join(bag_dir, 'metadata.yaml'))
     finally:
         shutil.rmtree(tmp_dir, ignore_errors=True)
-    frames = sorted({t['child_frame_id'] for t in static['transforms']} |
-                    {t['header']['frame_id'] for t in static['transforms']} |
-                    {t['child_frame_id'] for m in dynamic.values() for t in m['transforms']})
-    return TfResult(len(dynamic), len(static['transforms']), frames,
+    return TfResult(count, len(static['transforms']), sorted(frames),
                     time.monotonic() - start)
 
 
