@@ -115,6 +115,19 @@ BRIDGE_PARAMS: Tuple[ParamSpec, ...] = (
        low=0.001, high=3600.0),
 ) + UNCERTAINTY_PARAMS   # --- the simulator's model errors and sensing (docs/study.md) ---
 
+# What the bridge shows viewers (sim_bridge/viz_outputs.py, docs/visualize.md).
+VIEWER_PARAMS: Tuple[ParamSpec, ...] = (
+    _p('marker_rate_hz', 'double', 30.0, '/impact_qp/markers per second of sim time; 0 = no '
+       'markers', live=False, low=0.0, high=1000.0),
+    _p('marker_force_scale', 'double', 0.005, 'length of the measured-force arrow [m/N]',
+       low=1e-6, high=1.0),
+    _p('marker_impulse_scale', 'double', 0.1, 'length of the predicted-impulse arrow [m/(N s)]',
+       low=1e-6, high=100.0),
+    _p('marker_status_topic', 'string', '/impact_qp_controller/status', 'controller status '
+       'read for the predicted-impulse arrow; empty = no arrow', live=False),
+)
+BRIDGE_PARAMS = BRIDGE_PARAMS + VIEWER_PARAMS
+
 BRIDGE_PARAMS_BY_NAME: Dict[str, ParamSpec] = by_name(BRIDGE_PARAMS)
 
 
