@@ -141,6 +141,14 @@ def tip_urdf_text(urdf_text: str, contact_frame: str, contact_offset: Sequence[f
     return urdf_text[:end] + extra + urdf_text[end:], front
 
 
+def simulated_urdf_text(spec: RobotSpec, tip: str, tip_radius: float, tip_mass: float,
+                        palm_size: Sequence[float]) -> Tuple[str, float]:
+    """The URDF the simulator loads for ``spec`` (prepared, tip appended along the tool axis)
+    and the tip's ``front``: one function for pybullet and for the viewers' description."""
+    return tip_urdf_text(prepared_urdf_text(spec), spec.contact_frame, spec.contact_offset,
+                         tip, tip_radius, tip_mass, palm_size, spec.tool_axis)
+
+
 @dataclasses.dataclass
 class LoadedArm:
     """The arm as pybullet loaded it.
@@ -181,9 +189,7 @@ def load_arm(bullet, client: int, spec: RobotSpec, tip: str, tip_radius: float,
 
     """
     p, cid = bullet, client
-    text, front = tip_urdf_text(prepared_urdf_text(spec), spec.contact_frame,
-                                spec.contact_offset, tip, tip_radius, tip_mass, palm_size,
-                                spec.tool_axis)
+    text, front = simulated_urdf_text(spec, tip, tip_radius, tip_mass, palm_size)
     tmpdir = tempfile.mkdtemp(prefix='sim_bridge_')
     path = os.path.join(tmpdir, f'{spec.name}_with_tip.urdf')
     try:

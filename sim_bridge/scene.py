@@ -13,21 +13,19 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from impact_qp.core.robots import prepared_urdf_text
 from impact_qp.viz.markers import Pose, SceneState
 from impact_qp.viz.urdf import (parse_urdf, quaternion_matrix, quaternion_xyzw, UrdfTree,
                                 viewer_urdf)
-from sim_bridge.robot import tip_urdf_text
+from sim_bridge.robot import simulated_urdf_text
 
 
 def simulated_urdf(world) -> str:
     """The URDF text of ``world``'s arm with its tip, as :func:`sim_bridge.robot.load_arm`
     builds it for pybullet, mesh paths turned into viewer URIs (``package://`` for
     example-robot-data, ``file://`` otherwise)."""
-    spec, cfg = world.spec, world.config
-    text, _front = tip_urdf_text(prepared_urdf_text(spec), spec.contact_frame,
-                                 spec.contact_offset, cfg.tip, cfg.tip_radius, cfg.tip_mass,
-                                 cfg.palm_size)
+    cfg = world.config
+    text, _front = simulated_urdf_text(world.spec, cfg.tip, cfg.tip_radius, cfg.tip_mass,
+                                       cfg.palm_size)
     return viewer_urdf(text)
 
 
