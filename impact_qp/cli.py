@@ -237,9 +237,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--first-seed', type=int, default=0)
     p.add_argument('--jobs', type=int, help='Dask LocalCluster workers (default: number of '
                    'cores)')
-    p.add_argument('--controller-knows', action='append', default=[], metavar='NAME',
-                   help='give the controller the drawn value of this parameter of both nodes '
-                   '(repeatable), e.g. control_delay_steps: a latency measured on the robot')
     p.add_argument('--scheduler', metavar='ADDRESS', help='run on this Dask scheduler (e.g. '
                    'tcp://host:8786) instead of a LocalCluster')
     p.add_argument('--record', action='store_true', help='record a bag per run')
