@@ -32,7 +32,7 @@ def moving_loop(robot: str, steps: int):
     orig_solve = ctl.solver.solve
 
     def capture(prob):
-        captured['p'] = prob
+        captured['p'] = prob.copy()        # the assembly's arrays change in place
         return orig_solve(prob)
     ctl.solver.solve = capture
     for k in range(steps + WARMUP):

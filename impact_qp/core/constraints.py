@@ -5,6 +5,13 @@ Each function returns rows on the whole decision vector x (see :mod:`impact_qp.c
 inequality :class:`Rows` (C, lb, ub) with lb ≤ C x ≤ ub, or an equality :class:`Equality`
 (A, b) with A x = b. Inputs are the :class:`~impact_qp.core.robot_model.DynamicsState` at t_k, the
 limits and the periods: Δt (control period) and δt (impact duration), kept apart.
+
+Every function takes an optional ``out``: rows of a preallocated QP (see
+:class:`~impact_qp.core.qp.QPAssembly`) to write into instead of allocating. With ``out``, the
+blocks of C that depend only on the layout and the periods (identities scaled by Δt, zeros)
+are not written again: the caller wrote them once (it assembles once without ``out`` whenever
+the layout, the periods or the formulation change). Without ``out`` the rows are built whole,
+the straightforward reference that :func:`~impact_qp.core.qp.assemble_problem` stacks.
 """
 
 from __future__ import annotations
@@ -22,17 +29,32 @@ from impact_qp.core.robot_model import DynamicsState, JointLimits
 
 @dataclasses.dataclass
 class Rows:
-    """Inequality rows lb ≤ C x ≤ ub, named after the equation they implement."""
+    """Inequality rows lb ≤ C x ≤ ub, named after the equation they implement.
+
+    ``lu`` is the 2 × m array whose rows are lb and ub (both bounds in one write), when the
+    bounds are stored that way (always for rows built here or in a preallocated QP).
+    """
 
     name: str
     C: np.ndarray
     lb: np.ndarray
     ub: np.ndarray
+    lu: Optional[np.ndarray] = dataclasses.field(default=None, repr=False, compare=False)
+
+    @classmethod
+    def new(cls, name: str, C: np.ndarray) -> 'Rows':
+        """Rows with matrix C and uninitialised bounds, stored as one 2 × m array."""
+        lu = np.empty((2, C.shape[0]))
+        return cls(name, C, lu[0], lu[1], lu)
 
     def deactivated(self) -> 'Rows':
         """Same rows with infinite bounds (keeps the QP's dimensions)."""
         m = self.C.shape[0]
         return Rows(self.name, self.C, _unbounded(-m), _unbounded(m))
+
+    def deactivate(self) -> None:
+        """Set the bounds to ±inf in place."""
+        self.lu[...] = _unbounded_pair(self.C.shape[0])
 
 
 _UNBOUNDED = {}
@@ -45,6 +67,19 @@ def _unbounded(m: int) -> np.ndarray:
         arr = np.full(abs(m), INF if m > 0 else -INF)
         arr.setflags(write=False)
         _UNBOUNDED[m] = arr
+    return arr
+
+
+_UNBOUNDED_PAIRS = {}
+
+
+def _unbounded_pair(m: int) -> np.ndarray:
+    """A read-only 2 × m array: −INF over +INF."""
+    arr = _UNBOUNDED_PAIRS.get(m)
+    if arr is None:
+        arr = np.array([_unbounded(-m), _unbounded(m)])
+        arr.setflags(write=False)
+        _UNBOUNDED_PAIRS[m] = arr
     return arr
 
 
@@ -61,43 +96,58 @@ class Equality:
 
 
 def joint_position_limits_eq7(layout: Layout, st: DynamicsState, lim: JointLimits,
-                              dt: float) -> Rows:
+                              dt: float, out: Optional[Rows] = None) -> Rows:
     """(7): q_min ≤ q + q̇ Δt + q̈ Δt² ≤ q_max, on q̈.
 
     The paper writes the bound with the state at t_{k-1} (Euler backward); with the state
     measured at t_k the same one-step prediction reads as above.
     """
-    C = layout.constant(('eq7', dt), lambda: layout.block_rows(layout.n, ddq=layout.eye * dt ** 2))
-    base = st.q + st.dq * dt
-    return Rows('eq7_joint_position', C, lim.q_min - base, lim.q_max - base)
+    if out is None:
+        out = Rows.new('eq7_joint_position', layout.constant(
+            ('eq7', dt), lambda: layout.block_rows(layout.n, ddq=layout.eye * dt ** 2)))
+    base = st.dq * dt
+    base += st.q
+    np.subtract(lim.bounds('position'), base, out=out.lu)
+    return out
 
 
 def joint_velocity_limits_eq8(layout: Layout, st: DynamicsState, lim: JointLimits,
-                              dt: float) -> Rows:
+                              dt: float, out: Optional[Rows] = None) -> Rows:
     """(8): q̇_min ≤ q̇ + q̈ Δt ≤ q̇_max, on q̈."""
-    C = layout.constant(('eq8', dt), lambda: layout.block_rows(layout.n, ddq=layout.eye * dt))
-    return Rows('eq8_joint_velocity', C, lim.dq_min - st.dq, lim.dq_max - st.dq)
+    if out is None:
+        out = Rows.new('eq8_joint_velocity', layout.constant(
+            ('eq8', dt), lambda: layout.block_rows(layout.n, ddq=layout.eye * dt)))
+    np.subtract(lim.bounds('velocity'), st.dq, out=out.lu)
+    return out
 
 
 def torque_limits_eq9(layout: Layout, st: DynamicsState, lim: JointLimits,
-                      f_ext: np.ndarray) -> Rows:
+                      f_ext: np.ndarray, out: Optional[Rows] = None) -> Rows:
     """(9): τ_min ≤ M q̈ + N − Jᵀ f ≤ τ_max with f the measured contact force (or zero).
 
     M stays on the left (no inversion, the polytope on q̈ is kept exact).
     """
-    C = layout.zeros(layout.n)
-    C[:, layout.ddq] = st.M
-    shift = st.J.T @ np.asarray(f_ext, dtype=float) - st.N
-    return Rows('eq9_torque', C, lim.tau_min + shift, lim.tau_max + shift)
+    if out is None:
+        out = Rows.new('eq9_torque', layout.zeros(layout.n))
+    out.C[:, layout.ddq] = st.M
+    shift = st.J.T @ np.asarray(f_ext, dtype=float)
+    shift -= st.N
+    np.add(lim.bounds('torque'), shift, out=out.lu)
+    return out
 
 
 def torque_limits_eq21(layout: Layout, st: DynamicsState, lim: JointLimits,
-                       K: np.ndarray) -> Rows:
+                       K: np.ndarray, out: Optional[Rows] = None) -> Rows:
     """(21): τ_min ≤ M q̈ + N − Jᵀ K λ ≤ τ_max, coupling the contact force f_QP = K λ."""
-    C = layout.zeros(layout.n)
+    if out is None:
+        out = Rows.new('eq21_torque_with_contact_force', layout.zeros(layout.n))
+    C = out.C
     C[:, layout.ddq] = st.M
-    C[:, layout.lam] = -st.J.T @ K
-    return Rows('eq21_torque_with_contact_force', C, lim.tau_min - st.N, lim.tau_max - st.N)
+    lam = C[:, layout.lam]
+    np.matmul(st.J.T, K, out=lam)
+    np.negative(lam, out=lam)
+    np.subtract(lim.bounds('torque'), st.N, out=out.lu)
+    return out
 
 
 def tangent_basis(n):
@@ -131,24 +181,33 @@ def friction_cone_generators(n, mu: float, n_generators: int = 4) -> np.ndarray:
     return n[:, None] + mu * d
 
 
-def friction_cone_weights(layout: Layout, contact_active: bool) -> Rows:
+def friction_cone_weights(layout: Layout, contact_active: bool,
+                          out: Optional[Rows] = None) -> Rows:
     """λ ≥ 0 of (23); out of contact λ = 0, so no contact force is assumed in free motion."""
     nc = layout.n_generators
-    C = layout.constant('lambda_rows', lambda: layout.block_rows(nc, lam=np.eye(nc)))
-    zeros = layout.constant('lambda_zeros', lambda: np.zeros(nc))
-    return Rows('friction_cone_lambda', C, zeros, _unbounded(nc) if contact_active else zeros)
+    if out is None:
+        out = Rows.new('friction_cone_lambda', layout.constant(
+            'lambda_rows', lambda: layout.block_rows(nc, lam=np.eye(nc))))
+    out.lb[...] = 0.0
+    out.ub[...] = INF if contact_active else 0.0
+    return out
 
 
-def jump_prediction_eq22(layout: Layout, st: DynamicsState, B: np.ndarray, dt: float) -> Equality:
+def jump_prediction_eq22(layout: Layout, st: DynamicsState, B: np.ndarray, dt: float,
+                         out: Optional[Equality] = None) -> Equality:
     """(22) as an equality on x: δq̇ − B Δt q̈ = B q̇, with B from jump_matrix_eq22."""
-    A = layout.constant('eq22_identity', lambda: layout.block_rows(layout.n, dq_jump=layout.eye))
-    A = A.copy()
-    A[:, layout.ddq] = -dt * B
-    return Equality('eq22_jump_prediction', A, B @ st.dq)
+    if out is None:
+        A = layout.constant('eq22_identity',
+                            lambda: layout.block_rows(layout.n, dq_jump=layout.eye)).copy()
+        out = Equality('eq22_jump_prediction', A, np.empty(layout.n))
+    np.multiply(B, -dt, out=out.A[:, layout.ddq])
+    np.matmul(B, st.dq, out=out.b)
+    return out
 
 
 def position_limits_under_jump_eq16(layout: Layout, st: DynamicsState, lim: JointLimits,
-                                    dt: float, literal: bool = False) -> Rows:
+                                    dt: float, literal: bool = False,
+                                    out: Optional[Rows] = None) -> Rows:
     """(16): joint position limits one step after an impact at t_{k+1}.
 
     Corrected (default; the erratum of (12)/(15), docs/departures.md): with
@@ -160,37 +219,49 @@ def position_limits_under_jump_eq16(layout: Layout, st: DynamicsState, lim: Join
     """
     eye = layout.eye
     if literal:
-        C = layout.constant('eq16_literal', lambda: layout.block_rows(layout.n, dq_jump=eye))
-        return Rows('eq16_position_under_jump_literal', C, -(lim.q_max - st.q) / dt,
-                    -(lim.q_min - st.q) / dt)
-    C = layout.constant(('eq16', dt), lambda: layout.block_rows(layout.n, ddq=eye * dt ** 2,
-                                                                dq_jump=eye * dt))
-    base = st.q + 2.0 * st.dq * dt
-    return Rows('eq16_position_under_jump', C, lim.q_min - base, lim.q_max - base)
+        if out is None:
+            out = Rows.new('eq16_position_under_jump_literal', layout.constant(
+                'eq16_literal', lambda: layout.block_rows(layout.n, dq_jump=eye)))
+        # lb = −(q_max − q)/Δt, ub = −(q_min − q)/Δt: the pair [q_max; q_min] − q, over −Δt
+        np.subtract(lim.bounds('position')[::-1], st.q, out=out.lu)
+        out.lu /= -dt
+        return out
+    if out is None:
+        out = Rows.new('eq16_position_under_jump', layout.constant(
+            ('eq16', dt), lambda: layout.block_rows(layout.n, ddq=eye * dt ** 2,
+                                                    dq_jump=eye * dt)))
+    base = st.dq * (2.0 * dt)
+    base += st.q
+    np.subtract(lim.bounds('position'), base, out=out.lu)
+    return out
 
 
 def velocity_limits_under_jump_eq17(layout: Layout, st: DynamicsState, lim: JointLimits,
-                                    dt: float, literal: bool = False) -> Rows:
+                                    dt: float, literal: bool = False,
+                                    out: Optional[Rows] = None) -> Rows:
     """(17): joint velocity limits right after an impact at t_{k+1}.
 
     Corrected (default): q̇_min ≤ q̇ + q̈ Δt + δq̇ ≤ q̇_max. ``literal=True`` gives the paper's
     printed q̇_min − q̇ ≤ δq̇ ≤ q̇_max − q̇, independent of q̈.
     """
     eye = layout.eye
-    if literal:
-        C = layout.constant('eq17_literal', lambda: layout.block_rows(layout.n, dq_jump=eye))
-    else:
-        C = layout.constant(('eq17', dt), lambda: layout.block_rows(layout.n, ddq=eye * dt,
-                                                                    dq_jump=eye))
-    name = 'eq17_velocity_under_jump' + ('_literal' if literal else '')
-    return Rows(name, C, lim.dq_min - st.dq, lim.dq_max - st.dq)
+    if out is None:
+        if literal:
+            C = layout.constant('eq17_literal', lambda: layout.block_rows(layout.n, dq_jump=eye))
+        else:
+            C = layout.constant(('eq17', dt), lambda: layout.block_rows(layout.n, ddq=eye * dt,
+                                                                        dq_jump=eye))
+        out = Rows.new('eq17_velocity_under_jump' + ('_literal' if literal else ''), C)
+    np.subtract(lim.bounds('velocity'), st.dq, out=out.lu)
+    return out
 
 
 def impulsive_torque_limits_eq20(layout: Layout, st: DynamicsState, n, c_max: float,
                                  delta_t: float, dt: float, dtau_min: np.ndarray,
                                  dtau_max: np.ndarray, jump_model: str = 'paper',
                                  G: Optional[np.ndarray] = None,
-                                 T: Optional[np.ndarray] = None) -> Rows:
+                                 T: Optional[np.ndarray] = None,
+                                 out: Optional[Rows] = None) -> Rows:
     """(20): δτ_min ≤ T (q̇ + q̈ Δt) ≤ δτ_max with T from (19), on q̈.
 
     Erratum (docs/departures.md): the printed left-hand side of (20) shows q̇ where q̈ is meant;
@@ -200,17 +271,20 @@ def impulsive_torque_limits_eq20(layout: Layout, st: DynamicsState, n, c_max: fl
     """
     if T is None:
         T = impulsive_torque_matrix_eq19(st.J, st.M_inv, n, c_max, delta_t, jump_model, G)
-    C = layout.zeros(layout.n)
-    C[:, layout.ddq] = T * dt
+    if out is None:
+        out = Rows.new('eq20_impulsive_torque', layout.zeros(layout.n))
+    np.multiply(T, dt, out=out.C[:, layout.ddq])
     bias = T @ st.dq
-    return Rows('eq20_impulsive_torque', C, np.asarray(dtau_min) - bias,
-                np.asarray(dtau_max) - bias)
+    np.subtract(dtau_min, bias, out=out.lb)
+    np.subtract(dtau_max, bias, out=out.ub)
+    return out
 
 
 NO_APPROACH = 'separating_no_approach'    # name of the separation gate's row
 
 
-def no_approach_next_step(layout: Layout, st: DynamicsState, n, dt: float) -> Rows:
+def no_approach_next_step(layout: Layout, st: DynamicsState, n, dt: float,
+                          out: Optional[Rows] = None) -> Rows:
     """Separation gate (not in the paper): the contact point does not approach at t_{k+1}.
 
     v_n⁻(t_{k+1}) = −nᵀ J (q̇ + q̈ Δt) ≤ 0, with the same one-step prediction q̇⁻ as (22). While
@@ -223,15 +297,24 @@ def no_approach_next_step(layout: Layout, st: DynamicsState, n, dt: float) -> Ro
     """
     n = unit_normal(n)
     J_n = n @ st.J                        # nᵀ J (1 × n)
-    C = layout.block_rows(1, ddq=(-dt * J_n)[None, :])
-    return Rows(NO_APPROACH, C, _unbounded(-1), np.array([float(J_n @ st.dq)]))
+    if out is None:
+        out = Rows.new(NO_APPROACH, layout.zeros(1))
+    out.C[0, layout.ddq] = -dt * J_n
+    out.lb[0] = -INF
+    out.ub[0] = float(J_n @ st.dq)
+    return out
 
 
-def no_approach_next_step_inactive(layout: Layout) -> Rows:
+def no_approach_next_step_inactive(layout: Layout, out: Optional[Rows] = None) -> Rows:
     """The row of :func:`no_approach_next_step` when the gate is off: zero, unbounded (the QP
     keeps its dimensions without evaluating the row every step)."""
-    C = layout.constant('no_approach_inactive', lambda: layout.block_rows(1))
-    return Rows(NO_APPROACH, C, _unbounded(-1), _unbounded(1))
+    if out is None:
+        return Rows(NO_APPROACH, layout.constant('no_approach_inactive',
+                                                 lambda: layout.block_rows(1)),
+                    _unbounded(-1), _unbounded(1))
+    out.C[...] = 0.0
+    out.deactivate()
+    return out
 
 
 CLEARANCE = 'link_clearance'    # name of the clearance rows
@@ -241,7 +324,8 @@ def link_clearance_velocity_damper(layout: Layout, s: np.ndarray, s_rows: np.nda
                                    s_drift: np.ndarray, dq: np.ndarray, s_ref: float,
                                    ref_rows: Optional[np.ndarray], ref_drift: float,
                                    margin: np.ndarray, time_constant: float, influence: float,
-                                   dt: float, active: np.ndarray) -> Rows:
+                                   dt: float, active: np.ndarray,
+                                   out: Optional[Rows] = None) -> Rows:
     """Clearance of bodies to a wall plane (not in the paper): a discrete velocity damper.
 
     Each row guards one point: its reach s_i = −nᵀp_i (s grows towards the wall) and the
@@ -258,6 +342,8 @@ def link_clearance_velocity_damper(layout: Layout, s: np.ndarray, s_rows: np.nda
     ``active`` masks rows that apply at all. Rows on q̈: Δt (ref_rows − s_rows_i) q̈ ≥ ...
     """
     m = s.shape[0]
+    if out is None:
+        out = Rows.new(CLEARANCE, layout.zeros(m))
     d = s_ref - s
     if ref_rows is None:
         rel_rows = -s_rows
@@ -265,16 +351,25 @@ def link_clearance_velocity_damper(layout: Layout, s: np.ndarray, s_rows: np.nda
     else:
         rel_rows = ref_rows[None, :] - s_rows
         rel_drift = ref_drift - s_drift
-    d_dot = rel_rows @ dq
-    lb = -(d - margin) / time_constant - d_dot - dt * rel_drift
-    C = layout.zeros(m)
-    C[:, layout.ddq] = dt * rel_rows
-    on = active & (d < influence)
-    lb = np.where(on, lb, -INF)
-    return Rows(CLEARANCE, C, lb, _unbounded(m))
+    # lb = −(d − d_s)/T_c − ḋ − Δt d̈(q̈ = 0), written in place
+    lb = out.lb
+    np.subtract(margin, d, out=lb)
+    lb /= time_constant
+    lb -= rel_rows @ dq
+    rel_drift *= dt
+    lb -= rel_drift
+    lb[~(active & (d < influence))] = -INF
+    np.multiply(rel_rows, dt, out=out.C[:, layout.ddq])
+    out.ub[...] = INF
+    return out
 
 
-def link_clearance_inactive(layout: Layout, m: int) -> Rows:
+def link_clearance_inactive(layout: Layout, m: int, out: Optional[Rows] = None) -> Rows:
     """The clearance rows when no clearance applies (the QP keeps its dimensions)."""
-    C = layout.constant(('clearance_inactive', m), lambda: layout.block_rows(m))
-    return Rows(CLEARANCE, C, _unbounded(-m), _unbounded(m))
+    if out is None:
+        return Rows(CLEARANCE, layout.constant(('clearance_inactive', m),
+                                               lambda: layout.block_rows(m)),
+                    _unbounded(-m), _unbounded(m))
+    out.C[...] = 0.0
+    out.deactivate()
+    return out

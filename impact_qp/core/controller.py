@@ -27,7 +27,7 @@ from impact_qp.core.errors import ConfigurationError, InputError
 from impact_qp.core.impact_model import unit_normal
 from impact_qp.core.layout import Layout
 from impact_qp.core.link_geometry import LinkGeometry
-from impact_qp.core.qp import ImpactParameters, ProxQPSolver, assemble_problem
+from impact_qp.core.qp import ImpactParameters, ProxQPSolver, QPAssembly
 from impact_qp.core.robots import mount_warning
 from impact_qp.core.robot_model import (DynamicsState, JointLimits, RobotModel,
                                         limit_with_override, require_limit)
@@ -97,6 +97,7 @@ class ImpactController:
                                    self._n_clearance,
                                    eps_abs=cfg.solver_eps_abs, max_iter=cfg.solver_max_iter,
                                    max_iter_in=cfg.solver_max_iter_in)
+        self._assembly = QPAssembly(self.layout, self._n_clearance)
         self._apply_limits()
         self._refresh_geometry()
         self.counters = {}
@@ -287,8 +288,9 @@ class ImpactController:
         wall it knows and re-contacts arrive slowly.
         """
         cfg = self.config
+        out = self._assembly.clearance_rows
         if self.link_geometry is None or cfg.formulation != 'impact-aware':
-            return link_clearance_inactive(self.layout, self._n_clearance)
+            return link_clearance_inactive(self.layout, self._n_clearance, out=out)
         n = self._n
         s_tip = float(-n @ st.p)
         if touching:
@@ -311,7 +313,7 @@ class ImpactController:
             ref, ref_rows, ref_drift = self.wall_reach, None, 0.0
         return link_clearance_velocity_damper(
             self.layout, s, rows, drift, st.dq, ref, ref_rows, ref_drift, margin,
-            cfg.clearance_time_constant_s, cfg.clearance_influence, cfg.dt, active)
+            cfg.clearance_time_constant_s, cfg.clearance_influence, cfg.dt, active, out=out)
 
     # ----------------------------------------------------------------- helpers
     @property
@@ -474,9 +476,9 @@ class ImpactController:
         clearance = self._clearance_rows(st, touching)
         windows = self._step_limits(t)
         for limits in windows:
-            prob = assemble_problem(self.layout, st, limits, cfg.dt, tasks, self._reg,
-                                    self._imp, cfg.formulation, contact, f_meas, band_ok,
-                                    self._K, clearance=clearance)
+            prob = self._assembly.assemble(self.layout, st, limits, cfg.dt, tasks, self._reg,
+                                           self._imp, cfg.formulation, contact, f_meas,
+                                           band_ok, self._K, clearance=clearance)
             t_assemble = time.perf_counter()
             res = self.solver.solve(prob)
             if res.retried:
@@ -488,10 +490,10 @@ class ImpactController:
                 # solve again with (16), (17), (20) replaced by that condition
                 # (constraints.no_approach_next_step).
                 self.counters['separation_gate_steps'] += 1
-                prob = assemble_problem(self.layout, st, limits, cfg.dt, tasks,
-                                        self._reg, self._imp, cfg.formulation, contact,
-                                        f_meas, band_ok, self._K, separating=True,
-                                        clearance=clearance)
+                prob = self._assembly.assemble(self.layout, st, limits, cfg.dt, tasks,
+                                               self._reg, self._imp, cfg.formulation,
+                                               contact, f_meas, band_ok, self._K,
+                                               separating=True, clearance=clearance)
                 res = self.solver.solve(prob)
             if res.ok:
                 break

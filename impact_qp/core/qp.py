@@ -4,6 +4,12 @@
 Both formulations share one decision vector and one row layout (see :mod:`impact_qp.core.layout`):
 rows a formulation does not use get infinite bounds, so proxsuite is initialised once, then only
 updated and warm-started (explicitly: its default initial guess is not a warm start).
+
+:func:`assemble_problem` builds the QP from scratch, the straightforward reading of (10) and
+(23). :class:`QPAssembly` builds the same QP every control step into arrays allocated once:
+the blocks that depend only on the layout and the periods are written when those change,
+the rest in place, by the same functions of :mod:`~impact_qp.core.constraints` and
+:mod:`~impact_qp.core.tasks` given ``out``.
 """
 
 from __future__ import annotations
@@ -54,6 +60,12 @@ class QPProblem:
     inequalities: List[cons.Rows]
     equalities: List[cons.Equality]
     group_starts: Optional[np.ndarray] = None   # first row of each inequality group
+
+    def copy(self) -> 'QPProblem':
+        """A copy whose arrays do not change with a later in-place assembly."""
+        return dataclasses.replace(self, H=self.H.copy(), g=self.g.copy(), A=self.A.copy(),
+                                   b=self.b.copy(), C=self.C.copy(), l=self.l.copy(),
+                                   u=self.u.copy())
 
     def slack(self, x: np.ndarray, Cx: Optional[np.ndarray] = None) -> np.ndarray:
         """Row-wise min(C x − l, u − C x): negative where a row is violated."""
@@ -106,12 +118,7 @@ def assemble_problem(layout: Layout, st: DynamicsState, lim: JointLimits, dt: fl
         raise ConfigurationError(f'formulation {formulation!r} unknown; choose {FORMULATIONS}')
     if K is None:
         K = cons.friction_cone_generators(imp.normal, imp.mu, imp.n_generators)
-    G = impulse_map(st.J, st.M_inv, imp.normal, imp.restitution_max, imp.jump_model)
-    JtGJ = st.J.T @ G @ st.J           # joint-space impulse map, shared by (19)/(20) and (22)
-    B = jump_matrix_eq22(st.J, st.M_inv, imp.normal, imp.restitution_max, imp.jump_model,
-                         JtGJ=JtGJ)
-    T19 = impulsive_torque_matrix_eq19(st.J, st.M_inv, imp.normal, imp.restitution_max,
-                                       imp.impact_duration, imp.jump_model, JtGJ=JtGJ)
+    G, B, T19 = impact_matrices(st, imp)
     dtau_max = np.asarray(imp.dtau_max, dtype=float)
     generic = formulation == 'generic'
     eq16 = cons.position_limits_under_jump_eq16(layout, st, lim, dt, imp.literal_eq16_17)
@@ -165,6 +172,189 @@ def assemble_problem(layout: Layout, st: DynamicsState, lim: JointLimits, dt: fl
                      l=np.concatenate([r.lb for r in ineq]),
                      u=np.concatenate([r.ub for r in ineq]), inequalities=ineq, equalities=eqs,
                      group_starts=starts)
+
+
+def impact_matrices(st: DynamicsState, imp: ImpactParameters):
+    """(G, B, T): the impulse map, B of (22) and T of (19) at one state, sharing Jᵀ G J."""
+    G = impulse_map(st.J, st.M_inv, imp.normal, imp.restitution_max, imp.jump_model)
+    JtGJ = st.J.T @ G @ st.J           # joint-space impulse map, shared by (19)/(20) and (22)
+    B = jump_matrix_eq22(st.J, st.M_inv, imp.normal, imp.restitution_max, imp.jump_model,
+                         JtGJ=JtGJ)
+    T19 = impulsive_torque_matrix_eq19(st.J, st.M_inv, imp.normal, imp.restitution_max,
+                                       imp.impact_duration, imp.jump_model, JtGJ=JtGJ)
+    return G, B, T19
+
+
+class QPAssembly:
+    """The QP of :func:`assemble_problem`, assembled in place into arrays allocated once.
+
+    :meth:`assemble` takes the same arguments and gives the same matrices; the
+    :class:`QPProblem` it returns is the same object every call, overwritten by the next one
+    (:meth:`QPProblem.copy` keeps one). Whenever the periods, (16)/(17)'s form or the
+    formulation change, one call of :func:`assemble_problem` writes every block, the constant
+    ones included; other calls rewrite only what depends on the state. The inequality groups
+    are those of :func:`assemble_problem` with ``n_clearance`` clearance rows, which the
+    caller may write directly into :attr:`clearance_rows`.
+    """
+
+    def __init__(self, layout: Layout, n_clearance: int) -> None:
+        n, nx = layout.n, layout.size
+        sizes = [n] * 6 + [layout.n_generators, 1, n_clearance]
+        starts = np.cumsum([0] + sizes)
+        self.layout = layout
+        self.H, self.g = np.zeros((nx, nx)), np.zeros(nx)
+        self.A, self.b = np.zeros((n, nx)), np.zeros(n)
+        self.C, LU = np.zeros((starts[-1], nx)), np.zeros((2, starts[-1]))
+        self._groups = [cons.Rows('', self.C[a:z], LU[0, a:z], LU[1, a:z], LU[:, a:z])
+                        for a, z in zip(starts[:-1], starts[1:])]
+        (self._eq7, self._eq8, self._torque, self._eq16, self._eq17, self._eq20,
+         self._lambda, self._gate, self.clearance_rows) = self._groups
+        self._impact_rows = LU[:, starts[3]:starts[6]]         # (16), (17), (20)
+        self._impact_off = np.array([np.full(3 * n, -INF), np.full(3 * n, INF)])
+        self._eq22 = cons.Equality('eq22_jump_prediction', self.A, self.b)
+        groups = list(self._groups) if n_clearance else self._groups[:-1]
+        self.problem = QPProblem(self.H, self.g, self.A, self.b, self.C, LU[0], LU[1],
+                                 inequalities=groups, equalities=[self._eq22],
+                                 group_starts=starts[:len(groups)].copy())
+        self._key = None
+        self._state = {}          # what the last call left in rows written only on change
+        self._dtau = (None, None, None)
+        self._zero_force = np.zeros(3)
+        # objective: stacked least-squares rows R, right-hand sides r (see _objective)
+        self._tasks = None
+
+    def assemble(self, layout: Layout, st: DynamicsState, lim: JointLimits, dt: float,
+                 tasks: Sequence[Task], reg: Regularization, imp: ImpactParameters,
+                 formulation: str, contact_active: bool, f_measured: np.ndarray,
+                 impact_constraints_active: bool = True, K: Optional[np.ndarray] = None,
+                 separating: bool = False,
+                 clearance: Optional[cons.Rows] = None) -> QPProblem:
+        """:func:`assemble_problem` in place (same arguments, same QP)."""
+        key = (dt, imp.literal_eq16_17, formulation)
+        if key != self._key:
+            return self._rebuild(key, layout, st, lim, dt, tasks, reg, imp, formulation,
+                                 contact_active, f_measured, impact_constraints_active, K,
+                                 separating, clearance)
+        if K is None:
+            K = cons.friction_cone_generators(imp.normal, imp.mu, imp.n_generators)
+        G, B, T19 = impact_matrices(st, imp)
+        generic = formulation == 'generic'
+        cons.joint_position_limits_eq7(layout, st, lim, dt, out=self._eq7)
+        cons.joint_velocity_limits_eq8(layout, st, lim, dt, out=self._eq8)
+        if generic:
+            cons.torque_limits_eq9(layout, st, lim, f_measured if contact_active
+                                   else self._zero_force, out=self._torque)
+        else:
+            cons.torque_limits_eq21(layout, st, lim, K, out=self._torque)
+        dtau = self._dtau
+        if dtau[0] is not imp.dtau_max:
+            high = np.asarray(imp.dtau_max, dtype=float)
+            dtau = self._dtau = (imp.dtau_max, -high, high)
+        cons.impulsive_torque_limits_eq20(layout, st, imp.normal, imp.restitution_max,
+                                          imp.impact_duration, dt, dtau[1], dtau[2],
+                                          imp.jump_model, G, T=T19, out=self._eq20)
+        gated = not generic and impact_constraints_active and separating
+        if generic or not impact_constraints_active or gated:
+            self._impact_rows[...] = self._impact_off
+        else:
+            cons.position_limits_under_jump_eq16(layout, st, lim, dt, imp.literal_eq16_17,
+                                                 out=self._eq16)
+            cons.velocity_limits_under_jump_eq17(layout, st, lim, dt, imp.literal_eq16_17,
+                                                 out=self._eq17)
+        state = self._state
+        if state['contact'] is not contact_active:
+            cons.friction_cone_weights(layout, contact_active, out=self._lambda)
+            state['contact'] = contact_active
+        if gated:
+            cons.no_approach_next_step(layout, st, imp.normal, dt, out=self._gate)
+        elif state['gated']:
+            cons.no_approach_next_step_inactive(layout, out=self._gate)
+        state['gated'] = gated
+        if clearance is not None and clearance is not self.clearance_rows:
+            self._copy_rows(clearance, self.clearance_rows)
+        cons.jump_prediction_eq22(layout, st, B, dt, out=self._eq22)
+        self._objective(layout, st, tasks, reg)
+        return self.problem
+
+    @staticmethod
+    def _copy_rows(src: cons.Rows, dst: cons.Rows) -> None:
+        dst.C[...] = src.C
+        dst.lb[...] = src.lb
+        dst.ub[...] = src.ub
+
+    def _rebuild(self, key, layout, st, lim, dt, tasks, reg, imp, formulation, contact_active,
+                 f_measured, impact_constraints_active, K, separating, clearance) -> QPProblem:
+        """Write every block from :func:`assemble_problem` (periods or formulation changed)."""
+        ref = assemble_problem(layout, st, lim, dt, tasks, reg, imp, formulation,
+                               contact_active, f_measured, impact_constraints_active, K,
+                               separating, clearance)
+        if ref.C.shape != self.C.shape:
+            raise ConfigurationError(f'QP rows changed: expected {self.C.shape[0]}, got '
+                                     f'{ref.C.shape[0]}')
+        for src, dst in zip(ref.inequalities, self._groups):
+            self._copy_rows(src, dst)
+            dst.name = src.name
+        for name in ('H', 'g', 'A', 'b'):
+            getattr(self, name)[...] = getattr(ref, name)
+        self._key = key
+        self._state = {'contact': contact_active,
+                       'gated': not formulation == 'generic' and impact_constraints_active
+                       and separating}
+        self._tasks = None
+        return self.problem
+
+    def _objective(self, layout: Layout, st: DynamicsState, tasks: Sequence[Task],
+                   reg: Regularization) -> None:
+        """H and g of assemble_problem's objective: ½ xᵀ (Q + Σ 2 wᵢ AᵢᵀAᵢ) x − Σ 2 wᵢ bᵢᵀAᵢ x
+        + Σ wⱼ gⱼᵀ x, with the tasks' rows stacked in R (constant blocks written once)."""
+        weights = tuple(task.weight for task in tasks)
+        if tasks is not self._tasks or weights != self._weights:
+            self._setup_objective(layout, st, tasks, weights)
+        for task, out in self._ls:
+            task.least_squares(layout, st, out=out)
+        H, g = self.H, self.g
+        if self._ls:
+            SR, sr = self._SR, self._sr
+            np.multiply(self._R, self._scale, out=SR)
+            np.matmul(SR.T, SR, out=H)
+            H += reg.hessian(layout)
+            np.multiply(self._r, self._scale[:, 0], out=sr)
+            np.matmul(SR.T, sr, out=g)
+            np.negative(g, out=g)
+        else:
+            H[...] = reg.hessian(layout)
+            g[...] = 0.0
+        lin = self._lin_out
+        for task, weight in self._lin:
+            task.linear(layout, st, out=lin)
+            lin *= weight
+            g += lin
+
+    def _setup_objective(self, layout, st, tasks, weights) -> None:
+        """Stack the least-squares rows of a task list (constant blocks included) once."""
+        blocks, scales, self._lin = [], [], []
+        for task in tasks:
+            if task.weight == 0.0:
+                continue
+            ls = task.least_squares(layout, st)
+            if ls is not None:
+                blocks.append((task, np.array(ls[0], dtype=float)))
+                scales.append(np.full(ls[0].shape[0], math.sqrt(2.0 * task.weight)))
+            if task.linear(layout, st) is not None:
+                self._lin.append((task, task.weight))
+        rows = sum(A.shape[0] for _, A in blocks)
+        self._R = np.zeros((rows, layout.size))
+        self._r = np.zeros(rows)
+        self._SR, self._sr = np.zeros_like(self._R), np.zeros(rows)
+        self._scale = np.concatenate(scales)[:, None] if scales else np.zeros((0, 1))
+        self._ls, start = [], 0
+        for task, A in blocks:
+            stop = start + A.shape[0]
+            self._R[start:stop] = A
+            self._ls.append((task, (self._R[start:stop], self._r[start:stop])))
+            start = stop
+        self._lin_out = np.zeros(layout.size)
+        self._tasks, self._weights = tasks, weights
 
 
 @dataclasses.dataclass

@@ -31,6 +31,27 @@ class JointLimits:
     # A lower torque bound other than −tau_max (a one-step window, see
     # ImpactController.start_bumpless); None: the symmetric limit.
     tau_lower: Optional[np.ndarray] = None
+    # [lower; upper] per kind, with the arrays they were stacked from (see bounds()).
+    _pairs: dict = dataclasses.field(default_factory=dict, init=False, repr=False,
+                                     compare=False)
+
+    def bounds(self, kind: str) -> np.ndarray:
+        """[lower; upper] limits of ``kind`` ('position', 'velocity', 'torque') as one
+        read-only 2 × n array, stacked again only when a limit array is replaced (limits are
+        replaced, never written in place)."""
+        if kind == 'position':
+            lo, hi = self.q_min, self.q_max
+        elif kind == 'velocity':
+            lo, hi = None, self.dq_max
+        else:
+            lo, hi = self.tau_lower, self.tau_max
+        cached = self._pairs.get(kind)
+        if cached is not None and cached[0] is lo and cached[1] is hi:
+            return cached[2]
+        pair = np.array([-hi if lo is None else lo, hi], dtype=float)
+        pair.setflags(write=False)
+        self._pairs[kind] = (lo, hi, pair)
+        return pair
 
     @property
     def dq_min(self) -> np.ndarray:

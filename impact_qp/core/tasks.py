@@ -4,6 +4,11 @@
 A least-squares task yields (A, b): its cost is w ‖A x − b‖² (the ‖e_f‖² of (10)). A linear task
 yields g: its cost is w gᵀ x (the "add −v̇_n" of Sec. V). Accelerations follow the usual
 PD form; all quantities are in world axes (the Jacobians are LOCAL_WORLD_ALIGNED).
+
+Like the constraints, :meth:`Task.least_squares` and :meth:`Task.linear` take an optional
+``out`` of a preallocated QP (:class:`~impact_qp.core.qp.QPAssembly`): (A, b) rows, or a
+gradient vector, whose blocks that are zero or constant for the task (``constant_A``) hold
+what an earlier call without ``out`` wrote.
 """
 
 from __future__ import annotations
@@ -25,19 +30,28 @@ class Task:
     """Base class: ``weight`` and either :meth:`least_squares` or :meth:`linear`."""
 
     name = 'task'
+    rows = 0               # rows of (A, b); 0 for a linear task
+    constant_A = False     # A depends on nothing but the task's parameters and the layout
 
     def __init__(self, weight: float) -> None:
         if not np.isfinite(weight) or weight < 0:
             raise ConfigurationError(f'{self.name}: weight must be finite and >= 0, got {weight}')
         self.weight = float(weight)
 
-    def least_squares(self, layout: Layout, st: DynamicsState):
-        """(A, b) of the cost w ‖A x − b‖², or None."""
+    def least_squares(self, layout: Layout, st: DynamicsState, out=None):
+        """(A, b) of the cost w ‖A x − b‖², or None; written into ``out`` = (A, b) if given."""
         return None
 
-    def linear(self, layout: Layout, st: DynamicsState) -> Optional[np.ndarray]:
-        """g of the cost w gᵀ x, or None."""
+    def linear(self, layout: Layout, st: DynamicsState,
+               out: Optional[np.ndarray] = None) -> Optional[np.ndarray]:
+        """g of the cost w gᵀ x, or None; its q̈ block written into ``out`` if given."""
         return None
+
+    def _ls_out(self, layout: Layout, out):
+        """(A, b) to write into: ``out``, or new zero rows."""
+        if out is not None:
+            return out
+        return layout.zeros(self.rows), np.empty(self.rows)
 
     def error(self, st: DynamicsState) -> np.ndarray:
         """Task-space error for reporting (empty when not meaningful)."""
@@ -48,6 +62,7 @@ class OrientationTask(Task):
     """3-DoF orientation of the contact frame: ω̇ = kp log(R* Rᵀ) − kd ω."""
 
     name = 'orientation'
+    rows = 3
 
     def __init__(self, weight: float, kp: float, kd: float,
                  R_desired: Optional[np.ndarray] = None) -> None:
@@ -59,10 +74,12 @@ class OrientationTask(Task):
         R_des = st.R if self.R_desired is None else self.R_desired
         return pin.log3(R_des @ st.R.T)
 
-    def least_squares(self, layout, st):
-        A = layout.zeros(3)
+    def least_squares(self, layout, st, out=None):
+        A, b = self._ls_out(layout, out)
         A[:, layout.ddq] = st.J_ang
-        b = self.kp * self.error(st) - self.kd * st.omega - st.dJ_ang_dq
+        np.multiply(self.error(st), self.kp, out=b)
+        b -= self.kd * st.omega
+        b -= st.dJ_ang_dq
         return A, b
 
 
@@ -82,15 +99,17 @@ class PlaneTranslationTask(Task):
         if self.S.shape[1] != 3:
             raise ConfigurationError(f'plane task axes must be k×3, got {self.S.shape}')
         self.p_desired = None if p_desired is None else np.asarray(p_desired, dtype=float)
+        self.rows = self.S.shape[0]
 
     def error(self, st):
         p_des = st.p if self.p_desired is None else self.p_desired
         return self.S @ (p_des - st.p)
 
-    def least_squares(self, layout, st):
-        A = layout.zeros(self.S.shape[0])
-        A[:, layout.ddq] = self.S @ st.J
-        b = self.kp * self.error(st) - self.S @ (self.kd * st.v + st.dJ_dq)
+    def least_squares(self, layout, st, out=None):
+        A, b = self._ls_out(layout, out)
+        np.matmul(self.S, st.J, out=A[:, layout.ddq])
+        np.multiply(self.error(st), self.kp, out=b)
+        b -= self.S @ (self.kd * st.v + st.dJ_dq)
         return A, b
 
 
@@ -108,18 +127,18 @@ class NormalVelocityTask(Task):
     """Track a desired approach velocity v* along −n: v̇_n = kv (v* − v_n)."""
 
     name = 'normal_velocity'
+    rows = 1
 
     def __init__(self, weight: float, n, v_desired: float, kv: float) -> None:
         super().__init__(weight)
         self.n = unit_normal(n)
+        self._d = -self.n
         self.v_desired, self.kv = float(v_desired), float(kv)
 
-    def least_squares(self, layout, st):
-        d = -self.n
-        A = layout.zeros(1)
-        A[0, layout.ddq] = d @ st.J
-        b = np.array([self.kv * (self.v_desired - approach_velocity(st, self.n))
-                      - d @ st.dJ_dq])
+    def least_squares(self, layout, st, out=None):
+        A, b = self._ls_out(layout, out)
+        np.matmul(self._d, st.J, out=A[0, layout.ddq])
+        b[0] = self.kv * (self.v_desired - approach_velocity(st, self.n)) - self._d @ st.dJ_dq
         return A, b
 
 
@@ -132,9 +151,9 @@ class MaximizeNormalVelocityTask(Task):
         super().__init__(weight)
         self.n = unit_normal(n)
 
-    def linear(self, layout, st):
-        g = np.zeros(layout.size)
-        g[layout.ddq] = -(-self.n @ st.J)
+    def linear(self, layout, st, out=None):
+        g = np.zeros(layout.size) if out is None else out
+        np.matmul(self.n, st.J, out=g[layout.ddq])       # −(−nᵀ J)
         return g
 
 
@@ -154,12 +173,12 @@ class ImpulseMaximizationTask(Task):
         self.n = unit_normal(n)
         self.v_floor = float(v_floor)
 
-    def linear(self, layout, st):
+    def linear(self, layout, st, out=None):
         J_vn = -self.n @ st.J
         m_eq = 1.0 / float(J_vn @ st.M_inv @ J_vn)
         v_n = max(approach_velocity(st, self.n), self.v_floor)
-        g = np.zeros(layout.size)
-        g[layout.ddq] = -(v_n * m_eq ** 2) * J_vn
+        g = np.zeros(layout.size) if out is None else out
+        np.multiply(J_vn, -(v_n * m_eq ** 2), out=g[layout.ddq])
         return g
 
 
@@ -167,6 +186,8 @@ class ContactForceTask(Task):
     """Sec. IV-C: ‖K λ − f*‖², letting the QP infer f_QP = K λ compatible with the rest."""
 
     name = 'force'
+    rows = 3
+    constant_A = True
 
     def __init__(self, weight: float, K: np.ndarray, f_desired: np.ndarray) -> None:
         super().__init__(weight)
@@ -174,7 +195,10 @@ class ContactForceTask(Task):
         self.f_desired = np.asarray(f_desired, dtype=float)
         self._A: Optional[np.ndarray] = None      # [0 0 K], built at the first call
 
-    def least_squares(self, layout, st):
+    def least_squares(self, layout, st, out=None):
+        if out is not None:
+            out[1][...] = self.f_desired
+            return out
         if self._A is None or self._A.shape[1] != layout.size:
             self._A = layout.block_rows(3, lam=self.K)
             self._A.setflags(write=False)
@@ -190,11 +214,13 @@ class AdmittanceTask(Task):
     """
 
     name = 'admittance'
+    rows = 1
 
     def __init__(self, weight: float, n, kv: float, k_f: float, k_i: float,
                  v_max: float = 0.05) -> None:
         super().__init__(weight)
         self.n = unit_normal(n)
+        self._d = -self.n
         self.kv, self.k_f, self.k_i, self.v_max = float(kv), float(k_f), float(k_i), float(v_max)
         self.f_measured = np.zeros(3)
         self.f_target = np.zeros(3)
@@ -218,12 +244,11 @@ class AdmittanceTask(Task):
         v = self.k_f * err + self.k_i * self.integral
         return float(np.clip(v, -self.v_max, self.v_max))
 
-    def least_squares(self, layout, st):
-        d = -self.n
-        A = layout.zeros(1)
-        A[0, layout.ddq] = d @ st.J
-        b = np.array([self.kv * (self.velocity_setpoint() - approach_velocity(st, self.n))
-                      - d @ st.dJ_dq])
+    def least_squares(self, layout, st, out=None):
+        A, b = self._ls_out(layout, out)
+        np.matmul(self._d, st.J, out=A[0, layout.ddq])
+        b[0] = (self.kv * (self.velocity_setpoint() - approach_velocity(st, self.n)) -
+                self._d @ st.dJ_dq)
         return A, b
 
 
@@ -231,6 +256,7 @@ class PostureTask(Task):
     """Joint posture / damping regularisation: q̈ = kp (q* − q) − kd q̇ (kp = 0: damping)."""
 
     name = 'posture'
+    constant_A = True
 
     def __init__(self, weight: float, kp: float, kd: float,
                  q_desired: Optional[Sequence[float]] = None) -> None:
@@ -238,10 +264,18 @@ class PostureTask(Task):
         self.kp, self.kd = float(kp), float(kd)
         self.q_desired = None if q_desired is None else np.asarray(q_desired, dtype=float)
 
-    def least_squares(self, layout, st):
+    def least_squares(self, layout, st, out=None):
         q_des = st.q if self.q_desired is None else self.q_desired
-        A = layout.constant('posture_task', lambda: layout.block_rows(layout.n, ddq=layout.eye))
-        return A, self.kp * (q_des - st.q) - self.kd * st.dq
+        if out is None:
+            A = layout.constant('posture_task',
+                                lambda: layout.block_rows(layout.n, ddq=layout.eye))
+            b = np.empty(layout.n)
+        else:
+            A, b = out
+        np.subtract(q_des, st.q, out=b)
+        b *= self.kp
+        b -= self.kd * st.dq
+        return A, b
 
 
 @dataclasses.dataclass
