@@ -98,6 +98,7 @@ class ImpactController:
                                    eps_abs=cfg.solver_eps_abs, max_iter=cfg.solver_max_iter,
                                    max_iter_in=cfg.solver_max_iter_in)
         self._assembly = QPAssembly(self.layout, self._n_clearance)
+        self._clearance_buf: Optional[dict] = None
         self._apply_limits()
         self._refresh_geometry()
         self.counters = {}
@@ -295,16 +296,25 @@ class ImpactController:
         s_tip = float(-n @ st.p)
         if touching:
             self.wall_reach = s_tip if self.wall_reach is None else max(self.wall_reach, s_tip)
-        sup = self.link_geometry.support(self.model.model, self.model.data, n)
-        tip_rows = -(n @ st.J)
-        tip_drift = float(-n @ st.dJ_dq)
-        s = np.append(sup.advance, s_tip)
-        rows = np.vstack([sup.rows, tip_rows])
-        drift = np.append(sup.drift, tip_drift)
+        sup = self.link_geometry.support(self.model.model, self.model.data, n, st.q, st.dq)
         m = self._n_clearance
-        margin = np.full(m, cfg.clearance_margin)
-        margin[-1] = 0.0
-        active = np.ones(m, dtype=bool)
+        buf = self._clearance_buf
+        if buf is None or buf['margin_value'] != cfg.clearance_margin:
+            margin = np.full(m, cfg.clearance_margin)
+            margin[-1] = 0.0
+            buf = self._clearance_buf = {
+                'margin_value': cfg.clearance_margin, 'margin': margin, 's': np.empty(m),
+                'rows': np.empty((m, self.n)), 'drift': np.empty(m),
+                'active': np.ones(m, dtype=bool)}
+        # the bodies' support points, then the contact point
+        s, rows, drift, active = buf['s'], buf['rows'], buf['drift'], buf['active']
+        s[:-1], s[-1] = sup.advance, s_tip
+        rows[:-1] = sup.rows
+        tip_rows = rows[-1]
+        np.matmul(-n, st.J, out=tip_rows)
+        tip_drift = float(-n @ st.dJ_dq)
+        drift[:-1], drift[-1] = sup.drift, tip_drift
+        margin = buf['margin']
         if self.wall_reach is None:
             active[-1] = False
             ref, ref_rows, ref_drift = s_tip, tip_rows, tip_drift

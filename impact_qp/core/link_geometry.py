@@ -157,47 +157,54 @@ class LinkGeometry:
             self._points[i, :k], self._radius[i, :k] = body.points, body.radius
             self._points[i, k:], self._radius[i, k:] = body.points[0], body.radius[0]
         self._rows = np.arange(m)
+        self._has_radius = bool(np.any(self._radius != 0.0))
+        self._line = np.empty((m, 6))
 
-    def support(self, model: pin.Model, data: pin.Data, n: np.ndarray) -> Support:
-        """Support points along −n after Pinocchio's kinematics with q̈ = 0 and the joint
-        Jacobians are up to date in ``data`` (computeAllTerms does both)."""
+    def support(self, model: pin.Model, data: pin.Data, n: np.ndarray, q: np.ndarray,
+                dq: np.ndarray) -> Support:
+        """Support points along −n at (q, q̇), after Pinocchio's forward kinematics at q are up
+        to date in ``data`` (computeAllTerms); the joint Jacobians and their time variation
+        are computed here."""
         if self._masks is None:
             self._prepare(model)
         d = -np.asarray(n, dtype=float)
-        m = len(self._joints)
-        R = np.empty((m, 3, 3))
-        t = np.empty((m, 3))
-        v = np.empty((m, 6))
-        a = np.empty((m, 6))
-        for i, j in enumerate(self._joints):
-            oMi = data.oMi[j]
-            R[i] = oMi.rotation
-            t[i] = oMi.translation
-            v[i] = data.v[j].vector             # (linear, angular), joint frame
-            a[i] = data.a[j].vector
-        local_dir = R.transpose(0, 2, 1) @ d              # Rᵀ d per body
-        reach = (self._points @ local_dir[:, :, None])[:, :, 0] + self._radius
+        cross_d = (d @ _SKEW).reshape(3, 3)       # x @ cross_d = x × d, row-wise
+        # World-frame joint Jacobians J and J̇ (spatial, at the world origin): a body's
+        # (v₀, ω) = J q̇ and, at q̈ = 0, (a₀, α) = J̇ q̇, over the joints that move it.
+        pin.computeJointJacobiansTimeVariation(model, data, q, dq)
+        placements = np.array([data.oMi[j].homogeneous for j in self._joints])
+        R, t = placements[:, :3, :3], placements[:, :3, 3]
+        local_dir = d @ R                                   # Rᵀ d per body (bodies × 3)
+        reach = np.matmul(self._points, local_dir[:, :, None])[:, :, 0]
+        if self._has_radius:
+            reach += self._radius
         k = reach.argmax(axis=1)
         p_local = self._points[self._rows, k]
         advance = t @ d + reach[self._rows, k]
-        # Classical acceleration of the point at q̈ = 0, joint frame:
-        # a + α × p + ω × (v + ω × p), with (v, ω), (a, α) Pinocchio's local motions.
-        w = v[:, 3:]
-        acc = a[:, :3] + _cross(a[:, 3:], p_local) + _cross(w, v[:, :3] + _cross(w, p_local))
-        drift = (acc * local_dir).sum(axis=1)
-        P = (R @ p_local[:, :, None])[:, :, 0] + t
-        # data.J holds the joint Jacobians in the WORLD frame (spatial velocity at the world
-        # origin): ṗ = v₀ + ω × p, so dᵀṗ = dᵀ v₀ + (p × d)ᵀ ω, restricted to each body's chain.
-        J = data.J
-        rows = (d @ J[:3])[None, :] + _cross(P, d[None, :]) @ J[3:]
+        P = np.matmul(R, p_local[:, :, None])[:, :, 0] + t   # support points, world
+        motion = (self._masks * dq) @ np.concatenate((data.J, data.dJ)).T
+        # ṡ = dᵀṗ with ṗ = v₀ + ω × P, so dᵀṗ = [d; P × d]ᵀ (v₀, ω): one row per body on the
+        # joints that move it.
+        line = self._line
+        line[:, :3] = d
+        np.matmul(P, cross_d, out=line[:, 3:])
+        rows = line @ data.J
         rows *= self._masks
+        # s̈ at q̈ = 0: dᵀp̈ with p̈ = a₀ + α × P + ω × ṗ, i.e. [d; P × d]ᵀ (a₀, α) + ṗᵀ (d × ω)
+        w = motion[:, 3:6]
+        p_dot = motion[:, :3] + _cross(w, P)
+        drift = (line * motion[:, 6:]).sum(axis=1) - (p_dot * (w @ cross_d)).sum(axis=1)
         return Support(names=self.names, advance=advance, rows=rows, drift=drift)
 
 
+# [a]× flattened row-major, as a linear map of a: (a @ _SKEW).reshape(3, 3) @ b = a × b
+_SKEW = np.zeros((3, 9))
+for _i, _j, _k, _sign in ((0, 2, 1, 1.0), (0, 1, 2, -1.0), (1, 0, 2, 1.0), (1, 2, 0, -1.0),
+                          (2, 1, 0, 1.0), (2, 0, 1, -1.0)):
+    _SKEW[_i, 3 * _j + _k] = _sign
+
+
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross products of (m×3) arrays (np.cross is several times slower here)."""
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    return out
+    """Row-wise cross products of (m×3) arrays, as [aᵢ]× bᵢ (np.cross is several times slower
+    at this size)."""
+    return np.matmul((a @ _SKEW).reshape(-1, 3, 3), b[:, :, None])[:, :, 0]
