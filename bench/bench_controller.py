@@ -6,7 +6,10 @@ Prints, for the UR5 and the Panda, p50/p99 of the model update, the QP assembly,
 solve and the full step over consecutive steps of a moving state (a closed loop integrating the
 controller's own q̈, so the QP changes every step), then the recorded QPs solved again by the
 other solvers installed (cvxopt, as the paper's authors used; quadprog; OSQP; DAQP) with the ratio
-to proxsuite. The last line is `controller_step_ms p50=<x> p99=<y>` for the full UR5 step.
+to proxsuite (``--compare 0`` skips them). The rest of a step (the phase logic, the solution's
+check, the torque, the margins) is the full step less the three parts. The last line is
+`controller_step_ms p50=<x> p99=<y> step/(update+solve)=<r>` for the full UR5 step, r the ratio
+of the p50s measured in this run.
 """
 
 import argparse
@@ -117,15 +120,23 @@ def main() -> None:
     parser.add_argument('--steps', type=int, default=3000)
     parser.add_argument('--compare', type=int, default=300, help='QPs per other solver')
     args = parser.parse_args()
-    ur5_step = None
+    ur5 = []
     for robot in ('ur5', 'panda'):
         outs, problems = moving_loop(robot, args.steps)
         ok = sum(o.ok for o in outs)
         print(f'{robot}: {len(outs)} steps ({ok} solved), ms p50 / p99:')
-        for name, attr in (('model update', 'update_time_s'), ('QP assembly', 'assemble_time_s'),
-                           ('proxsuite solve', 'solve_time_s'), ('full step', 'step_time_s')):
-            vals = [getattr(o, attr) for o in outs]
+        rest = [o.step_time_s - o.update_time_s - o.assemble_time_s - o.solve_time_s
+                for o in outs]
+        for name, vals in (('model update', [o.update_time_s for o in outs]),
+                           ('QP assembly', [o.assemble_time_s for o in outs]),
+                           ('proxsuite solve', [o.solve_time_s for o in outs]),
+                           ('rest of the step', rest),
+                           ('full step', [o.step_time_s for o in outs])):
             print(f'  {name:<16} {pct(vals, 50):7.3f} / {pct(vals, 99):7.3f}')
+        if robot == 'ur5':
+            ur5 = outs
+        if args.compare <= 0:
+            continue
         prox = [o.solve_time_s for o in outs[:args.compare]]
         p50_prox = pct(prox, 50)
         for name, fn in other_solvers().items():
@@ -138,9 +149,10 @@ def main() -> None:
                     errs.append(np.max(np.abs(x[:len(out.ddq)] - out.ddq)))
             print(f'  {name:<24} p50 {pct(times, 50):7.3f} ms = {pct(times, 50) / p50_prox:6.1f}x '
                   f'proxsuite; max |q̈ - q̈_proxsuite| {max(errs):.1e}')
-        if robot == 'ur5':
-            ur5_step = [o.step_time_s for o in outs]
-    print(f'controller_step_ms p50={pct(ur5_step, 50):.3f} p99={pct(ur5_step, 99):.3f}')
+    step = [o.step_time_s for o in ur5]
+    floor = pct([o.update_time_s for o in ur5], 50) + pct([o.solve_time_s for o in ur5], 50)
+    print(f'controller_step_ms p50={pct(step, 50):.3f} p99={pct(step, 99):.3f} '
+          f'step/(update+solve)={pct(step, 50) / floor:.2f}')
 
 
 if __name__ == '__main__':
