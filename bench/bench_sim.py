@@ -233,7 +233,11 @@ def bench_experiment(control_rate_hz: float, sim_seconds: float, robot: str = 'u
         except ExperimentError as exc:
             print(f'experiment failed: {exc}', file=sys.stderr)
             return None
-        return json.loads((Path(tmp) / 'bridge_report.json').read_text())
+        rep = json.loads((Path(tmp) / 'bridge_report.json').read_text())
+        ctl = Path(tmp) / 'controller_report.json'
+        if ctl.exists():
+            rep['controller_answer_ms'] = json.loads(ctl.read_text()).get('answer_ms')
+        return rep
 
 
 def print_lockstep(label: str, rate: float, rep: Optional[dict]) -> None:
@@ -249,6 +253,20 @@ def print_lockstep(label: str, rate: float, rep: Optional[dict]) -> None:
           f'{1e3 * rep["wall_time_s"] / max(rep["control_steps"], 1):.3f} ms per '
           f'period: {parts} ms; missed {rep["missed_commands"]}, rejected '
           f'{rep["commands_rejected"]})', flush=True)
+    ctl = rep.get('controller_answer_ms')
+    if ctl and 'wait_command_ms' in split:
+        # The bridge waits from its state's publish to the stamped command: the controller's
+        # parse, step and that publish, and the rest of the wait is the DDS round trip (both
+        # deliveries and the wake-ups). The bare arrays and the status are published after
+        # it, while the bridge steps.
+        inside = ctl['parse'] + ctl['step'] + ctl['publish_command']
+        print(f'lockstep {rate:6g} Hz {label:>10} per period [ms]: bridge physics '
+              f'{split.get("physics_ms", float("nan")):.3f}, bridge publish '
+              f'{split.get("publish_ms", float("nan")):.3f}, DDS round trip '
+              f'{split["wait_command_ms"] - inside:.3f}, controller parse {ctl["parse"]:.3f}, '
+              f'step {ctl["step"]:.3f}, publish command {ctl["publish_command"]:.3f} '
+              f'(then effort and q̈ {ctl["publish_arrays"]:.3f}, status '
+              f'{ctl["publish_status"]:.3f})', flush=True)
 
 
 # ---------------------------------------------------------------------- calibration
@@ -325,8 +343,12 @@ def print_period_ratios(rate: float, reports: Dict[str, Optional[dict]]) -> None
     if len(periods) < 2:
         return
     base, base_period = next(iter(periods.items()))
-    print(f'lockstep {rate:6g} Hz period relative to {base}: ' + ', '.join(
-        f'{k} {p / base_period:.2f}x' for k, p in periods.items() if k != base), flush=True)
+    line = f'lockstep {rate:6g} Hz period relative to {base}: ' + ', '.join(
+        f'{k} {p / base_period:.2f}x' for k, p in periods.items() if k != base)
+    if 'experiment' in periods and 'node+bag' in periods:
+        line += (f'; experiment / node+bag '
+                 f'{periods["experiment"] / periods["node+bag"]:.2f}x')
+    print(line, flush=True)
 
 
 def main(argv: Optional[List[str]] = None) -> int:

@@ -42,6 +42,7 @@ RECORDED_TOPICS = (
     ('/effort_controller/commands', 'std_msgs/msg/Float64MultiArray'),
     ('/acceleration_controller/commands', 'std_msgs/msg/Float64MultiArray'),
     ('/impact_qp_controller/status', 'std_msgs/msg/String'),
+    ('/impact_qp_controller/step_status', 'std_msgs/msg/Float64MultiArray'),
     ('/sim_bridge/impacts', 'std_msgs/msg/String'),
     ('/sim_bridge/status', 'std_msgs/msg/String'),
 )

@@ -193,6 +193,10 @@ CONTROLLER_PARAMS: Tuple[ParamSpec, ...] = (
        '(e.g. impact_qp_recorder) subscribes to every output topic and every subscription in '
        'view is matched; empty = no such wait', live=False),
     _p('report_path', 'string', '', 'write a JSON run report here at shutdown (empty: none)'),
+    _p('status_period_s', 'double', 0.1, 'the full JSON status is published on the first '
+       'step, whenever its status, phase, clipping, impact count or parameters change, and at '
+       'least this often in sim time [s]; 0 = every step (step_status is published every '
+       'step)', low=0.0, high=3600.0),
 )
 
 PARAMS_BY_NAME: Dict[str, ParamSpec] = by_name(CONTROLLER_PARAMS)

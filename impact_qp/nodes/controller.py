@@ -46,6 +46,7 @@ from impact_qp.nodes.fastwait import (SubscriptionWaiter, spin_with_fast_path, t
 from impact_qp.nodes.graph import outputs_ready
 from impact_qp.nodes.params import declare_all, init_rclpy, install_callbacks, warn_unknown
 from impact_qp.stats import DurationHistogram
+from impact_qp.status import STEP_STATUS_TOPIC_NAME, step_fields, step_label
 
 NODE_NAME = 'impact_qp_controller'
 EFFORT_TOPIC = '/effort_controller/commands'
@@ -55,6 +56,9 @@ EFFORT_TOPIC = '/effort_controller/commands'
 JOINT_COMMAND_TOPIC = '/effort_controller/joint_commands'
 ACCEL_TOPIC = '/acceleration_controller/commands'
 STATUS_TOPIC = '~/status'
+STEP_STATUS_TOPIC = '~/' + STEP_STATUS_TOPIC_NAME
+ANSWER_PHASES = ('parse', 'step', 'publish_command', 'publish_arrays', 'publish_status')
+ANSWER_WARMUP = 20      # first answers left out of answer_times (discovery, first solve)
 WRENCH_TOPIC = '/force_torque_sensor_broadcaster/wrench'
 ACCEPTED_WRENCH_FRAMES = ('world', 'base_link', 'base', '')
 # An identical copy of the last answered state (a republish) is answered again at most this often.
@@ -124,6 +128,8 @@ class ControllerNode(Node):
         self.effort_pub = self.create_publisher(Float64MultiArray, EFFORT_TOPIC, out_qos)
         self.accel_pub = self.create_publisher(Float64MultiArray, ACCEL_TOPIC, out_qos)
         self.status_pub = self.create_publisher(String, STATUS_TOPIC, out_qos)
+        self.step_status_pub = self.create_publisher(Float64MultiArray, STEP_STATUS_TOPIC,
+                                                     out_qos)
         # Deep enough that a flood of other states cannot push the bridge's state out of the
         # queue before the node takes it (the newest queued state is answered). Best effort,
         # as sensor data: a lost state is republished by the simulator while it waits, and a
@@ -143,6 +149,15 @@ class ControllerNode(Node):
         self._state_names: Optional[List[str]] = None   # names of the last valid state ...
         self._state_order = np.zeros(0, dtype=np.intp)    # ... and their model order
         self._status_constant = ('', None)                # (JSON fragment, its key)
+        # The held fields of the last full status and its time (see impact_qp.status).
+        self._status_held = None
+        self._status_t = -math.inf
+        self._step_msg = Float64MultiArray()
+        n = self.core.n
+        size = sum(length for _, length in step_fields(n))
+        self._step_msg.layout.dim = [MultiArrayDimension(label=step_label(n), size=size,
+                                                         stride=size)]
+        self._step_buf = np.empty(size)
         self._outputs_ready = False
         self.force = np.zeros(3)
         self.force_stamp = -math.inf
@@ -174,7 +189,13 @@ class ControllerNode(Node):
             'states_skipped': 0, 'stale_states': 0, 'duplicate_states': 0, 'reanswered': 0,
             'time_base_resets': 0, 'waiting_for_wrench': 0, 'bumpless_starts': 0}
         self.step_times = DurationHistogram()      # constant memory, however long the run
-        self.published = {'commands': 0, 'status': 0}
+        self.published = {'commands': 0, 'status': 0, 'step_status': 0}
+        # Wall time of the answered states' phases, summed [s] (report: ms per answer):
+        # parse (from the state's callback to the core step), step, the stamped command's
+        # publish (what the simulator waits for), the bare effort's and q̈'s, the status's.
+        self.answer_times = dict.fromkeys(ANSWER_PHASES, 0.0)
+        self.answers = 0
+        self._t_callback = self._t_command = 0.0
         self.max_torque_ratio = 0.0
         self._last_log: Dict[str, float] = {}
         self.get_logger().info(
@@ -216,6 +237,7 @@ class ControllerNode(Node):
             msg.header.stamp = stamp
         msg.effort = tau.tolist()
         self.joint_cmd_pub.publish(msg)
+        self._t_command = time.perf_counter()
         self.effort_pub.publish(self._array(tau, 'joints'))
         self.accel_pub.publish(self._array(ddq, 'joints'))
         self.published['commands'] += 1
@@ -236,6 +258,7 @@ class ControllerNode(Node):
         self.status_pub.publish(String(data=json.dumps({
             'status': 'fallback:' + reason, 'counters': self._all_counters()})))
         self.published['status'] += 1
+        self._status_held = None           # the next step's status is published in full
 
     def _all_counters(self) -> Dict[str, int]:
         out = dict(self.counters)
@@ -305,6 +328,7 @@ class ControllerNode(Node):
 
     def on_joint_state(self, msg: JointState) -> None:
         """Answer the newest queued state (a backlog after a stall or a flood is skipped)."""
+        self._t_callback = time.perf_counter()
         backlog = take_all(self.state_sub, max_count=1_000_000, budget_s=STATE_DRAIN_BUDGET_S)
         self.counters['states'] += 1 + len(backlog)
         if backlog:
@@ -377,8 +401,8 @@ class ControllerNode(Node):
         t = t_ns * 1e-9
         need, wait_for = self.core.config.min_subscribers, self.core.config.wait_for_subscriber
         if not self._outputs_ready and (need or wait_for) and not outputs_ready(
-                self, (self.joint_cmd_pub, self.effort_pub, self.accel_pub, self.status_pub),
-                need, wait_for):
+                self, (self.joint_cmd_pub, self.effort_pub, self.accel_pub, self.status_pub,
+                       self.step_status_pub), need, wait_for):
             self.counters['waiting_for_subscribers'] += 1
             self.last_state_wall = now   # states arrive: not stale, just waiting
             self.warn_limited('subs', f'waiting for {need} subscriber(s)' +
@@ -404,6 +428,7 @@ class ControllerNode(Node):
             self._ramp_pending = False
             if self.core.start_bumpless(self._effort_of(msg)):
                 self.counters['bumpless_starts'] += 1
+        t_step = time.perf_counter()
         try:
             out = self.core.step(t, q, dq, self.force)
         except Exception as exc:  # the core must not raise; never let the node die on it
@@ -420,18 +445,53 @@ class ControllerNode(Node):
         self._answered_wall = now
         self._answered_cmd = (tau, ddq)
         # The effort command first: the bridge steps on it while the status is encoded.
+        t_publish = time.perf_counter()
         self.publish_command(tau, ddq, msg.header.stamp)
-        self.status_pub.publish(String(data=self.status_json(out)))
-        self.published['status'] += 1
+        t_status = time.perf_counter()
+        self.publish_status(out)
+        self.answers += 1
+        if self.answers > ANSWER_WARMUP:
+            times = self.answer_times
+            times['parse'] += t_step - self._t_callback
+            times['step'] += t_publish - t_step
+            times['publish_command'] += self._t_command - t_publish
+            times['publish_arrays'] += t_status - self._t_command
+            times['publish_status'] += time.perf_counter() - t_status
 
-    def status_json(self, out: StepOutput) -> str:
-        """The per-step status message as JSON (layout documented in the README).
-
-        The fields that only change with the parameters are encoded once per change (the
-        per-step encoding is a measurable share of a 1 kHz period)."""
+    def _status_key(self) -> tuple:
         cfg, core = self.core.config, self.core
-        key = (cfg.formulation, cfg.task_set, cfg.desired_force, core.dtau_max.tobytes(),
-               core.model.limits.tau_max.tobytes(), core.normal.tobytes())
+        return (cfg.formulation, cfg.task_set, cfg.desired_force, core.dtau_max.tobytes(),
+                core.model.limits.tau_max.tobytes(), core.normal.tobytes())
+
+    def publish_status(self, out: StepOutput) -> None:
+        """The step's status: step_status every step, the full JSON when due (see
+        impact_qp.status)."""
+        key = self._status_key()
+        held = (out.status, out.qp_status, out.phase, out.tau_clipped,
+                self.core.impacts_detected, key)
+        since = out.t - self._status_t
+        if held != self._status_held or not 0.0 <= since < self.core.config.status_period_s:
+            self.status_pub.publish(String(data=self.status_json(out, key)))
+            self.published['status'] += 1
+            self._status_held = held
+            self._status_t = out.t
+        idx, buf, n = self._model_index, self._step_buf, self.core.n
+        buf[0], buf[1], buf[2] = out.t, out.normal_velocity, float(out.impact_detected)
+        buf[3:6] = out.f_qp
+        buf[6:9] = out.f_measured
+        buf[9:9 + n] = out.predicted_dq_jump[idx]
+        buf[9 + n:] = out.predicted_dtau[idx]
+        msg = self._step_msg
+        msg.data = buf.tolist()
+        self.step_status_pub.publish(msg)
+        self.published['step_status'] += 1
+
+    def status_json(self, out: StepOutput, key: Optional[tuple] = None) -> str:
+        """The full status message as JSON (layout documented in docs/topics.md).
+
+        The fields that only change with the parameters are encoded once per change."""
+        if key is None:
+            key = self._status_key()
         fragment, cached_key = self._status_constant
         if key != cached_key:
             fragment = json.dumps(self._status_constant_dict())[1:-1]
@@ -504,6 +564,8 @@ class ControllerNode(Node):
             'controller_step_ms': self.step_times.summary_ms(),
             'max_torque_ratio': self.max_torque_ratio,
             'published': dict(self.published),
+            'answer_ms': {k: 1e3 * v / max(self.answers - ANSWER_WARMUP, 1)
+                          for k, v in self.answer_times.items()},
         }
 
     def write_report(self) -> None:

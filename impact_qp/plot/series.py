@@ -19,12 +19,14 @@ import numpy as np
 import yaml
 
 from impact_qp.core.errors import ConfigurationError
+from impact_qp.status import StatusRecords
 
 JOINT_STATES_TOPIC = '/joint_states'
 WRENCH_TOPIC = '/force_torque_sensor_broadcaster/wrench'
 STATUS_TOPIC = '/impact_qp_controller/status'
+STEP_STATUS_TOPIC = '/impact_qp_controller/step_status'
 IMPACTS_TOPIC = '/sim_bridge/impacts'
-TOPICS = (JOINT_STATES_TOPIC, WRENCH_TOPIC, STATUS_TOPIC, IMPACTS_TOPIC)
+TOPICS = (JOINT_STATES_TOPIC, WRENCH_TOPIC, STATUS_TOPIC, STEP_STATUS_TOPIC, IMPACTS_TOPIC)
 
 #: Outward wall normal used when neither the caller nor the status gives one.
 DEFAULT_NORMAL = (-1.0, 0.0, 0.0)
@@ -42,7 +44,8 @@ class BagData:
             a message lacks the joint.
         wrench_t: stamps of the wrench messages, shape (M,).
         wrench_force: force on the robot in world axes [N], shape (M, 3).
-        status: decoded full controller status messages (those with a numeric ``t``).
+        status: one record per controller step, shaped like the full JSON status (both status
+            topics merged by :class:`impact_qp.status.StatusRecords`).
         status_reduced: status messages skipped (reduced fallback form or unreadable JSON).
         impacts: decoded impact records with a numeric ``t_s``.
         skipped: messages left out per topic: malformed ones, and impact records without
@@ -137,10 +140,9 @@ class _Collector:
         self.js_names: List[str] = []
         self.wrench_t: List[float] = []
         self.wrench_force: List[Tuple[float, float, float]] = []
-        self.status: List[Dict[str, Any]] = []
+        self.status = StatusRecords()       # both status topics, merged per step
         self.impacts: List[Dict[str, Any]] = []
         self.counts = dict.fromkeys(TOPICS, 0)
-        self.reduced = 0
         self.skipped = dict.fromkeys(TOPICS, 0)
 
     def add(self, topic: str, msg: Any) -> None:
@@ -159,11 +161,11 @@ class _Collector:
                 self.wrench_force.append((float(force.x), float(force.y), float(force.z)))
                 self.wrench_t.append(t)
             elif topic == STATUS_TOPIC:
-                record = _json(msg.data)
-                if record is None or not math.isfinite(_num(record.get('t'))):
-                    self.reduced += 1  # the reduced fallback form, or not a JSON object
-                else:
-                    self.status.append(record)
+                self.status.add_full(msg.data)   # the reduced fallback form is counted there
+            elif topic == STEP_STATUS_TOPIC:
+                before = self.status.malformed_steps
+                self.status.add_step(msg)
+                self.skipped[topic] += self.status.malformed_steps - before
             else:
                 record = _json(msg.data)
                 if record is None or not math.isfinite(_num(record.get('t_s'))):
@@ -192,7 +194,7 @@ def read_bag(bag_dir: Union[str, os.PathLike]) -> BagData:
             raise ConfigurationError(
                 f'cannot read {path} ({type(err).__name__}: {err}); if the recorder was '
                 f'killed, run "impact_qp bag-recover {bag_dir}" first') from err
-    status, js_names, js_rows = acc.status, acc.js_names, acc.js_rows
+    status, js_names, js_rows = acc.status.records(), acc.js_names, acc.js_rows
     joints: List[str] = []
     for record in status:
         if isinstance(record.get('joints'), list) and record['joints']:
@@ -215,7 +217,7 @@ def read_bag(bag_dir: Union[str, os.PathLike]) -> BagData:
         joints=joints, js_t=np.array(acc.js_t, dtype=float), js_effort=effort,
         wrench_t=np.array(acc.wrench_t, dtype=float),
         wrench_force=np.array(acc.wrench_force, dtype=float).reshape(-1, 3), status=status,
-        status_reduced=acc.reduced, impacts=acc.impacts, skipped=acc.skipped,
+        status_reduced=acc.status.reduced, impacts=acc.impacts, skipped=acc.skipped,
         wall_normal=normal, counts=acc.counts)
 
 
