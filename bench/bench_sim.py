@@ -11,8 +11,9 @@
      else, and no recorder runs;
    - ``node``: the controller node's own DDS interface without its QP: it runs on sim time
      (subscribes to /clock), takes the wrench with each state, and writes the effort, the
-     acceleration and a per-step status string as long as the real one (~1.9 kB), each with the
-     real node's QoS;
+     acceleration and the per-step status array every step, and a status string as
+     long as the real full one (~1.9 kB) every 0.1 s of sim time, each with the real node's
+     QoS;
    - ``node+bag``: ``node`` with the recorder writing every experiment topic to a bag, as
      ``impact_qp experiment`` runs it (the bridge waits for the recorder before stepping).
    ``--with-experiment`` adds the real thing for comparison (``impact_qp experiment --scenario
@@ -77,7 +78,8 @@ def bench_physics(seconds: float = 3.0) -> Dict[str, float]:
 
 
 # ---------------------------------------------------------------------- trivial controller
-STATUS_PAD = 1900    # bytes of a typical /impact_qp_controller/status message
+STATUS_PAD = 1900    # bytes of a typical full /impact_qp_controller/status message
+STATUS_PERIOD_S = 0.1   # the controller's default status_period_s
 
 
 def run_controller(robot: str, interface: str = 'minimal', idle_exit_s: float = 3.0) -> None:
@@ -95,7 +97,8 @@ def run_controller(robot: str, interface: str = 'minimal', idle_exit_s: float = 
     from geometry_msgs.msg import WrenchStamped
 
     from impact_qp.nodes.controller import (ACCEL_TOPIC, EFFORT_TOPIC, NODE_NAME, STATUS_TOPIC,
-                                            WRENCH_TOPIC)
+                                            STEP_STATUS_TOPIC, WRENCH_TOPIC)
+    from impact_qp.status import step_fields
     from impact_qp.nodes.fastwait import take_latest
     from impact_qp.core.robot_model import RobotModel
 
@@ -113,9 +116,13 @@ def run_controller(robot: str, interface: str = 'minimal', idle_exit_s: float = 
     pub = node.create_publisher(Float64MultiArray, EFFORT_TOPIC, out_qos)
     accel_pub = node.create_publisher(Float64MultiArray, ACCEL_TOPIC, out_qos) if full else None
     status_pub = node.create_publisher(String, STATUS_TOPIC, out_qos) if full else None
+    step_pub = (node.create_publisher(Float64MultiArray, STEP_STATUS_TOPIC, out_qos)
+                if full else None)
+    step_size = sum(size for _, size in step_fields(model.n))
     wrench_sub = (node.create_subscription(WrenchStamped, WRENCH_TOPIC, lambda m: None, 10)
                   if full else None)
-    state = {'last': time.monotonic() + 30.0, 'order': None, 'force': 0.0}
+    state = {'last': time.monotonic() + 30.0, 'order': None, 'force': 0.0,
+             'status_t': -1.0}
     pad = 'x' * STATUS_PAD
 
     def on_state(msg: JointState) -> None:
@@ -134,8 +141,13 @@ def run_controller(robot: str, interface: str = 'minimal', idle_exit_s: float = 
         if full:
             accel_pub.publish(Float64MultiArray(data=[0.0] * len(order)))
             stamp = msg.header.stamp
-            status_pub.publish(String(data=f'{{"t": {stamp.sec}.{stamp.nanosec:09d}, '
-                                      f'"f": {state["force"]:.9g}, "pad": "{pad}"}}'))
+            t = stamp.sec + 1e-9 * stamp.nanosec
+            if not 0.0 <= t - state['status_t'] < STATUS_PERIOD_S:
+                state['status_t'] = t
+                status_pub.publish(String(data=f'{{"t": {stamp.sec}.{stamp.nanosec:09d}, '
+                                          f'"f": {state["force"]:.9g}, "pad": "{pad}"}}'))
+            step_pub.publish(Float64MultiArray(data=[t, state['force']] + [0.0] *
+                                               (step_size - 2)))
         state['last'] = time.monotonic()
 
     sub = node.create_subscription(JointState, '/joint_states', on_state, 10)
