@@ -108,8 +108,11 @@ class Probe:
 @pytest.fixture(scope='module')
 def controller(tmp_path_factory):
     log = tmp_path_factory.mktemp('ctl') / 'controller.log'
+    # The full status at every step (status_period_s 0): these tests read each answer's status.
+    # The default (step_status every step, the full one when due) is test_status's.
     with node_process('impact_qp.nodes.controller',
-                      ['--ros-args', '-p', 'stale_state_periods:=10'], log) as proc:
+                      ['--ros-args', '-p', 'stale_state_periods:=10', '-p',
+                       'status_period_s:=0.0'], log) as proc:
         probe = Probe()
         try:
             assert probe.spin_until(lambda: probe.state_pub.get_subscription_count() > 0 and

@@ -85,7 +85,8 @@ def assert_nothing_lost(out):
     ctl = json.loads((out / 'controller_report.json').read_text())
     topics = list(TOPIC_OF_BRIDGE_COUNT) + ['/effort_controller/commands',
                                             '/acceleration_controller/commands',
-                                            '/impact_qp_controller/status']
+                                            '/impact_qp_controller/status',
+                                            '/impact_qp_controller/step_status']
     data = read_bag_topics(out / 'bag', topics)
     before = bridge['published_before_first_step']
     after = bridge['published_after_first_step']
@@ -102,6 +103,7 @@ def assert_nothing_lost(out):
     for topic in ('/effort_controller/commands', '/acceleration_controller/commands'):
         assert len(data[topic]) == ctl['published']['commands'], topic
     assert len(data['/impact_qp_controller/status']) == ctl['published']['status']
+    assert len(data['/impact_qp_controller/step_status']) == ctl['published']['step_status']
     return data
 
 
@@ -191,12 +193,15 @@ def test_plots_read_from_the_bag_alone(stabilization):
     _, series = plot_bag(out / 'bag', out / 'replot', return_series=True)
     n_states = len(data['/joint_states'])
     n_wrench = len(data['/force_torque_sensor_broadcaster/wrench'])
+    # one status record per step: step_status every step, the full JSON merged in where due
+    n_steps = len(data['/impact_qp_controller/step_status'])
     n_full_status = sum(1 for _, m in data['/impact_qp_controller/status']
                         if 'normal_velocity' in json.loads(m.data))
+    assert 0 < n_full_status < n_steps
     assert series['joint_torques']['effort'] == n_states
-    assert series['contact_velocity']['normal_velocity'] == n_full_status
+    assert series['contact_velocity']['normal_velocity'] == n_steps
     assert series['contact_force']['force_normal'] == n_wrench
-    assert series['contact_force']['f_qp_normal'] == n_full_status
+    assert series['contact_force']['f_qp_normal'] == n_steps
     assert series['contact_velocity']['impacts'] == len(data['/sim_bridge/impacts'])
 
 

@@ -57,12 +57,26 @@ def _run(tmp_path, name, *extra):
 _TIMING = ('wall_time_s', 'real_time_factor', 'controller_step_ms', 'joint_state_samples')
 
 
+def _same(a, b):
+    """Equal, numbers to 1e-9 relative: two runs of one seed differ in the last bits."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    if isinstance(a, float) or isinstance(b, float):
+        try:
+            return a == pytest.approx(b, rel=1e-9, abs=1e-12, nan_ok=True)
+        except TypeError:
+            return False
+    return a == b
+
+
 def test_figures_and_summary_are_those_of_the_full_status_at_every_step(tmp_path):
     every, summary_every = _run(tmp_path, 'every_step', '-p', 'status_period_s:=0')
     compact, summary_compact = _run(tmp_path, 'compact')
     diff = {key: (summary_every.get(key), summary_compact.get(key))
             for key in set(summary_every) | set(summary_compact)
-            if key not in _TIMING and summary_every.get(key) != summary_compact.get(key)}
+            if key not in _TIMING and not _same(summary_every.get(key), summary_compact.get(key))}
     print(diff)
     assert not diff
     a, b = read_bag(every / 'bag'), read_bag(compact / 'bag')
