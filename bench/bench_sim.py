@@ -11,8 +11,9 @@
      else, and no recorder runs;
    - ``node``: the controller node's own DDS interface without its QP: it runs on sim time
      (subscribes to /clock), takes the wrench with each state, and writes the effort, the
-     acceleration and a per-step status string as long as the real one (~1.9 kB), each with the
-     real node's QoS;
+     acceleration and the per-step status array every step, and a status string as
+     long as the real full one (~1.9 kB) every 0.1 s of sim time, each with the real node's
+     QoS;
    - ``node+bag``: ``node`` with the recorder writing every experiment topic to a bag, as
      ``impact_qp experiment`` runs it (the bridge waits for the recorder before stepping).
    ``--with-experiment`` adds the real thing for comparison (``impact_qp experiment --scenario
@@ -77,7 +78,8 @@ def bench_physics(seconds: float = 3.0) -> Dict[str, float]:
 
 
 # ---------------------------------------------------------------------- trivial controller
-STATUS_PAD = 1900    # bytes of a typical /impact_qp_controller/status message
+STATUS_PAD = 1900    # bytes of a typical full /impact_qp_controller/status message
+STATUS_PERIOD_S = 0.1   # the controller's default status_period_s
 
 
 def run_controller(robot: str, interface: str = 'minimal', idle_exit_s: float = 3.0) -> None:
@@ -95,7 +97,8 @@ def run_controller(robot: str, interface: str = 'minimal', idle_exit_s: float = 
     from geometry_msgs.msg import WrenchStamped
 
     from impact_qp.nodes.controller import (ACCEL_TOPIC, EFFORT_TOPIC, NODE_NAME, STATUS_TOPIC,
-                                            WRENCH_TOPIC)
+                                            STEP_STATUS_TOPIC, WRENCH_TOPIC)
+    from impact_qp.status import step_fields
     from impact_qp.nodes.fastwait import take_latest
     from impact_qp.core.robot_model import RobotModel
 
@@ -113,9 +116,13 @@ def run_controller(robot: str, interface: str = 'minimal', idle_exit_s: float = 
     pub = node.create_publisher(Float64MultiArray, EFFORT_TOPIC, out_qos)
     accel_pub = node.create_publisher(Float64MultiArray, ACCEL_TOPIC, out_qos) if full else None
     status_pub = node.create_publisher(String, STATUS_TOPIC, out_qos) if full else None
+    step_pub = (node.create_publisher(Float64MultiArray, STEP_STATUS_TOPIC, out_qos)
+                if full else None)
+    step_size = sum(size for _, size in step_fields(model.n))
     wrench_sub = (node.create_subscription(WrenchStamped, WRENCH_TOPIC, lambda m: None, 10)
                   if full else None)
-    state = {'last': time.monotonic() + 30.0, 'order': None, 'force': 0.0}
+    state = {'last': time.monotonic() + 30.0, 'order': None, 'force': 0.0,
+             'status_t': -1.0}
     pad = 'x' * STATUS_PAD
 
     def on_state(msg: JointState) -> None:
@@ -134,8 +141,13 @@ def run_controller(robot: str, interface: str = 'minimal', idle_exit_s: float = 
         if full:
             accel_pub.publish(Float64MultiArray(data=[0.0] * len(order)))
             stamp = msg.header.stamp
-            status_pub.publish(String(data=f'{{"t": {stamp.sec}.{stamp.nanosec:09d}, '
-                                      f'"f": {state["force"]:.9g}, "pad": "{pad}"}}'))
+            t = stamp.sec + 1e-9 * stamp.nanosec
+            if not 0.0 <= t - state['status_t'] < STATUS_PERIOD_S:
+                state['status_t'] = t
+                status_pub.publish(String(data=f'{{"t": {stamp.sec}.{stamp.nanosec:09d}, '
+                                          f'"f": {state["force"]:.9g}, "pad": "{pad}"}}'))
+            step_pub.publish(Float64MultiArray(data=[t, state['force']] + [0.0] *
+                                               (step_size - 2)))
         state['last'] = time.monotonic()
 
     sub = node.create_subscription(JointState, '/joint_states', on_state, 10)
@@ -233,7 +245,11 @@ def bench_experiment(control_rate_hz: float, sim_seconds: float, robot: str = 'u
         except ExperimentError as exc:
             print(f'experiment failed: {exc}', file=sys.stderr)
             return None
-        return json.loads((Path(tmp) / 'bridge_report.json').read_text())
+        rep = json.loads((Path(tmp) / 'bridge_report.json').read_text())
+        ctl = Path(tmp) / 'controller_report.json'
+        if ctl.exists():
+            rep['controller_answer_ms'] = json.loads(ctl.read_text()).get('answer_ms')
+        return rep
 
 
 def print_lockstep(label: str, rate: float, rep: Optional[dict]) -> None:
@@ -249,6 +265,20 @@ def print_lockstep(label: str, rate: float, rep: Optional[dict]) -> None:
           f'{1e3 * rep["wall_time_s"] / max(rep["control_steps"], 1):.3f} ms per '
           f'period: {parts} ms; missed {rep["missed_commands"]}, rejected '
           f'{rep["commands_rejected"]})', flush=True)
+    ctl = rep.get('controller_answer_ms')
+    if ctl and 'wait_command_ms' in split:
+        # The bridge waits from its state's publish to the stamped command: the controller's
+        # parse, step and that publish, and the rest of the wait is the DDS round trip (both
+        # deliveries and the wake-ups). The bare arrays and the status are published after
+        # it, while the bridge steps.
+        inside = ctl['parse'] + ctl['step'] + ctl['publish_command']
+        print(f'lockstep {rate:6g} Hz {label:>10} per period [ms]: bridge physics '
+              f'{split.get("physics_ms", float("nan")):.3f}, bridge publish '
+              f'{split.get("publish_ms", float("nan")):.3f}, DDS round trip '
+              f'{split["wait_command_ms"] - inside:.3f}, controller parse {ctl["parse"]:.3f}, '
+              f'step {ctl["step"]:.3f}, publish command {ctl["publish_command"]:.3f} '
+              f'(then effort and q̈ {ctl["publish_arrays"]:.3f}, status '
+              f'{ctl["publish_status"]:.3f})', flush=True)
 
 
 # ---------------------------------------------------------------------- calibration
@@ -325,8 +355,12 @@ def print_period_ratios(rate: float, reports: Dict[str, Optional[dict]]) -> None
     if len(periods) < 2:
         return
     base, base_period = next(iter(periods.items()))
-    print(f'lockstep {rate:6g} Hz period relative to {base}: ' + ', '.join(
-        f'{k} {p / base_period:.2f}x' for k, p in periods.items() if k != base), flush=True)
+    line = f'lockstep {rate:6g} Hz period relative to {base}: ' + ', '.join(
+        f'{k} {p / base_period:.2f}x' for k, p in periods.items() if k != base)
+    if 'experiment' in periods and 'node+bag' in periods:
+        line += (f'; experiment / node+bag '
+                 f'{periods["experiment"] / periods["node+bag"]:.2f}x')
+    print(line, flush=True)
 
 
 def main(argv: Optional[List[str]] = None) -> int:

@@ -24,12 +24,12 @@ from impact_qp.core import tasks as T
 from impact_qp.core.config import ControllerConfig
 from impact_qp.core.constraints import (friction_cone_generators, link_clearance_inactive,
                                         link_clearance_velocity_damper)
+from impact_qp.core.delay import state_after_delay
 from impact_qp.core.errors import ConfigurationError, InputError
 from impact_qp.core.impact_model import unit_normal
 from impact_qp.core.layout import Layout
 from impact_qp.core.link_geometry import LinkGeometry
-from impact_qp.core.qp import ImpactParameters, ProxQPSolver, assemble_problem
-from impact_qp.core.delay import state_after_delay
+from impact_qp.core.qp import ImpactParameters, ProxQPSolver, QPAssembly
 from impact_qp.core.robots import mount_warning
 from impact_qp.core.robot_model import (DynamicsState, JointLimits, RobotModel,
                                         limit_with_override, require_limit)
@@ -99,6 +99,8 @@ class ImpactController:
                                    self._n_clearance,
                                    eps_abs=cfg.solver_eps_abs, max_iter=cfg.solver_max_iter,
                                    max_iter_in=cfg.solver_max_iter_in)
+        self._assembly = QPAssembly(self.layout, self._n_clearance)
+        self._clearance_buf: Optional[dict] = None
         self._apply_limits()
         self._refresh_geometry()
         self.counters = {}
@@ -295,22 +297,32 @@ class ImpactController:
         wall it knows and re-contacts arrive slowly.
         """
         cfg = self.config
+        out = self._assembly.clearance_rows
         if self.link_geometry is None or cfg.formulation != 'impact-aware':
-            return link_clearance_inactive(self.layout, self._n_clearance)
+            return link_clearance_inactive(self.layout, self._n_clearance, out=out)
         n = self._n
         s_tip = float(-n @ st.p)
         if touching:
             self.wall_reach = s_tip if self.wall_reach is None else max(self.wall_reach, s_tip)
-        sup = self.link_geometry.support(self.model.model, self.model.data, n)
-        tip_rows = -(n @ st.J)
-        tip_drift = float(-n @ st.dJ_dq)
-        s = np.append(sup.advance, s_tip)
-        rows = np.vstack([sup.rows, tip_rows])
-        drift = np.append(sup.drift, tip_drift)
+        sup = self.link_geometry.support(self.model.model, self.model.data, n, st.q, st.dq)
         m = self._n_clearance
-        margin = np.full(m, cfg.clearance_margin)
-        margin[-1] = 0.0
-        active = np.ones(m, dtype=bool)
+        buf = self._clearance_buf
+        if buf is None or buf['margin_value'] != cfg.clearance_margin:
+            margin = np.full(m, cfg.clearance_margin)
+            margin[-1] = 0.0
+            buf = self._clearance_buf = {
+                'margin_value': cfg.clearance_margin, 'margin': margin, 's': np.empty(m),
+                'rows': np.empty((m, self.n)), 'drift': np.empty(m),
+                'active': np.ones(m, dtype=bool)}
+        # the bodies' support points, then the contact point
+        s, rows, drift, active = buf['s'], buf['rows'], buf['drift'], buf['active']
+        s[:-1], s[-1] = sup.advance, s_tip
+        rows[:-1] = sup.rows
+        tip_rows = rows[-1]
+        np.matmul(-n, st.J, out=tip_rows)
+        tip_drift = float(-n @ st.dJ_dq)
+        drift[:-1], drift[-1] = sup.drift, tip_drift
+        margin = buf['margin']
         if self.wall_reach is None:
             active[-1] = False
             ref, ref_rows, ref_drift = s_tip, tip_rows, tip_drift
@@ -319,7 +331,7 @@ class ImpactController:
             ref, ref_rows, ref_drift = self.wall_reach, None, 0.0
         return link_clearance_velocity_damper(
             self.layout, s, rows, drift, st.dq, ref, ref_rows, ref_drift, margin,
-            cfg.clearance_time_constant_s, cfg.clearance_influence, cfg.dt, active)
+            cfg.clearance_time_constant_s, cfg.clearance_influence, cfg.dt, active, out=out)
 
     # ----------------------------------------------------------------- helpers
     @property
@@ -514,9 +526,9 @@ class ImpactController:
         clearance = self._clearance_rows(st, touching)
         windows = self._step_limits(t)
         for limits in windows:
-            prob = assemble_problem(self.layout, st, limits, cfg.dt, tasks, self._reg,
-                                    self._imp, cfg.formulation, contact, f_meas, band_ok,
-                                    self._K, clearance=clearance)
+            prob = self._assembly.assemble(self.layout, st, limits, cfg.dt, tasks, self._reg,
+                                           self._imp, cfg.formulation, contact, f_meas,
+                                           band_ok, self._K, clearance=clearance)
             t_assemble = time.perf_counter()
             res = self.solver.solve(prob)
             if res.retried:
@@ -528,10 +540,10 @@ class ImpactController:
                 # solve again with (16), (17), (20) replaced by that condition
                 # (constraints.no_approach_next_step).
                 self.counters['separation_gate_steps'] += 1
-                prob = assemble_problem(self.layout, st, limits, cfg.dt, tasks,
-                                        self._reg, self._imp, cfg.formulation, contact,
-                                        f_meas, band_ok, self._K, separating=True,
-                                        clearance=clearance)
+                prob = self._assembly.assemble(self.layout, st, limits, cfg.dt, tasks,
+                                               self._reg, self._imp, cfg.formulation,
+                                               contact, f_meas, band_ok, self._K,
+                                               separating=True, clearance=clearance)
                 res = self.solver.solve(prob)
             if res.ok:
                 break
