@@ -12,25 +12,31 @@
   subscription in view is matched.
 
 The predicted-impulse arrow needs the controller's prediction: the bridge subscribes to
-``marker_status_topic`` best effort with depth 1 (the newest message replaces the older ones
-in the middleware, and the controller's reliable publisher never waits for this reader) and
-decodes the last one received only when it draws. The arrow is then F̄ = (Jᵀ)⁺ Δτ with the
-simulator's contact Jacobian at the state drawn (:func:`impact_qp.viz.markers.
-predicted_impulsive_force`), times δt (``impact_duration``, which the scenarios set equal to
-the controller's ``impact_duration_s``) for the impulse; a status more than
-``STATUS_MAX_AGE_S`` of sim time older than the state is not drawn.
+``marker_status_topic`` (the full JSON status: joint order, phase, status) and to the per-step
+array beside it (``step_status`` in the same namespace: time and predicted δτ), both best
+effort with depth 1 (the newest message replaces the older ones in the middleware, and the
+controller's reliable publishers never wait for this reader). It decodes the last ones
+received only when it draws, the per-step fields over the held ones
+(:func:`impact_qp.status.decode_step`; a change of phase or status publishes a full
+status). The arrow is then F̄ = (Jᵀ)⁺ Δτ with the simulator's contact Jacobian at the state
+drawn (:func:`impact_qp.viz.markers.predicted_impulsive_force`), times δt
+(``impact_duration``, which the scenarios set equal to the controller's
+``impact_duration_s``) for the impulse; a status more than ``STATUS_MAX_AGE_S`` of sim time
+older than the state is not drawn.
 """
 
 from __future__ import annotations
 
 import json
+import posixpath
 from typing import Any, Dict, Mapping, Optional
 
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
-from std_msgs.msg import String
+from std_msgs.msg import Float64MultiArray, String
 
+from impact_qp.status import decode_step, STEP_STATUS_TOPIC_NAME
 from impact_qp.viz.markers import MARKERS_TOPIC, MarkerBuilder, predicted_impulsive_force
 from sim_bridge.scene import SceneReader
 
@@ -58,7 +64,9 @@ class ViewerOutputs:
         self._markers_ready = False
         self._next_ns: Optional[int] = None
         self._status_raw: Optional[bytes] = None
+        self._step_raw: Optional[bytes] = None
         self._sub = None
+        self._step_sub = None
         rate = float(params['marker_rate_hz'])
         if rate <= 0.0:
             return
@@ -72,32 +80,51 @@ class ViewerOutputs:
         self.period_ns = max(1, int(round(1e9 / rate)))
         topic = params['marker_status_topic']
         if topic:
-            self._sub = node.create_subscription(
-                String, topic, self._on_status,
-                QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT,
-                           history=HistoryPolicy.KEEP_LAST, depth=1), raw=True)
+            newest = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT,
+                                history=HistoryPolicy.KEEP_LAST, depth=1)
+            self._sub = node.create_subscription(String, topic, self._on_status, newest,
+                                                 raw=True)
+            step_topic = posixpath.join(posixpath.dirname(topic), STEP_STATUS_TOPIC_NAME)
+            self._step_sub = node.create_subscription(Float64MultiArray, step_topic,
+                                                      self._on_step, newest, raw=True)
 
     def _on_status(self, data: bytes) -> None:
         self._status_raw = data
 
+    def _on_step(self, data: bytes) -> None:
+        self._step_raw = data
+
+    @staticmethod
+    def _take(sub, last: Optional[bytes]) -> Optional[bytes]:
+        """The newest message of ``sub`` taken now (the executor serves the callbacks only
+        every few tens of ms), else ``last``."""
+        if sub is None:
+            return last
+        try:
+            with sub.handle:
+                taken = sub.handle.take_message(sub.msg_type, True)
+        except Exception:   # noqa: B902 - destroyed: keep the last one
+            taken = None
+        return last if taken is None else taken[0]
+
     def _status(self) -> Optional[dict]:
-        """The newest status: taken from the subscription now (the executor serves the
-        callback only every few tens of ms), else the last one the callback kept."""
-        sub = self._sub
-        if sub is not None:
-            try:
-                with sub.handle:
-                    taken = sub.handle.take_message(sub.msg_type, True)
-            except Exception:   # noqa: B902 - destroyed: keep the last one
-                taken = None
-            if taken is not None:
-                self._status_raw = taken[0]
+        """The newest status: the last full one, its per-step fields replaced by the newest
+        per-step array's when that is newer."""
+        self._status_raw = self._take(self._sub, self._status_raw)
+        self._step_raw = self._take(self._step_sub, self._step_raw)
         if self._status_raw is None:
             return None
         try:
-            return json.loads(deserialize_message(self._status_raw, String).data)
+            status = json.loads(deserialize_message(self._status_raw, String).data)
         except (ValueError, TypeError):
             return None
+        if self._step_raw is not None and isinstance(status, dict):
+            msg = deserialize_message(self._step_raw, Float64MultiArray)
+            label = msg.layout.dim[0].label if msg.layout.dim else ''
+            step = decode_step(label, msg.data)
+            if step is not None and step['t'] >= float(status.get('t', -1e300)):
+                status.update(step)
+        return status
 
     def _ready(self) -> bool:
         """Markers go out once every subscription in view is matched (with a handshake)."""

@@ -214,13 +214,29 @@ def test_the_default_run_can_be_watched(stabilization):
     from rosbags.highlevel import AnyReader
     out, s = stabilization
     counts = {}
+    impulse_arrows = []          # (sim time, length) of each predicted-impulse arrow drawn
     with AnyReader([out / 'bag']) as reader:
         types = {c.topic: c.msgtype for c in reader.connections}
         for connection, _t, raw in reader.messages():
             if connection.topic in ('/robot_description', '/tf', '/tf_static',
                                     '/impact_qp/markers'):
-                reader.deserialize(raw, connection.msgtype)
+                msg = reader.deserialize(raw, connection.msgtype)
+                if connection.topic == '/impact_qp/markers':
+                    for m in msg.markers:
+                        if m.ns == 'predicted_impulse' and m.action == 0 and \
+                                len(m.points) == 2:
+                            a, b = m.points
+                            impulse_arrows.append((m.header.stamp.sec + 1e-9 *
+                                                   m.header.stamp.nanosec,
+                                                   np.hypot(b.x - a.x, np.hypot(b.y - a.y,
+                                                                                b.z - a.z))))
             counts[connection.topic] = counts.get(connection.topic, 0) + 1
+    # The controller's predicted impulse is drawn through the approach (from the per-step
+    # status), and not after the impact.
+    t_impact = s['impacts'][0]['t_s']
+    before = [length for t, length in impulse_arrows if t < t_impact - 0.05]
+    assert len(before) >= 0.8 * 30 * (t_impact - 0.05) and min(before) > 0.0
+    assert not [t for t, _ in impulse_arrows if t > t_impact + 0.1]
     assert types['/tf'] == types['/tf_static'] == 'tf2_msgs/msg/TFMessage'
     assert types['/impact_qp/markers'] == 'visualization_msgs/msg/MarkerArray'
     assert counts['/robot_description'] == 1 and counts['/tf_static'] == 1
