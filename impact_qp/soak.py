@@ -85,6 +85,11 @@ def run_soak(out: str, sim_minutes: float = 30.0, episode_s: float = 3.0,
         if any(not math.isfinite(v) for v in data.get('tau', [])):
             state['nan_status'] += 1
 
+    def on_step_status(msg):
+        # The per-step part of the status (every step; the JSON comes only when due).
+        if not all(math.isfinite(v) for v in msg.data):
+            state['nan_status'] += 1
+
     def on_impact(msg):
         ev = json.loads(msg.data)
         # Whole arm: every contacting link's impulse (the tip's alone from an older bridge).
@@ -95,6 +100,8 @@ def run_soak(out: str, sim_minutes: float = 30.0, episode_s: float = 3.0,
         depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
     node.create_subscription(Float64MultiArray, '/effort_controller/commands', on_cmd, 100)
     node.create_subscription(String, '/impact_qp_controller/status', on_status, 100)
+    node.create_subscription(Float64MultiArray, '/impact_qp_controller/step_status',
+                             on_step_status, 100)
     node.create_subscription(String, '/sim_bridge/impacts', on_impact, QoSProfile(
         depth=100, reliability=ReliabilityPolicy.RELIABLE,
         durability=DurabilityPolicy.TRANSIENT_LOCAL))
