@@ -3,12 +3,14 @@
 separate processes, the stabilization scenario): stalls, floods, restarts, resets.
 
 The figure that matters is the lag: the torque the bridge applied in the step from state k
-(the effort of state k+1) against the command the controller computed for state k (its status
-for that stamp). Lag j means the applied torque is the command computed j states earlier.
+(the effort of state k+1) against the command the controller computed for state k (its
+stamped joint command for that state, with the status and phase of the full status held at
+that time: a change of either publishes one). Lag j means the applied torque is the command computed j states earlier.
 Each test ends with a window starting 1 s of sim time after the last fault, in which every step
 must have lag 0, no step may fall back and the arm must be on task (pressing f* on the wall).
 """
 
+import bisect
 import collections
 import contextlib
 import json
@@ -61,13 +63,16 @@ class Watcher:
         self.node = rclpy.create_node('lockstep_fault_watcher')
         self.states = {}       # stamp -> (effort, velocity), joint order of the bridge
         self.force = {}        # stamp -> normal force of the wall on the tip [N]
-        self.computed = {}     # stamp -> (tau, status, phase)
+        self.commands = {}     # stamp of the state answered -> commanded effort
+        self.full = []         # (t [ns], status, phase) of every full controller status
         self.status, self.bridge = [], []
         self.node.create_subscription(JointState, '/joint_states', self._on_state, 1000)
         self.node.create_subscription(WrenchStamped, '/force_torque_sensor_broadcaster/wrench',
                                       self._on_wrench, 1000)
         self.node.create_subscription(String, '/impact_qp_controller/status', self._on_status,
                                       1000)
+        self.node.create_subscription(JointState, '/effort_controller/joint_commands',
+                                      self._on_command, 1000)
         self.node.create_subscription(String, '/sim_bridge/status',
                                       lambda m: self.bridge.append(json.loads(m.data)), 100)
 
@@ -81,7 +86,32 @@ class Watcher:
         s = json.loads(msg.data)
         self.status.append(s)
         if 't' in s:
-            self.computed[round(s['t'] * 1e9)] = (np.array(s['tau']), s['status'], s['phase'])
+            self.full.append((round(s['t'] * 1e9), s['status'], s.get('phase')))
+
+    def _on_command(self, msg):
+        self.commands[_ns(msg.header.stamp)] = np.array(msg.effort)
+
+    @property
+    def computed(self):
+        """stamp -> (tau, status, phase) of every command seen: its status and phase are the
+        last full status's at or before its stamp (cached until a message arrives)."""
+        key = (len(self.commands), len(self.full))
+        if getattr(self, '_computed_key', None) == key:
+            return self._computed
+        held = sorted(self.full)
+        times = [h[0] for h in held]
+        out = {}
+        for stamp, tau in self.commands.items():
+            i = bisect.bisect_right(times, stamp) - 1
+            if i >= 0:
+                out[stamp] = (tau, held[i][1], held[i][2])
+        self._computed_key, self._computed = key, out
+        return out
+
+    def forget_commands(self):
+        self.commands.clear()
+        self.full.clear()
+        self._computed_key = None
 
     @property
     def sim_ns(self):
@@ -314,7 +344,7 @@ def test_bridge_restart_back_in_step(tmp_path):
                 stop(b1, signal.SIGKILL)
             w.until(lambda: False, 1.5, ctl)
             w.states.clear()
-            w.computed.clear()
+            w.forget_commands()
             w.force.clear()
             with node_process(SIM, args, tmp_path / 'bridge2.log') as b2:
                 on_wall(w, b2, seconds=1.5)

@@ -63,8 +63,10 @@ def test_colcon_build_installs_the_ros_layout(colcon_install):
     prefix = colcon_install
     assert (prefix / 'share/ament_index/resource_index/packages/impact_qp').is_file()
     assert (prefix / 'share/impact_qp/package.xml').is_file()
-    configs = sorted(p.name for p in (prefix / 'share/impact_qp/config').glob('*.yaml'))
-    assert configs == ['feasibility.yaml', 'max_impulse.yaml', 'stabilization.yaml']
+    configs = sorted(p.name for p in (prefix / 'share/impact_qp/config').iterdir())
+    assert configs == sorted(p.name for p in (ROOT / 'config').iterdir()) == [
+        'feasibility.yaml', 'foxglove_layout.json', 'max_impulse.yaml', 'stabilization.yaml',
+        'uncertainty.yaml']
     assert (prefix / 'share/impact_qp/launch/impact_qp.launch.py').is_file()
     for exe in EXECUTABLES:
         path = prefix / 'lib' / 'impact_qp' / exe
