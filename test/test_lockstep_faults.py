@@ -6,8 +6,9 @@ The figure that matters is the lag: the torque the bridge applied in the step fr
 (the effort of state k+1) against the command the controller computed for state k (its
 stamped joint command for that state, with the status and phase of the full status held at
 that time: a change of either publishes one). Lag j means the applied torque is the command
-computed j states earlier. Each test ends with a window starting 1 s of sim time after the last fault, in which every step
-must have lag 0, no step may fall back and the arm must be on task (pressing f* on the wall).
+computed j states earlier. Each test ends with a window starting 1 s of sim time after the last
+fault, in which every step must have lag 0, no step may fall back and the arm must be on task
+(pressing f* on the wall).
 """
 
 import bisect
