@@ -440,6 +440,7 @@ class ImpactController:
         still in flight (:func:`impact_qp.core.delay.state_after_delay`; not in the paper).
         """
         k = self.config.control_delay_steps
+        t_measured = t
         if k > 0 and len(self._in_flight) == k:
             try:
                 qa = np.asarray(q, dtype=float).reshape(-1)
@@ -461,6 +462,7 @@ class ImpactController:
         out = self._step_now(t, q, dq, f_measured)
         if k > 0:
             self._in_flight.append(np.array(out.tau, dtype=float))
+            out.t = t_measured      # reported against the state it answers
         return out
 
     def _step_now(self, t: float, q: Sequence[float], dq: Sequence[float],
