@@ -79,7 +79,8 @@ def decode_step(label: str, data: Sequence[float]) -> Optional[Dict[str, Any]]:
     return out
 
 
-def _json(text: str) -> Optional[Dict[str, Any]]:
+def json_object(text: str) -> Optional[Dict[str, Any]]:
+    """The JSON object in ``text``, or None (not JSON, or not an object)."""
     try:
         value = json.loads(text)
     except (TypeError, ValueError):
@@ -106,7 +107,7 @@ class StatusRecords:
 
     def add_full(self, text: str) -> None:
         """One ``/impact_qp_controller/status`` message's text."""
-        record = _json(text)
+        record = json_object(text)
         if record is None or not math.isfinite(_time(record.get('t'))):
             self.reduced += 1
         else:

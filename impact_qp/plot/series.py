@@ -7,7 +7,6 @@
 """
 
 import dataclasses
-import json
 import math
 import os
 import pathlib
@@ -19,7 +18,7 @@ import numpy as np
 import yaml
 
 from impact_qp.core.errors import ConfigurationError
-from impact_qp.status import StatusRecords
+from impact_qp.status import json_object, StatusRecords
 
 JOINT_STATES_TOPIC = '/joint_states'
 WRENCH_TOPIC = '/force_torque_sensor_broadcaster/wrench'
@@ -106,14 +105,6 @@ def _num(value: Any) -> float:
         return math.nan
 
 
-def _json(text: str) -> Optional[Dict[str, Any]]:
-    try:
-        value = json.loads(text)
-    except (TypeError, ValueError):
-        return None
-    return value if isinstance(value, dict) else None
-
-
 def _vector3(value: Any) -> Optional[np.ndarray]:
     if not isinstance(value, (list, tuple)) or len(value) != 3:
         return None
@@ -167,7 +158,7 @@ class _Collector:
                 self.status.add_step(msg)
                 self.skipped[topic] += self.status.malformed_steps - before
             else:
-                record = _json(msg.data)
+                record = json_object(msg.data)
                 if record is None or not math.isfinite(_num(record.get('t_s'))):
                     self.skipped[topic] += 1
                 else:
