@@ -18,6 +18,7 @@ import json
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +38,7 @@ from impact_qp.experiment import BRIDGE, CONTROLLER, build_parameters  # noqa: E
 TAU_MAX = np.array([150, 150, 150, 28, 28, 28], dtype=float)
 F_DESIRED = 57.0
 PERIOD_NS = 5_000_000
+COMPUTED_REFRESH_S = 0.05      # the watcher's command table is rebuilt at most this often
 CTL = 'impact_qp.nodes.controller'
 SIM = 'sim_bridge.node'
 HERE = Path(__file__).resolve().parent
@@ -94,19 +96,28 @@ class Watcher:
 
     @property
     def computed(self):
-        """stamp -> (tau, status, phase) of every command seen: its status and phase are the
-        last full status's at or before its stamp (cached until a message arrives)."""
-        key = (len(self.commands), len(self.full))
-        if getattr(self, '_computed_key', None) == key:
+        """stamp -> (tau, status, phase) of every command seen that answers a state seen: its
+        status and phase are the last full status's at or before its stamp (cached until a
+        message arrives). The controller's watchdog fallbacks while no bridge runs answer the
+        dead bridge's last state; once the states are forgotten they must not count."""
+        key = (len(self.commands), len(self.full), len(self.states))
+        cached = getattr(self, '_computed_key', None)
+        # Rebuilt at most every 50 ms of wall time while messages stream in (the predicates
+        # poll it after every message); any read 50 ms after the last rebuild is exact.
+        if cached == key or (cached is not None and
+                             time.monotonic() - self._computed_at < COMPUTED_REFRESH_S):
             return self._computed
         held = sorted(self.full)
         times = [h[0] for h in held]
         out = {}
         for stamp, tau in self.commands.items():
+            if stamp not in self.states:
+                continue
             i = bisect.bisect_right(times, stamp) - 1
             if i >= 0:
                 out[stamp] = (tau, held[i][1], held[i][2])
         self._computed_key, self._computed = key, out
+        self._computed_at = time.monotonic()
         return out
 
     def forget_commands(self):
