@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
+import pinocchio as pin
 
 from impact_qp.core.errors import UnknownRobotError
 
@@ -164,16 +165,6 @@ def resolve_robot(robot: str, contact_frame: Optional[str] = None,
                      q0=None if q0 is None else tuple(q0), tool_axis=axis, gravity=g)
 
 
-def _rpy_matrix(rpy: Sequence[float]) -> np.ndarray:
-    """URDF ``rpy``: R = Rz(yaw) Ry(pitch) Rx(roll)."""
-    r, p, y = rpy
-    cr, sr, cp, sp, cy, sy = (math.cos(r), math.sin(r), math.cos(p), math.sin(p),
-                              math.cos(y), math.sin(y))
-    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                     [-sp, cp * sr, cp * cr]])
-
-
 @dataclasses.dataclass
 class Mount:
     """How the arm's base sits in the world (the URDF's root link).
@@ -213,7 +204,8 @@ def urdf_mount(urdf_text: str) -> Optional[Mount]:
             except ValueError:
                 return None
         parent_of[child.get('link')] = (parent.get('link'), joint.get('name'),
-                                        joint.get('type', ''), _rpy_matrix(rpy))
+                                        joint.get('type', ''),
+                                        pin.rpy.rpyToMatrix(np.array(rpy, dtype=float)))
         if joint.get('type') not in ('fixed', None):
             moving.append(parent.get('link'))
     if not moving:

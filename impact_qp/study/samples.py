@@ -57,7 +57,7 @@ def hold_torque(world) -> np.ndarray:
     from sim_bridge.params import BRIDGE_PARAMS_BY_NAME
     q, dq = world.state()
     damping = BRIDGE_PARAMS_BY_NAME['safe_damping_time_s'].default
-    return world.safe_torque(q, dq, damping, world.config.gravity)
+    return world.safe_torque(q, dq, damping)
 
 
 def direct_summary(scenario: str, mode: str, params: Dict[str, Dict[str, Any]],

@@ -28,8 +28,9 @@ import dataclasses
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
+import pinocchio as pin
 
-from impact_qp.viz.urdf import quaternion_matrix, quaternion_xyzw, rpy_matrix, Visual
+from impact_qp.viz.urdf import quaternion_matrix, quaternion_xyzw, Visual
 
 FRAME = 'world'
 MARKERS_TOPIC = '/impact_qp/markers'
@@ -78,7 +79,7 @@ def visual_pose(link_pose: Pose, visual: Visual) -> Pose:
     position, quat = link_pose
     R = quaternion_matrix(quat)
     return (np.asarray(position, float) + R @ np.asarray(visual.xyz, float),
-            quaternion_xyzw(R @ rpy_matrix(visual.rpy)))
+            quaternion_xyzw(R @ pin.rpy.rpyToMatrix(np.array(visual.rpy, dtype=float))))
 
 
 def predicted_impulsive_force(status: Dict[str, Any], joint_names: Sequence[str],

@@ -248,16 +248,6 @@ def parse_urdf(text: str) -> UrdfTree:
     return UrdfTree(root.get('name', ''), roots[0], links, joints, visuals)
 
 
-def rpy_matrix(rpy: Sequence[float]) -> np.ndarray:
-    """The rotation of URDF roll-pitch-yaw angles: Rz(yaw) Ry(pitch) Rx(roll)."""
-    r, p, y = (float(v) for v in rpy)
-    cr, sr, cp, sp, cy, sy = (math.cos(r), math.sin(r), math.cos(p), math.sin(p),
-                              math.cos(y), math.sin(y))
-    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                     [-sp, cp * sr, cp * cr]])
-
-
 def quaternion_xyzw(R: np.ndarray) -> Tuple[float, float, float, float]:
     """Unit quaternion (x, y, z, w), w >= 0, of a rotation matrix."""
     R = np.asarray(R, dtype=float)
