@@ -38,7 +38,8 @@ def test_free_flight_roll_forward_is_the_models_forward_dynamics():
     rng = np.random.default_rng(0)
     q, dq = model.neutral() + rng.normal(0, 0.1, 6), rng.normal(0, 0.3, 6)
     taus = [rng.normal(0, 5.0, 6), rng.normal(0, 5.0, 6)]
-    got_q, got_dq = state_after_delay(model, q, dq, taus, DT, np.array([-1.0, 0, 0]), None)
+    got_q, got_dq, _ = state_after_delay(model, q, dq, taus, DT, np.array([-1.0, 0, 0]),
+                                         None)
     # The same two periods with Pinocchio's ABA, the trapezoidal rule on q.
     data = model.model.createData()
     for tau in taus:
@@ -56,12 +57,18 @@ def test_on_the_wall_the_roll_forward_does_not_enter_it():
     wall = float(-n @ st.p)
     # A torque that pushes the tip into the wall and along it.
     push = st.J.T @ np.array([30.0, 0.0, 10.0]) + st.N
-    q1, dq1 = state_after_delay(model, q, np.zeros(6), [push], DT, n, wall)
+    q1, dq1, _ = state_after_delay(model, q, np.zeros(6), [push], DT, n, wall)
     st1 = model.update(q1, dq1)
     assert float(-n @ st1.v) <= 1e-9                        # no velocity into the wall
     assert abs(float(st1.v[2])) > 1e-3                       # the slide along it is kept
-    q2, dq2 = state_after_delay(model, q, np.zeros(6), [push], DT, n, None)
+    q2, dq2, reach = state_after_delay(model, q, np.zeros(6), [push], DT, n, None)
     assert float(-n @ model.update(q2, dq2).v) > 1e-3        # unknown wall: free flight
+    assert reach is None
+    # Touching: the reach is the measured contact point's, never lowered.
+    *_, reach = state_after_delay(model, q, np.zeros(6), [push], DT, n, None, touching=True)
+    assert reach == wall
+    *_, reach = state_after_delay(model, q, np.zeros(6), [push], DT, n, wall + 0.01, True)
+    assert reach == wall + 0.01
 
 
 @pytest.mark.parametrize('scenario', ['feasibility', 'stabilization'])

@@ -449,13 +449,10 @@ class ImpactController:
                     np.asarray(f_measured, dtype=float).reshape(-1)
                 self.model.check_state(qa, dqa)
                 if fa.shape == (3,) and np.all(np.isfinite(fa)):
-                    if float(self._n @ fa) > self.config.contact_force_threshold:
-                        st = self.model.update(qa, dqa, checked=True)
-                        reach = float(-self._n @ st.p)
-                        self._delay_wall = reach if self._delay_wall is None else \
-                            max(self._delay_wall, reach)
-                    q, dq = state_after_delay(self.model, qa, dqa, self._in_flight,
-                                              self.config.dt, self._n, self._delay_wall)
+                    touching = float(self._n @ fa) > self.config.contact_force_threshold
+                    q, dq, self._delay_wall = state_after_delay(
+                        self.model, qa, dqa, self._in_flight, self.config.dt, self._n,
+                        self._delay_wall, touching)
                     t = t + k * self.config.dt
             except InputError:
                 pass                      # the step below reports the bad state

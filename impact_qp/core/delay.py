@@ -30,9 +30,11 @@ ON_WALL_TOLERANCE_M = 1e-3
 
 
 def state_after_delay(model, q: np.ndarray, dq: np.ndarray, in_flight: Iterable[np.ndarray],
-                      dt: float, normal: np.ndarray,
-                      wall_reach: Optional[float]) -> Tuple[np.ndarray, np.ndarray]:
-    """(q, q̇) after the commands ``in_flight`` (oldest first, each acting for ``dt``).
+                      dt: float, normal: np.ndarray, wall_reach: Optional[float],
+                      touching: bool = False) -> Tuple[np.ndarray, np.ndarray, Optional[float]]:
+    """(q, q̇) after the commands ``in_flight`` (oldest first, each acting for ``dt``), and
+    the wall's reach: ``wall_reach``, raised to the measured contact point's s = −nᵀp when
+    the measured force says it ``touching`` (the contact point cannot pass the wall).
 
     Each period integrates q̈ = M⁻¹ (τ + Jᵀ f − N) of (1) with the trapezoidal rule on q. The
     measured force is never carried forward: it is the last period's, and an impact or a
@@ -44,8 +46,11 @@ def state_after_delay(model, q: np.ndarray, dq: np.ndarray, in_flight: Iterable[
     """
     q = np.array(q, dtype=float)
     dq = np.array(dq, dtype=float)
-    for tau in in_flight:
+    for period, tau in enumerate(in_flight):
         st = model.update(q, dq, checked=True)
+        if period == 0 and touching:
+            reach = float(-normal @ st.p)
+            wall_reach = reach if wall_reach is None else max(wall_reach, reach)
         jn = normal @ st.J                         # d(nᵀp)/dq: > 0 away from the wall
         ddq = st.M_inv @ (tau - st.N)
         pressing = wall_reach is not None and float(jn @ dq) <= 0.0 and \
@@ -63,4 +68,4 @@ def state_after_delay(model, q: np.ndarray, dq: np.ndarray, in_flight: Iterable[
                 dq_next = dq_next - minv_jn * (v_n / w)
         q = q + 0.5 * (dq + dq_next) * dt
         dq = dq_next
-    return q, dq
+    return q, dq, wall_reach
