@@ -212,10 +212,10 @@ class SimWorld:
         self._contact = ContactSensor(p, cid, self.robot, self.wall, self._tip_link, self.dof)
         self._impact_tracker = ImpactTracker(self._link_names, self._tip_link)
         self._apply_contact_coefficients()
-        if cfg.link_mass_scale != 1.0:
-            self._scale_inertia(float(cfg.link_mass_scale))
-        uncertainty.apply_link_errors(p, cid, self.robot, 1.0 + cfg.link_mass_error,
-                                      1.0 + cfg.link_inertia_error)
+        # link_mass_scale (masses and inertias together) and the study's separate errors.
+        scale = float(cfg.link_mass_scale)
+        uncertainty.apply_link_errors(p, cid, self.robot, scale * (1.0 + cfg.link_mass_error),
+                                      scale * (1.0 + cfg.link_inertia_error))
         if cfg.wall_collision == 'tip':
             for link in range(-1, p.getNumJoints(self.robot, physicsClientId=cid)):
                 if link != self._tip_link:
@@ -224,17 +224,6 @@ class SimWorld:
         # Velocity motors off, so torque control acts alone.
         p.setJointMotorControlArray(self.robot, self._joint_idx, p.VELOCITY_CONTROL,
                                     forces=[0.0] * self.dof, physicsClientId=cid)
-
-    def _scale_inertia(self, scale: float) -> None:
-        """Multiply every link's mass and principal inertias (the simulator's model error)."""
-        p, cid = self._p, self._cid
-        for link in range(p.getNumJoints(self.robot, physicsClientId=cid)):
-            info = p.getDynamicsInfo(self.robot, link, physicsClientId=cid)
-            mass, inertia = info[0], info[2]
-            if mass > 0:
-                p.changeDynamics(self.robot, link, mass=mass * scale,
-                                 localInertiaDiagonal=[v * scale for v in inertia],
-                                 physicsClientId=cid)
 
     def _apply_contact_coefficients(self) -> None:
         """Give every robot link the configured values (the wall's are 1.0) and no damping."""
