@@ -41,13 +41,14 @@ class Probe:
         # The stamped answers, by the stamp of the state they answer: the stale-state watchdog
         # also publishes (bare and stamped) commands, which must not pass for an answer.
         self.answers = {}
-        self.node.create_subscription(
+        self.answers_sub = self.node.create_subscription(
             JointState, '/effort_controller/joint_commands',
             lambda m: self.answers.__setitem__(
                 m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec, list(m.effort)),
             100)
-        self.node.create_subscription(String, '/impact_qp_controller/status',
-                                      lambda m: self.status.append(json.loads(m.data)), 100)
+        self.status_sub = self.node.create_subscription(
+            String, '/impact_qp_controller/status',
+            lambda m: self.status.append(json.loads(m.data)), 100)
         self.state_pub = self.node.create_publisher(JointState, '/joint_states', 10)
         self.wrench_pub = self.node.create_publisher(
             WrenchStamped, '/force_torque_sensor_broadcaster/wrench', 10)
@@ -60,7 +61,8 @@ class Probe:
     def spin_until(self, predicate, timeout_s=10.0, proc=None):
         return spin_until(rclpy, self.node, predicate, timeout_s, proc)
 
-    def send_state(self, names=NAMES, position=Q0, velocity=None, stamp_ns=None):
+    def send_state(self, names=NAMES, position=Q0, velocity=None, stamp_ns=None,
+                   timeout_s=5.0):
         msg = JointState()
         self.stamp = self.stamp + 5_000_000 if stamp_ns is None else stamp_ns
         msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(self.stamp, 1_000_000_000)
@@ -76,7 +78,7 @@ class Probe:
                 s.get('t') == pytest.approx(self.stamp * 1e-9, abs=1e-12)
                 or (s['status'].startswith('fallback') and s['status'] != 'fallback:stale_state')
                 for s in self.status[m:])
-        assert self.spin_until(answered, 5.0), 'no command and status answered'
+        assert self.spin_until(answered, timeout_s), 'no command and status answered'
         return np.array(self.answers[self.stamp])
 
     def send_wrench(self, force, frame='world'):
@@ -115,11 +117,16 @@ def controller(tmp_path_factory):
                        'status_period_s:=0.0'], log) as proc:
         probe = Probe()
         try:
+            # Both directions matched before the first state: an answer published before the
+            # probe's subscriptions match is lost.
             assert probe.spin_until(lambda: probe.state_pub.get_subscription_count() > 0 and
-                                    probe.wrench_pub.get_subscription_count() > 0, 30,
+                                    probe.wrench_pub.get_subscription_count() > 0 and
+                                    probe.answers_sub.get_publisher_count() > 0 and
+                                    probe.status_sub.get_publisher_count() > 0, 30,
                                     proc), log.read_text()
             probe.send_wrench((0.0, 0.0, 0.0))    # the controller waits for the first wrench
-            probe.send_state()
+            # The first step builds the solver's workspace: more time than a step.
+            probe.send_state(timeout_s=30.0)
             yield probe, proc, log
         finally:
             probe.close()
