@@ -80,7 +80,11 @@ class Watcher:
                                       lambda m: self.bridge.append(json.loads(m.data)), 100)
 
     def _on_state(self, msg):
-        self.states[_ns(msg.header.stamp)] = (np.array(msg.effort), np.array(msg.velocity))
+        stamp = _ns(msg.header.stamp)
+        self.states[stamp] = (np.array(msg.effort), np.array(msg.velocity))
+        # The newest stamp, kept as states come (a max over the dict on every spin made the
+        # watcher fall behind a flood of 50 000 states).
+        self._sim_ns = max(getattr(self, '_sim_ns', 0), stamp)
 
     def _on_wrench(self, msg):
         self.force[_ns(msg.header.stamp)] = -msg.wrench.force.x   # n = (-1, 0, 0)
@@ -127,7 +131,11 @@ class Watcher:
 
     @property
     def sim_ns(self):
-        return max(self.states) if self.states else 0
+        return getattr(self, '_sim_ns', 0) if self.states else 0
+
+    def forget_states(self):
+        self.states.clear()
+        self._sim_ns = 0
 
     def until(self, predicate, timeout_s, proc=None):
         return spin_until(rclpy, self.node, predicate, timeout_s, proc)
@@ -355,7 +363,7 @@ def test_bridge_restart_back_in_step(tmp_path):
                 on_wall(w, b1)
                 stop(b1, signal.SIGKILL)
             w.until(lambda: False, 1.5, ctl)
-            w.states.clear()
+            w.forget_states()
             w.forget_commands()
             w.force.clear()
             with node_process(SIM, args, tmp_path / 'bridge2.log') as b2:
