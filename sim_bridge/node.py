@@ -257,6 +257,7 @@ class SimBridgeNode(Node):
             self.exit_reason = self.exit_reason or 'shutdown'
         finally:
             self.mode = 'stopped'
+            self.records.stop_clock()      # the flush below waits on readers, not on the loop
             try:
                 self.maybe_publish_status(force=True)
                 if self.running():

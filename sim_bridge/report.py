@@ -84,7 +84,8 @@ class BridgeRecords:
     The parts: the world, the command ledger and matcher (:mod:`sim_bridge.lockstep`), the
     drive, the outputs (publish counts) and the parameter values; the last ``keep_impacts``
     impact records are kept (:attr:`impacts`). :meth:`start_clock` marks the start of the run
-    (wall and sim time) that the real-time factor is measured from.
+    (wall and sim time) that the real-time factor is measured from, :meth:`stop_clock` its end
+    (the loop's last step: the exit's flush and report are not part of the run's wall time).
     """
 
     world: Any
@@ -101,7 +102,13 @@ class BridgeRecords:
 
     def start_clock(self) -> None:
         self.wall_start = time.monotonic()
+        self.wall_end = None
         self.sim_start = self.world.time
+
+    def stop_clock(self) -> None:
+        """The run ended now (wall time and real-time factor stop here)."""
+        if self.wall_end is None:
+            self.wall_end = time.monotonic()
 
     def sim_elapsed(self) -> float:
         """Sim time since :meth:`start_clock` [s]."""
@@ -110,7 +117,7 @@ class BridgeRecords:
     def status(self, mode: str, paused: bool, episode: int) -> Dict[str, Any]:
         """Counters and state as a JSON-safe dict (also the body of the report)."""
         world, ledger = self.world, self.ledger
-        wall = time.monotonic() - self.wall_start
+        wall = (time.monotonic() if self.wall_end is None else self.wall_end) - self.wall_start
         sim = self.sim_elapsed()
         return {
             'time_s': world.time, 'mode': mode, 'paused': paused,
