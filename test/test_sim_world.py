@@ -225,3 +225,24 @@ def test_invalid_configuration_rejected():
                          (dict(physics_rate_hz=0), 'physics_rate_hz')):
         with pytest.raises(ConfigurationError, match=word):
             WorldConfig(**kwargs).validate()
+
+
+def test_report_wall_time_stops_with_the_loop():
+    """The real-time factor is the loop's: time spent after the last step (the exit's flush
+    waits up to 1 s per publisher for acknowledgements) is not part of the run."""
+    import time
+    from types import SimpleNamespace
+    from sim_bridge.report import BridgeRecords
+    world = SimpleNamespace(time=0.0, steps=0, wall_distance=0.3, in_contact=False)
+    ledger = SimpleNamespace(counters={}, reject_reasons={}, ignore_reasons={},
+                             last_reject_reason='')
+    records = BridgeRecords(world, ledger, SimpleNamespace(source=None), None, None, {}, 4)
+    world.time = 0.5                     # half a second of sim time, then the loop ends
+    time.sleep(0.05)
+    records.stop_clock()
+    loop_wall = records.status('stopped', False, 0)['wall_time_s']
+    time.sleep(0.3)                      # the exit flush
+    status = records.status('stopped', False, 0)
+    assert status['wall_time_s'] == loop_wall
+    assert 0.05 <= loop_wall < 0.3
+    assert status['real_time_factor'] == pytest.approx(0.5 / loop_wall)
