@@ -129,6 +129,7 @@ def main() -> None:
                 for o in outs]
         for name, vals in (('model update', [o.update_time_s for o in outs]),
                            ('QP assembly', [o.assemble_time_s for o in outs]),
+                           (' of it clearance', [o.clearance_time_s for o in outs]),
                            ('proxsuite solve', [o.solve_time_s for o in outs]),
                            ('rest of the step', rest),
                            ('full step', [o.step_time_s for o in outs])):

@@ -69,7 +69,8 @@ class StepOutput:
     tau_clipped: bool
     impact_detected: bool
     update_time_s: float = 0.0      # Pinocchio terms
-    assemble_time_s: float = 0.0    # tasks + constraints + objective
+    assemble_time_s: float = 0.0    # tasks + constraints + objective (clearance included)
+    clearance_time_s: float = 0.0   # of which link clearance: support points and rows
 
     @property
     def ok(self) -> bool:
@@ -522,7 +523,9 @@ class ImpactController:
         if cfg.impact_band:
             s = float(-self._n @ st.p)
             band_ok = cfg.impact_band[0] <= s <= cfg.impact_band[1]
+        t_clearance = time.perf_counter()
         clearance = self._clearance_rows(st, touching)
+        t_clearance = time.perf_counter() - t_clearance
         windows = self._step_limits(t)
         for limits in windows:
             prob = self._assembly.assemble(self.layout, st, limits, cfg.dt, tasks, self._reg,
@@ -584,7 +587,8 @@ class ImpactController:
             margins=prob.margins(res.x, slack=res.slack, eq_residual=res.eq_residual),
             solve_time_s=res.solve_time_s, step_time_s=time.perf_counter() - t_start,
             iterations=res.iterations, tau_clipped=clipped, impact_detected=impact,
-            update_time_s=t_update - t_start, assemble_time_s=t_assemble - t_update)
+            update_time_s=t_update - t_start, assemble_time_s=t_assemble - t_update,
+            clearance_time_s=t_clearance)
 
     def _clip(self, tau: np.ndarray):
         lim = self.model.limits.tau_max
