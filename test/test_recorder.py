@@ -25,7 +25,7 @@ from std_msgs.msg import Float64MultiArray
 import yaml
 import zstandard
 
-from impact_qp.bag import recover_bag
+from impact_qp.bag import recover_bag, type_description_hash
 from impact_qp.nodes.recorder import RecorderNode
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -328,6 +328,12 @@ def test_unresolvable_type_is_logged_once_and_skipped(ros, tmp_path, monkeypatch
         recorder.destroy_node()
     _, counts, _ = read_bag(tmp_path / 'ghost')
     assert counts == {COMMANDS: 0}
+    # the publisher offered no hash: the installed type description's hash is recorded
+    meta = yaml.safe_load((tmp_path / 'ghost' / 'metadata.yaml').read_text())
+    hashes = {t['topic_metadata']['name']: t['topic_metadata']['type_description_hash']
+              for t in meta['rosbag2_bagfile_information']['topics_with_message_count']}
+    assert hashes == {COMMANDS: type_description_hash('std_msgs/msg/Float64MultiArray')}
+    assert hashes[COMMANDS].startswith('RIHS01_')
 
 
 class FakeLogger:

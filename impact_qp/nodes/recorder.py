@@ -190,7 +190,9 @@ class RecorderNode(Node):
         try:
             self.writer.add_topic(
                 topic, type_name, format_qos_profiles(offered),
-                type_description_hash='' if type_hash == 'INVALID' else type_hash)
+                # No publisher yet (topics given with their types) or none that offers a
+                # hash: the hash of the installed type description, as rosbag2 records it.
+                type_description_hash=None if type_hash in ('', 'INVALID') else type_hash)
         except Exception as err:  # noqa: B902 - never crash on one topic
             self.destroy_subscription(subscription)
             self._skip(topic, f'{type(err).__name__}: {err}')
