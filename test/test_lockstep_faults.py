@@ -201,6 +201,7 @@ def assert_in_step_and_on_task(w, t_fault_end_ns, label, extra=''):
     assert fig['steps'] >= 90, msg
     assert fig['lag_hist'] == {0: fig['steps']}, msg
     assert fig['fallbacks'] == 0, msg
+    assert fig['force_max'] is not None, f'no wrench recorded in the window: {msg}'
     assert fig['force_max'] < 1.5 * F_DESIRED, msg
     on_task = (fig['contact_phase'] == fig['steps'] and fig['force_min'] > 0.8 * F_DESIRED and
                fig['force_max'] < 1.2 * F_DESIRED)
@@ -299,6 +300,7 @@ def _restart_figures(w, t_restart, steps=400):
 def _assert_bumpless(fig, label):
     assert fig['steps'] >= 200, f'{label}: {fig}'
     assert max(fig['max_step_change_over_limit']) <= 0.5, f'{label}: {fig}'
+    assert fig['force_max'] is not None, f'{label}: no wrench recorded: {fig}'
     assert fig['force_max'] < 1.5 * F_DESIRED, f'{label}: {fig}'
 
 
