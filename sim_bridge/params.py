@@ -16,7 +16,7 @@ from typing import Any, Dict, Mapping, Tuple
 from impact_qp.core.errors import ConfigurationError
 from impact_qp.core.params import ParamSpec, _p, by_name, check_not_above
 from sim_bridge.robot import TIP_SHAPES
-from sim_bridge.uncertainty import UNCERTAINTY_NAMES, UNCERTAINTY_PARAMS
+from sim_bridge.uncertainty import HOLD_DAMPING_TIME_S, UNCERTAINTY_NAMES, UNCERTAINTY_PARAMS
 from sim_bridge.world_config import WALL_COLLISION_MODES, WorldConfig
 
 TIMINGS = ('lockstep', 'realtime')
@@ -96,7 +96,7 @@ BRIDGE_PARAMS: Tuple[ParamSpec, ...] = (
        high=1000000),
     _p('safe_mode', 'string', 'gravity_damping', 'safe torque: gravity_damping | zero',
        choices=SAFE_MODES),
-    _p('safe_damping_time_s', 'double', 0.2, 'velocity decay time of the safe damping '
+    _p('safe_damping_time_s', 'double', HOLD_DAMPING_TIME_S, 'velocity decay time of the safe damping '
        'tau = g - M dq / T [s]', low=1e-3, high=100.0),
     _p('startup_timeout_s', 'double', 30.0, 'wall time to wait for the first command; 0 = '
        'forever; then the sim starts in safe mode', low=0.0, high=1e6),

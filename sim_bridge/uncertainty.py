@@ -74,7 +74,8 @@ UncertaintyFields = dataclasses.make_dataclass(
 UncertaintyFields.__doc__ = ('Simulator-side model errors and sensing imperfections '
                              '(defaults: none).')
 UncertaintyFields.__module__ = __name__
-# The velocity decay time of the hold torque before the first delayed command [s].
+# The velocity decay time of the hold torque before the first delayed command [s]; also the
+# default of the bridge's safe_damping_time_s (sim_bridge.params).
 HOLD_DAMPING_TIME_S = 0.2
 
 
