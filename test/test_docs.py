@@ -32,3 +32,28 @@ def test_readme_commands_run_as_written():
                              capture_output=True, text=True, timeout=120, cwd=str(ROOT))
         assert out.returncode == 0 and 'usage' in (out.stdout + out.stderr).lower(), \
             (sub, out.stdout[-500:], out.stderr[-500:])
+
+
+def _cells(line: str) -> int:
+    """Cells of a Markdown table row (an escaped ``\\|`` or one inside backticks does not
+    split)."""
+    text = re.sub(r'`[^`]*`', '``', line.replace('\\|', ''))
+    return text.strip().strip('|').count('|') + 1
+
+
+def test_every_table_row_has_its_header_cells():
+    """A `|` inside a cell (|τ| in a description, say) ends the cell and shifts the row."""
+    bad = []
+    for path in sorted((ROOT / 'docs').glob('*.md')) + [ROOT / 'README.md']:
+        header, fenced = None, False
+        for number, line in enumerate(path.read_text().splitlines(), 1):
+            if line.startswith('```'):
+                fenced = not fenced
+            if fenced or not line.startswith('|'):
+                header = None
+                continue
+            if header is None:
+                header = _cells(line)
+            elif _cells(line) != header:
+                bad.append(f'{path.name}:{number}: {_cells(line)} cells, header {header}')
+    assert not bad, bad

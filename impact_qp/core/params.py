@@ -185,14 +185,19 @@ def range_text(spec: ParamSpec) -> str:
     :attr:`ParamSpec.constraints` rule."""
     parts = []
     if spec.choices:
-        parts.append(' \\| '.join(spec.choices))
+        parts.append(' | '.join(spec.choices))
     elif spec.low is not None or spec.high is not None:
         parts.append(f'[{spec.low}, {spec.high}]')
     elif spec.length:
         parts.append(f'{spec.length} values')
     if spec.constraints:
         parts.append(spec.constraints)
-    return '; '.join(parts)
+    return _cell('; '.join(parts))
+
+
+def _cell(text: str) -> str:
+    """Text for a Markdown table cell: a ``|`` would end the cell."""
+    return str(text).replace('|', '\\|')
 
 
 def markdown_table(params: Sequence[ParamSpec], node: Optional[str] = None) -> List[str]:
@@ -203,7 +208,7 @@ def markdown_table(params: Sequence[ParamSpec], node: Optional[str] = None) -> L
         default = p.default if p.default != [] else '[]'
         node_cell = f' {node} |' if node is not None else ''
         rows.append(f'| `{p.name}` |{node_cell} {p.kind} | `{default}` | {range_text(p)} | '
-                    f'{"yes" if p.live else "no (read-only)"} | {p.description} |')
+                    f'{"yes" if p.live else "no (read-only)"} | {_cell(p.description)} |')
     return rows
 
 
