@@ -96,8 +96,8 @@ BRIDGE_PARAMS: Tuple[ParamSpec, ...] = (
        high=1000000),
     _p('safe_mode', 'string', 'gravity_damping', 'safe torque: gravity_damping | zero',
        choices=SAFE_MODES),
-    _p('safe_damping_time_s', 'double', HOLD_DAMPING_TIME_S, 'velocity decay time of the safe damping '
-       'tau = g - M dq / T [s]', low=1e-3, high=100.0),
+    _p('safe_damping_time_s', 'double', HOLD_DAMPING_TIME_S, 'velocity decay time of the '
+       'safe damping tau = g - M dq / T [s]', low=1e-3, high=100.0),
     _p('startup_timeout_s', 'double', 30.0, 'wall time to wait for the first command; 0 = '
        'forever; then the sim starts in safe mode', low=0.0, high=1e6),
     _p('duration_s', 'double', 0.0, 'stop after this sim time and exit 0; 0 = run until '

@@ -35,8 +35,7 @@ def test_readme_commands_run_as_written():
 
 
 def _cells(line: str) -> int:
-    """Cells of a Markdown table row (an escaped ``\\|`` or one inside backticks does not
-    split)."""
+    """Cells of a Markdown table row (an escaped bar or one inside backticks does not split)."""
     text = re.sub(r'`[^`]*`', '``', line.replace('\\|', ''))
     return text.strip().strip('|').count('|') + 1
 
