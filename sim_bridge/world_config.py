@@ -11,10 +11,8 @@ import dataclasses
 import math
 from typing import Optional, Sequence, Tuple, Union
 
-import numpy as np
-
 from impact_qp.core.errors import ConfigurationError
-from impact_qp.core.robots import DEFAULT_GRAVITY
+from impact_qp.core.robots import DEFAULT_GRAVITY, vector3
 from sim_bridge.robot import TIP_SHAPES
 from sim_bridge.uncertainty import check as check_uncertainty, UncertaintyFields
 
@@ -108,10 +106,7 @@ class WorldConfig(UncertaintyFields):
             return DEFAULT_GRAVITY
         if self.gravity is False:
             return (0.0, 0.0, 0.0)
-        g = tuple(float(v) for v in self.gravity)
-        if len(g) != 3 or not all(math.isfinite(v) for v in g):
-            raise ConfigurationError(f'gravity must be 3 finite numbers, got {list(g)}')
-        return g
+        return vector3('gravity', self.gravity, error=ConfigurationError)
 
     def validate(self) -> None:
         """Raise :class:`ConfigurationError` naming the first invalid field."""
@@ -132,14 +127,8 @@ class WorldConfig(UncertaintyFields):
             raise ConfigurationError(f'palm_size needs 3 positive values, got {self.palm_size}')
         self.gravity_vector()
         if self.tool_axis is not None:
-            axis = np.asarray(self.tool_axis, dtype=float).reshape(-1)
-            if axis.shape != (3,) or not np.all(np.isfinite(axis)) or np.linalg.norm(axis) < 1e-9:
-                raise ConfigurationError(
-                    f'tool_axis must be a finite nonzero 3-vector, got {list(self.tool_axis)}')
-        n = np.asarray(self.wall_normal, dtype=float).reshape(-1)
-        if n.shape != (3,) or not np.all(np.isfinite(n)) or np.linalg.norm(n) < 1e-9:
-            raise ConfigurationError(
-                f'wall_normal must be a finite nonzero 3-vector, got {list(self.wall_normal)}')
+            vector3('tool_axis', self.tool_axis, nonzero=True, error=ConfigurationError)
+        vector3('wall_normal', self.wall_normal, nonzero=True, error=ConfigurationError)
         lo, hi = self.wall_distance_min, self.wall_distance_max
         if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo <= hi):
             raise ConfigurationError(

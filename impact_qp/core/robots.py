@@ -102,16 +102,19 @@ def example_robot_data_root() -> Path:
         'on sys.path (pip install example-robot-data)')
 
 
-def _vector3(name: str, value: Sequence[float], nonzero: bool = False) -> Tuple[float, ...]:
-    """Three finite floats (and not the zero vector if ``nonzero``), or UnknownRobotError."""
+def vector3(name: str, value: Sequence[float], nonzero: bool = False,
+            error: type = UnknownRobotError) -> Tuple[float, ...]:
+    """Three finite floats (and not the zero vector if ``nonzero``), or ``error`` naming
+    ``name`` (the robot description's vectors here, the simulator's world in
+    :class:`sim_bridge.world_config.WorldConfig`)."""
     try:
         out = tuple(float(v) for v in value)
     except (TypeError, ValueError) as exc:
-        raise UnknownRobotError(f'{name} must be 3 numbers, got {value!r}') from exc
+        raise error(f'{name} must be 3 numbers, got {value!r}') from exc
     if len(out) != 3 or not all(math.isfinite(v) for v in out):
-        raise UnknownRobotError(f'{name} must be 3 finite numbers, got {list(out)}')
+        raise error(f'{name} must be 3 finite numbers, got {list(out)}')
     if nonzero and math.sqrt(sum(v * v for v in out)) < 1e-9:
-        raise UnknownRobotError(f'{name} must not be the zero vector')
+        raise error(f'{name} must not be the zero vector')
     return out
 
 
@@ -151,15 +154,15 @@ def resolve_robot(robot: str, contact_frame: Optional[str] = None,
     if frame is None:
         raise UnknownRobotError(f'robot {robot!r}: a contact frame must be given for a URDF path')
     if contact_offset is not None and len(contact_offset):
-        offset = _vector3('contact_offset', contact_offset)
+        offset = vector3('contact_offset', contact_offset)
     axis = DEFAULT_TOOL_AXIS
     if tool_axis is not None and len(tool_axis):
-        axis = _vector3('tool_axis', tool_axis, nonzero=True)
+        axis = vector3('tool_axis', tool_axis, nonzero=True)
         norm = math.sqrt(sum(v * v for v in axis))
         axis = tuple(v / norm for v in axis)
     g = DEFAULT_GRAVITY
     if gravity is not None and len(gravity):
-        g = _vector3('gravity', gravity)
+        g = vector3('gravity', gravity)
     return RobotSpec(name=name, urdf_path=path, contact_frame=frame,
                      contact_offset=tuple(offset), locked_joints=tuple(locked),
                      q0=None if q0 is None else tuple(q0), tool_axis=axis, gravity=g)

@@ -11,13 +11,13 @@ package's own URDFs write them) and any other absolute path into ``file://...``;
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 import re
 import xml.etree.ElementTree as ET
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
+import pinocchio as pin
 
 from impact_qp.core.errors import ConfigurationError
 
@@ -249,34 +249,17 @@ def parse_urdf(text: str) -> UrdfTree:
 
 
 def quaternion_xyzw(R: np.ndarray) -> Tuple[float, float, float, float]:
-    """Unit quaternion (x, y, z, w), w >= 0, of a rotation matrix."""
-    R = np.asarray(R, dtype=float)
-    trace = R[0, 0] + R[1, 1] + R[2, 2]
-    if trace > 0.0:
-        s = 2.0 * math.sqrt(1.0 + trace)
-        q = ((R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, s / 4)
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        q = (s / 4, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s)
-    elif R[1, 1] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        q = ((R[0, 1] + R[1, 0]) / s, s / 4, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s)
-    else:
-        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        q = ((R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, s / 4, (R[1, 0] - R[0, 1]) / s)
-    q = np.array(q)
-    q /= np.linalg.norm(q)
+    """Unit quaternion (x, y, z, w), w >= 0, of a rotation matrix (Pinocchio's)."""
+    q = pin.Quaternion(np.asarray(R, dtype=float)).normalized().coeffs()
     if q[3] < 0:
         q = -q
     return tuple(float(v) for v in q)
 
 
 def quaternion_matrix(q: Sequence[float]) -> np.ndarray:
-    """Rotation matrix of a unit quaternion (x, y, z, w)."""
+    """Rotation matrix of a unit quaternion (x, y, z, w) (Pinocchio's)."""
     x, y, z, w = (float(v) for v in q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    return pin.Quaternion(w, x, y, z).matrix()
 
 
 def mesh_files(text: str) -> List[str]:
