@@ -124,9 +124,19 @@ def controller(tmp_path_factory):
                                     probe.answers_sub.get_publisher_count() > 0 and
                                     probe.status_sub.get_publisher_count() > 0, 30,
                                     proc), log.read_text()
-            probe.send_wrench((0.0, 0.0, 0.0))    # the controller waits for the first wrench
-            # The first step builds the solver's workspace: more time than a step.
-            probe.send_state(timeout_s=30.0)
+            # The controller answers once it has a wrench and sees a subscriber on each of its
+            # outputs; its side of discovery may lag the probe's, and a state it gets before
+            # then is dropped (counted, not answered). So wrench and state go again until the
+            # first answer (the first step also builds the solver's workspace), within 30 s.
+            for attempt in range(15):
+                probe.send_wrench((0.0, 0.0, 0.0))
+                try:
+                    probe.send_state(timeout_s=2.0)
+                    break
+                except AssertionError:
+                    assert proc.poll() is None, log.read_text()
+            else:
+                pytest.fail('no first answer in 30 s:\n' + log.read_text())
             yield probe, proc, log
         finally:
             probe.close()
