@@ -202,6 +202,14 @@ def assert_in_step_and_on_task(w, t_fault_end_ns, label, extra=''):
     """From 1 s of sim time after the fault, for 0.5 s: lag 0, no fallback, and the arm on
     task (in contact, f* within 20 %) or at rest (|q̇| < 0.1 rad/s)."""
     t0 = t_fault_end_ns + 1_000_000_000
+
+    def wrenches_in():
+        # States and wrenches reach the watcher on two subscriptions. Twice in fresh CI runs
+        # the window after the flood had all its states and none of its wrenches: it waits
+        # for both (10 s at most; if they never come, the check below fails with the figures).
+        stamps = [s for s in w.states if t0 <= s < t0 + 500_000_000]
+        return bool(stamps) and all(s in w.force for s in stamps)
+    w.until(wrenches_in, 10.0)
     fig = window(w, t0, t0 + 500_000_000)
     last = [b for b in w.bridge if 'commands_ignored' in b][-1:] or w.bridge[-1:]
     msg = f'{label}: {fig}; bridge {last}; {extra}'
