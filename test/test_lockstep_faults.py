@@ -203,13 +203,12 @@ def assert_in_step_and_on_task(w, t_fault_end_ns, label, extra=''):
     task (in contact, f* within 20 %) or at rest (|q̇| < 0.1 rad/s)."""
     t0 = t_fault_end_ns + 1_000_000_000
 
-    def wrenches_in():
-        # States and wrenches reach the watcher on two subscriptions. Twice in fresh CI runs
-        # the window after the flood had all its states and none of its wrenches: it waits
-        # for both (10 s at most; if they never come, the check below fails with the figures).
-        stamps = [s for s in w.states if t0 <= s < t0 + 500_000_000]
-        return bool(stamps) and all(s in w.force for s in stamps)
-    w.until(wrenches_in, 10.0)
+    # States and wrenches reach the watcher on two subscriptions. Twice in fresh CI runs the
+    # window after the flood had all its states and none of its wrenches: it waits for them
+    # (10 s at most; if they never come, the check below fails with the figures). The callers
+    # have run past the window, so its states are in.
+    stamps = [s for s in w.states if t0 <= s < t0 + 500_000_000]
+    w.until(lambda: bool(stamps) and all(s in w.force for s in stamps), 10.0)
     fig = window(w, t0, t0 + 500_000_000)
     last = [b for b in w.bridge if 'commands_ignored' in b][-1:] or w.bridge[-1:]
     msg = f'{label}: {fig}; bridge {last}; {extra}'
@@ -257,8 +256,8 @@ SIGSTOP_RECOVERY_S = 8.0
 
 
 def back_in_step(w, t_end_ns, proc, limit_s=SIGSTOP_RECOVERY_S):
-    """(seconds after ``t_end_ns``, figures) of the first 0.5 s window, from 1 s on in 0.5 s
-    steps, with lag 0 in every step; (None, last figures) if none within ``limit_s``."""
+    """(start [ns] and figures) of the first 0.5 s window, from 1 s after ``t_end_ns`` on in
+    0.5 s steps, with lag 0 in every step; (None, last figures) if none within ``limit_s``."""
     half = 500_000_000
     t0 = t_end_ns + 1_000_000_000
     fig = {}
@@ -267,7 +266,7 @@ def back_in_step(w, t_end_ns, proc, limit_s=SIGSTOP_RECOVERY_S):
             break
         fig = window(w, t0, t0 + half)
         if fig['steps'] >= 90 and fig['lag_hist'] == {0: fig['steps']}:
-            return (t0 - t_end_ns) * 1e-9, fig
+            return t0, fig
         t0 += half
     return None, fig
 
@@ -282,13 +281,13 @@ def test_sigstop_controller_three_times_back_in_step(tmp_path):
             w.until(lambda: False, 2.0, bridge)
             ctl.send_signal(signal.SIGCONT)
             t_end = w.sim_ns
-            after, fig = back_in_step(w, t_end, bridge)
-            assert after is not None, f'stop {i + 1}: not back in step: {fig}; {recovered}'
+            t_back, fig = back_in_step(w, t_end, bridge)
+            assert t_back is not None, f'stop {i + 1}: not back in step: {fig}; {recovered}'
             assert fig['fallbacks'] == 0, f'stop {i + 1}: {fig}'
-            recovered.append((after, fig))
+            recovered.append(((t_back - t_end) * 1e-9, fig))
         print('after each stop (s, figures):', recovered)
-        assert_in_step_and_on_task(w, t_end + int(recovered[-1][0] * 1e9) - 1_000_000_000,
-                                   'after the third SIGSTOP', f'after each stop: {recovered}')
+        assert_in_step_and_on_task(w, t_back - 1_000_000_000, 'after the third SIGSTOP',
+                                   f'after each stop: {recovered}')
         assert ctl.poll() is None and bridge.poll() is None
 
 
@@ -338,9 +337,14 @@ def _restart_figures(w, t_restart, steps=400):
             'steps': len(stamps)}
 
 
-def _assert_bumpless(fig, label):
+def _assert_bumpless(fig, label, on_wall=True):
+    """Smooth torque; then the force below 1.5 f* (``on_wall``) or, for a start off the
+    wall, every re-contact within the whole-arm impulsive-torque bound."""
     assert fig['steps'] >= 200, f'{label}: {fig}'
     assert max(fig['max_step_change_over_limit']) <= 0.5, f'{label}: {fig}'
+    if not on_wall:
+        assert fig['impact_ratios'] and max(fig['impact_ratios']) <= 1.05, f'{label}: {fig}'
+        return
     assert fig['force_max'] is not None, f'{label}: no wrench recorded: {fig}'
     assert fig['force_max'] < 1.5 * F_DESIRED, f'{label}: {fig}'
 
@@ -377,12 +381,8 @@ def test_controller_restart_on_the_wall_is_bumpless(tmp_path):
                     ev['whole_arm_impulsive_torque_Nm']))) / IMPULSIVE_TORQUE_MAX, 3)
                     for ev in again]
                 print('controller restart:', fig)
-                if fig['started_in'] == 'approach':
-                    assert fig['steps'] >= 200, fig
-                    assert max(fig['max_step_change_over_limit']) <= 0.5, fig
-                    assert again and max(fig['impact_ratios']) <= 1.05, fig
-                else:
-                    _assert_bumpless(fig, 'controller restart on the wall')
+                _assert_bumpless(fig, 'controller restart on the wall',
+                                 on_wall=fig['started_in'] != 'approach')
                 counters = [s['counters'] for s in w.status if 'counters' in s][-1:]
                 log = (tmp_path / 'ctl2.log').read_text()[-1500:]
                 assert_in_step_and_on_task(w, t_restart, 'after the controller restart',
