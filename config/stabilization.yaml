@@ -11,6 +11,14 @@ impact_qp_controller:
     contact_tasks: [orientation, plane, admittance, force, posture]
     wall_normal: [-1.0, 0.0, 0.0]
     restitution_max: 0.8
+    # The uncertainty the controller is robust to (core/robust.py, docs/departures.md): the
+    # default set of config/uncertainty.yaml. robust: false is the paper's nominal form.
+    robust: true
+    uncertainty_restitution_max: 0.9     # c in [0.7, 0.9]
+    uncertainty_inertia: 0.17            # masses +-5 %, inertias and CoM +-10 %: up to 1.17 x
+    uncertainty_delay_steps: 1           # a command may act 0 or 1 control period late
+    uncertainty_force_noise_std: 0.5     # force noise std up to 0.5 N per axis
+    uncertainty_force_bias: 2.0          # force bias N(0, 0.5 N): 4 sigma
     impact_duration_s: 0.005
     friction_mu: 0.7
     impulsive_torque_max: [200.0]

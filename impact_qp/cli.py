@@ -118,13 +118,16 @@ def cmd_experiment(args) -> int:
               f'motion; {video.seconds:.1f} s)')
     print(format_summary(summary))
     print(f'summary: {args.out}/summary.json')
-    if summary.get('outcome') in ('no_impact', 'other_link_first'):
-        what = ('the tip never touched the wall' if summary['outcome'] == 'no_impact' else
-                f"{', '.join(summary['first_contact_link'])} struck the wall before the tip")
-        print(f'impact_qp experiment: no result: {what} (outcome {summary["outcome"]})',
-              file=sys.stderr)
-        return 3
-    return 0
+    from impact_qp.summary import OUTCOME_MEANINGS, exit_code
+    code = exit_code(summary)
+    if code:
+        what = '; '.join(OUTCOME_MEANINGS.get(f, f) for f in summary.get('failures') or
+                         [summary.get('outcome')])
+        if summary.get('outcome') == 'other_link_first':
+            what += f" ({', '.join(summary['first_contact_link'])})"
+        print(f'impact_qp experiment: task not done safely: {what} (outcome '
+              f'{summary["outcome"]}, exit {code})', file=sys.stderr)
+    return code
 
 
 def cmd_sweep(args) -> int:
@@ -142,11 +145,18 @@ def cmd_study(args) -> int:
     from impact_qp.experiment import parse_overrides
     from impact_qp.study.runner import run_study
     modes = ['generic', 'impact-aware'] if args.mode == 'both' else [args.mode]
-    run_study(args.scenario, modes, args.samples, args.uncertainty, args.out, seed=args.seed,
-              path=args.path, duration=args.duration, controller=parse_overrides(args.param),
-              scheduler=args.scheduler, workers=args.workers, interval=args.interval,
-              timeout_s=args.timeout, plots=not args.no_plots, known=args.controller_knows)
-    return 0
+    if args.samples is None and args.certify is None:
+        print('impact_qp study: give --samples N, or --certify P (which sets the samples)',
+              file=sys.stderr)
+        return 2
+    result = run_study(args.scenario, modes, args.samples or 0, args.uncertainty, args.out,
+                       seed=args.seed, path=args.path, duration=args.duration,
+                       controller=parse_overrides(args.param), scheduler=args.scheduler,
+                       workers=args.workers, interval=args.interval, timeout_s=args.timeout,
+                       plots=not args.no_plots, known=args.controller_knows,
+                       certify=args.certify)
+    certs = result.get('certificates')
+    return 0 if certs is None or all(c['certified'] for c in certs.values()) else 1
 
 
 def cmd_soak(args) -> int:
@@ -245,7 +255,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--scenario', required=True,
                    choices=['feasibility', 'stabilization', 'max-impulse'])
     p.add_argument('--mode', default='both', choices=['generic', 'impact-aware', 'both'])
-    p.add_argument('--samples', type=int, required=True, help='samples per mode')
+    p.add_argument('--samples', type=int, help='samples per mode (with --certify: at least '
+                   'the number a certificate needs)')
+    p.add_argument('--certify', type=float, metavar='P', help='certify P(success) >= P with '
+                   '95 %% confidence (Clopper-Pearson): runs enough samples, prints the '
+                   'verdict and the worst failed samples, exits 1 when not certified')
     p.add_argument('--uncertainty', required=True, metavar='YAML',
                    help='distributions file (config/uncertainty.yaml; docs/study.md)')
     p.add_argument('--seed', type=int, default=0, help='seed of the draws')

@@ -123,17 +123,70 @@ def _impact_record(ev: Dict[str, Any], order: List[int], model: RobotModel, n: n
     return rec
 
 
-def _outcome(summary: Dict[str, Any]) -> str:
-    """What the run did: ok, no_impact (the tip never touched the wall), other_link_first (a
-    link other than the tip struck first) or qp_failure (the controller's QP failed)."""
+# A run keeps its bound when every impact of every link stays within this multiple of it: the
+# 0.3 % the README states for the nominal runs.
+BOUND_TOLERANCE = 1.003
+# Stabilization holds its force when the mean over the last 0.5 s is within this of f*.
+FORCE_TOLERANCE = 0.05
+
+# What a run failed at, in the order it is judged, and the exit code of each
+# (``impact_qp experiment`` exits with the code of its outcome; 0 for ok).
+OUTCOME_EXIT_CODES = {'ok': 0, 'no_impact': 3, 'other_link_first': 4, 'qp_failure': 5,
+                      'bound_exceeded': 6, 'contact_lost': 7, 'force_off_target': 8,
+                      'force_unmeasured': 9}
+OUTCOME_MEANINGS = {
+    'ok': 'the task was done, and done safely',
+    'no_impact': 'the tip never touched the wall',
+    'other_link_first': 'a link other than the tip struck the wall first',
+    'qp_failure': "the controller's QP failed (a fallback torque was commanded)",
+    'bound_exceeded': f'an impact took more than {BOUND_TOLERANCE} x the impulsive-torque bound',
+    'contact_lost': 'stabilization: the measured force fell below the contact threshold in '
+                    'the last second',
+    'force_off_target': f'stabilization: the mean force of the last 0.5 s is more than '
+                        f'{FORCE_TOLERANCE:.0%} off f*',
+    'force_unmeasured': 'stabilization: no force record to judge the task by (--no-record)',
+}
+
+
+def failures_of(summary: Dict[str, Any], scenario: str) -> List[str]:
+    """Every way the run failed its task, in the order of :data:`OUTCOME_EXIT_CODES`.
+
+    The task: the tip reaches the wall and strikes it before any other link; every impact of
+    every link stays within :data:`BOUND_TOLERANCE` of the bound (the whole-arm ratio); no QP
+    fails; for stabilization, contact is kept over the last second and the mean force of the
+    last 0.5 s is within :data:`FORCE_TOLERANCE` of f*.
+    """
+    out = []
     impacts = summary['impacts']
-    if not impacts:
-        return 'no_impact'
-    if not impacts[0]['tip_impact']:
-        return 'other_link_first'
+    if not any(r['tip_impact'] for r in impacts):
+        out.append('no_impact')
+    elif not impacts[0]['tip_impact']:
+        out.append('other_link_first')
     if summary['qp_failures']:
-        return 'qp_failure'
-    return 'ok'
+        out.append('qp_failure')
+    if summary['max_impulsive_torque_ratio'] > BOUND_TOLERANCE:
+        out.append('bound_exceeded')
+    if scenario == 'stabilization' and 'no_impact' not in out:
+        if summary.get('post_impact_force_mean_N') is None:
+            out.append('force_unmeasured')
+        else:
+            if not summary.get('contact_maintained'):
+                out.append('contact_lost')
+            error = summary.get('post_impact_force_error_ratio')
+            if error is None or error > FORCE_TOLERANCE:
+                out.append('force_off_target')
+    return out
+
+
+def judge(summary: Dict[str, Any], scenario: str) -> None:
+    """Set ``failures`` (every failure) and ``outcome`` (the first, or ok) of a summary."""
+    summary['failures'] = failures_of(summary, scenario)
+    summary['outcome'] = summary['failures'][0] if summary['failures'] else 'ok'
+
+
+def exit_code(summary: Dict[str, Any]) -> int:
+    """The exit code of a run's outcome (0 only for ok)."""
+    return OUTCOME_EXIT_CODES.get(summary.get('outcome'), 1)
 
 
 def summarize(out_dir: Path, params: Dict[str, Dict[str, Any]], scenario: str, mode: str,
@@ -226,10 +279,19 @@ def summarize(out_dir: Path, params: Dict[str, Dict[str, Any]], scenario: str, m
     summary['closed_form_max_normal_velocity_mps'] = (
         tip_impacts[0]['closed_form_max_normal_velocity_mps'] if tip_impacts else None)
     summary['closed_form_max_normal_velocity_sim_mps'] = first_sim
-    summary['outcome'] = _outcome(summary)
-
+    # The same closed form with the restitution and bound the controller's constraints use:
+    # the robust form's c_max and δτ_max / (1 + ρ) (core/robust.py), or the nominal ones.
+    summary['robust'] = bool(cfg.robust)
+    summary['closed_form_max_normal_velocity_controller_mps'] = None
+    if tip_impacts:
+        imp = ctl.impact_parameters()
+        st0 = model.update(first_q, np.zeros(model.n))
+        summary['closed_form_max_normal_velocity_controller_mps'] = \
+            max_normal_velocity_closed_form(st0.J, st0.M_inv, n, imp.restitution_max,
+                                            cfg.impact_duration_s, imp.dtau_max)
     if bag_dir is not None:
         _bag_metrics(summary, bag_dir, model, n, cfg, scenario)
+    judge(summary, scenario)
     if scenario == 'max-impulse' and tip_impacts:
         f_static = max_static_normal_force(model, first_q, n)
         summary['average_impulsive_force_N'] = tip_impacts[0]['average_force_N']
@@ -307,8 +369,10 @@ def force_metrics(summary: Dict[str, Any], t: np.ndarray, f_n: np.ndarray,
     last_second = f_n[t > end - 1.0]
     summary['post_impact_force_mean_N'] = float(np.mean(last_half)) if last_half.size else None
     summary['post_impact_force_std_N'] = float(np.std(last_half)) if last_half.size else None
-    summary['contact_maintained'] = bool(last_second.size and np.all(
-        last_second > cfg.contact_force_threshold))
+    from impact_qp.core.robust import UncertaintySet, contact_force_threshold
+    threshold = contact_force_threshold(cfg.contact_force_threshold, UncertaintySet.of(cfg))
+    summary['contact_threshold_N'] = threshold
+    summary['contact_maintained'] = bool(last_second.size and np.all(last_second > threshold))
     summary['post_impact_force_error_ratio'] = (
         abs(summary['post_impact_force_mean_N'] - cfg.desired_force) / cfg.desired_force
         if last_half.size and cfg.desired_force > 0 else None)

@@ -56,8 +56,9 @@ def _run_one(scenario: str, mode: str, seed: int, out: Path, domain_id: int, rec
     out.mkdir(parents=True, exist_ok=True)
     with open(out / 'experiment.log', 'w') as log:
         code = subprocess.call(argv, stdout=log, stderr=subprocess.STDOUT)
-    # Exit 3: the run ended, with no result (no impact, or another link first).
-    done = code in (0, 3)
+    # A non-zero outcome code: the run ended and judged its task not done safely (summary.py).
+    from impact_qp.summary import OUTCOME_EXIT_CODES
+    done = code in OUTCOME_EXIT_CODES.values()
     row: Dict[str, Any] = {'mode': mode, 'seed': seed, 'status': 'ok' if done else
                            f'failed (exit {code}, see {out / "experiment.log"})'}
     summary_path = out / 'summary.json'
@@ -115,13 +116,14 @@ def run_sweep(scenario: str, modes: Sequence[str], seeds: int, out: str, *,
 
 
 def outcome_counts(rows) -> Dict[str, int]:
-    """{outcome: runs} (ok, qp_failure, no_impact, other_link_first; 'failed' for a run
-    that ended without a summary), in that order, zeros left out."""
+    """{outcome: runs} (ok, qp_failure, no_impact, other_link_first, bound_exceeded, ...;
+    'failed' for a run that ended without a summary), in that order, zeros left out."""
     counts: Dict[str, int] = {}
     for row in rows:
         key = row.get('outcome') if row.get('status') == 'ok' else 'failed'
         counts[key or 'failed'] = counts.get(key or 'failed', 0) + 1
-    order = ('ok', 'qp_failure', 'no_impact', 'other_link_first', 'failed')
+    order = ('ok', 'qp_failure', 'no_impact', 'other_link_first', 'bound_exceeded',
+             'contact_lost', 'force_off_target', 'force_unmeasured', 'failed')
     return {k: counts[k] for k in sorted(counts, key=lambda k: (order.index(k)
                                                                 if k in order else 9, k))}
 

@@ -117,7 +117,7 @@ def test_in_place_assembly_matches_the_reference_in_a_closed_loop(monkeypatch):
         for k in range(360):
             if k == 120:      # live reconfigure: weights, gains, the impact model, its bounds
                 ctl.configure(w_posture=0.02, kp_plane=80.0, restitution_max=0.7,
-                              impulsive_torque_max=[150.0], desired_force=12.0)
+                              impulsive_torque_max=[150.0], desired_force=30.0)
             if k == 200:
                 ctl.configure(formulation='generic')
             if k == 230:

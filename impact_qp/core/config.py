@@ -84,6 +84,25 @@ CONTROLLER_PARAMS: Tuple[ParamSpec, ...] = (
        high=1.0),
     _p('restitution_max', 'double', 0.8, 'upper bound c̄ of the restitution interval, used by '
        '(22) and (19)', low=0.0, high=1.0),
+    # --- declared uncertainty: the robust form (not in the paper; core/robust.py) ---
+    _p('robust', 'bool', True, 'robust form: (16), (17), (20), (22) and the contact threshold '
+       'hold for every robot in the declared uncertainty_* set; false = the paper\'s nominal '
+       'form (c̄ = restitution_max, exact inertia, no delay, contact_force_threshold as given)'),
+    _p('uncertainty_restitution_max', 'double', 0.9, 'c_max of the declared restitution '
+       'interval: the robust form uses max(restitution_max, this) in (19), (20), (22)',
+       low=0.0, high=1.0),
+    _p('uncertainty_inertia', 'double', 0.17, 'declared relative error ρ of the inertia an '
+       'impact sees: the robust (20) bounds the model\'s impulsive torque by δτ_max / (1 + ρ)',
+       low=0.0, high=1.0),
+    _p('uncertainty_delay_steps', 'int', 1, 'declared largest extra delay d_max [control '
+       'periods] beyond control_delay_steps: the robust form adds (16), (17), (20) at the '
+       'state each delay up to d_max acts from (fixes the QP size)', live=False, low=0,
+       high=5),
+    _p('uncertainty_force_noise_std', 'double', 0.5, 'declared white-noise std of the force '
+       'sensor, per axis [N]: the robust contact threshold is contact_force_threshold + '
+       'uncertainty_force_bias + 6 × this', low=0.0, high=1000.0),
+    _p('uncertainty_force_bias', 'double', 2.0, 'declared largest |bias| of the force sensor '
+       '[N] (see uncertainty_force_noise_std)', low=0.0, high=1000.0),
     _p('impact_duration_s', 'double', 0.005, 'impact duration δt of (19)-(20) [s]', low=1e-5,
        high=0.1),
     _p('friction_mu', 'double', 0.7, 'friction coefficient μ of the cone', low=0.0, high=5.0),

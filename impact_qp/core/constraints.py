@@ -280,6 +280,62 @@ def impulsive_torque_limits_eq20(layout: Layout, st: DynamicsState, n, c_max: fl
     return out
 
 
+DELAYED = 'impact_after_delay'    # name of the robust form's delay rows
+
+
+def impact_limits_after_delay(layout: Layout, st_d: DynamicsState, lim: JointLimits,
+                              T: np.ndarray, B: np.ndarray, dt: float, dtau_min: np.ndarray,
+                              dtau_max: np.ndarray, out: Optional[Rows] = None) -> Rows:
+    """(16), (17), (20) for a command that acts late (robust form, not in the paper).
+
+    A command computed at t_k that reaches the arm d periods late acts over [t_{k+d},
+    t_{k+d+1}] from the state (q_d, q̇_d) = ``st_d`` that the d commands before it produce
+    (:func:`impact_qp.core.delay.state_after_delay`). An impact at the end of that period has
+    the pre-impact velocity v = q̇_d + q̈ Δt, the jump δq̇ = B v of (22) and the impulsive torque
+    T v of (19), with B and T at ``st_d``. The 3n rows, on q̈ alone (the jump is eliminated
+    through (22), so the QP needs no second δq̇):
+
+        (16)  q_min ≤ q_d + 2 q̇_d Δt + q̈ Δt² + B v Δt ≤ q_max   (the corrected form)
+        (17)  q̇_min ≤ (I + B) v ≤ q̇_max
+        (20)  δτ_min ≤ T v ≤ δτ_max
+
+    q̈ stands for the acceleration of the command at the later state too: the torque
+    M q̈ + N moves it by M_d⁻¹ (M − M_d) q̈ + M_d⁻¹ (N − N_d), second order in Δt.
+    """
+    n = layout.n
+    if out is None:
+        out = Rows.new(DELAYED, layout.zeros(3 * n))
+    C = out.C
+    ddq = layout.ddq
+    eye = layout.eye
+    IB = B + eye
+    np.multiply(IB, dt * dt, out=C[:n, ddq])            # (16): Δt² (I + B)
+    np.multiply(IB, dt, out=C[n:2 * n, ddq])            # (17): Δt (I + B)
+    np.multiply(T, dt, out=C[2 * n:, ddq])              # (20): Δt T
+    jump = B @ st_d.dq
+    base16 = st_d.q + (2.0 * dt) * st_d.dq + dt * jump
+    base17 = st_d.dq + jump
+    base20 = T @ st_d.dq
+    lu = out.lu
+    lu[:, :n] = lim.bounds('position') - base16
+    lu[:, n:2 * n] = lim.bounds('velocity') - base17
+    lu[0, 2 * n:] = dtau_min - base20
+    lu[1, 2 * n:] = dtau_max - base20
+    return out
+
+
+def impact_limits_after_delay_inactive(layout: Layout, out: Optional[Rows] = None) -> Rows:
+    """The rows of :func:`impact_limits_after_delay` when they do not apply (zero, unbounded:
+    the QP keeps its dimensions)."""
+    m = 3 * layout.n
+    if out is None:
+        return Rows(DELAYED, layout.constant('delay_inactive', lambda: layout.block_rows(m)),
+                    _unbounded(-m), _unbounded(m))
+    out.C[...] = 0.0
+    out.deactivate()
+    return out
+
+
 NO_APPROACH = 'separating_no_approach'    # name of the separation gate's row
 
 

@@ -24,12 +24,14 @@ from impact_qp.core import tasks as T
 from impact_qp.core.config import ControllerConfig
 from impact_qp.core.constraints import (friction_cone_generators, link_clearance_inactive,
                                         link_clearance_velocity_damper)
-from impact_qp.core.delay import state_after_delay
+from impact_qp.core.delay import DelayIdentifier, state_after_delay
 from impact_qp.core.errors import ConfigurationError, InputError
 from impact_qp.core.impact_model import unit_normal
 from impact_qp.core.layout import Layout
 from impact_qp.core.link_geometry import LinkGeometry
 from impact_qp.core.qp import ImpactParameters, ProxQPSolver, QPAssembly
+from impact_qp.core.robust import (UncertaintySet, contact_force_threshold,
+                                   robust_impulsive_torque_bound_eq20, robust_restitution_eq22)
 from impact_qp.core.robots import mount_warning
 from impact_qp.core.robot_model import (DynamicsState, JointLimits, RobotModel,
                                         limit_with_override, require_limit)
@@ -93,14 +95,17 @@ class ImpactController:
         self.layout = Layout(self.n, cfg.friction_generators)
         self.link_geometry = self._load_link_geometry() if cfg.link_clearance else None
         self._n_clearance = 1 + (len(self.link_geometry.bodies) if self.link_geometry else 0)
+        self._n_delayed = cfg.uncertainty_delay_steps
         # Rows: (7), (8), torque, (16), (17), (20) (n each), λ ≥ 0 (N_c), the separation
-        # gate (1), the clearance rows (one per body and the tip's); equality (22) (n).
+        # gate (1), the robust form's delay rows (3n per extra period of delay, allocated
+        # whether or not ``robust`` is on, so it can change live), the clearance rows (one
+        # per body and the tip's); equality (22) (n).
         self.solver = ProxQPSolver(self.layout.size, self.n,
                                    6 * self.n + self.layout.n_generators + 1 +
-                                   self._n_clearance,
+                                   3 * self.n * self._n_delayed + self._n_clearance,
                                    eps_abs=cfg.solver_eps_abs, max_iter=cfg.solver_max_iter,
                                    max_iter_in=cfg.solver_max_iter_in)
-        self._assembly = QPAssembly(self.layout, self._n_clearance)
+        self._assembly = QPAssembly(self.layout, self._n_clearance, self._n_delayed)
         self._clearance_buf: Optional[dict] = None
         self._apply_limits()
         self._refresh_geometry()
@@ -111,14 +116,21 @@ class ImpactController:
         self.last_tau: Optional[np.ndarray] = None
         # Bumpless window: {'prev': last command, 't0': first step's time} or None.
         self._ramp: Optional[dict] = None
-        # Commands sent but not yet acting (control_delay_steps of them, oldest first).
-        self._in_flight: Deque[np.ndarray] = collections.deque(
-            maxlen=max(1, cfg.control_delay_steps))
+        # The last commands sent, oldest first: the control_delay_steps still in flight, and
+        # up to uncertainty_delay_steps more that a longer delay would still be applying.
+        self._history: Deque[np.ndarray] = collections.deque(
+            maxlen=max(1, cfg.control_delay_steps + cfg.uncertainty_delay_steps))
+        # Planned normal accelerations of the last steps (newest last), for impact detection
+        # under an unknown delay.
+        self._a_n_history: Deque[float] = collections.deque(
+            maxlen=1 + cfg.uncertainty_delay_steps)
+        self._delayed_states: List[Optional[DynamicsState]] = [None] * self._n_delayed
+        self.delay_identifier = DelayIdentifier(self._n_delayed, cfg.dt)
         self.reset(counters=True)
 
     # ----------------------------------------------------------------- configuration
     READ_ONLY = frozenset({'robot', 'contact_frame', 'contact_offset', 'tool_axis', 'gravity',
-                           'control_delay_steps', 'joints',
+                           'control_delay_steps', 'uncertainty_delay_steps', 'joints',
                            'control_rate_hz', 'friction_generators', 'link_clearance'})
 
     def check(self, **values) -> ControllerConfig:
@@ -218,14 +230,17 @@ class ImpactController:
         self._task_cache = {}
         self.solver.reset()
         # The simulator empties its delay line on a reset too, and holds until it refills.
-        self._in_flight.clear()
+        self._history.clear()
+        self._a_n_history.clear()
+        if hasattr(self, 'delay_identifier'):
+            self.delay_identifier.reset()
         self._delay_wall: Optional[float] = None      # the wall's reach s for the roll-forward
         if counters or not self.counters:
             self.impacts_detected = 0
             self.counters = {'steps': 0, 'qp_failures': 0, 'qp_cold_retries': 0,
                              'separation_gate_steps': 0, 'fallback_steps': 0,
                              'tau_clipped_steps': 0, 'bad_input': 0, 'ramp_steps': 0,
-                             'ramp_widened': 0}
+                             'ramp_widened': 0, 'delay_identified': None}
 
     def start_bumpless(self, effort: Optional[Sequence[float]] = None) -> bool:
         """Make the next commands continuous with the torque the arm receives.
@@ -346,12 +361,18 @@ class ImpactController:
         """What depends only on parameters (n, K, tangent axes, impact model), computed."""
         normal = unit_normal(cfg.wall_normal).copy()
         normal.setflags(write=False)      # shared by the tasks and the impact model
+        unc = UncertaintySet.of(cfg)
         return {
+            'uncertainty': unc,
+            'contact_threshold': contact_force_threshold(cfg.contact_force_threshold, unc),
             '_n': normal,
             '_K': friction_cone_generators(normal, cfg.friction_mu, cfg.friction_generators),
             '_tangents': T.tangent_axes(normal),
-            '_imp': ImpactParameters(normal=normal, restitution_max=cfg.restitution_max,
-                                     impact_duration=cfg.impact_duration_s, dtau_max=dtau,
+            '_imp': ImpactParameters(normal=normal,
+                                     restitution_max=robust_restitution_eq22(
+                                         cfg.restitution_max, unc),
+                                     impact_duration=cfg.impact_duration_s,
+                                     dtau_max=robust_impulsive_torque_bound_eq20(dtau, unc),
                                      mu=cfg.friction_mu, n_generators=cfg.friction_generators,
                                      jump_model=cfg.jump_model,
                                      literal_eq16_17=cfg.literal_eq16_17),
@@ -417,9 +438,18 @@ class ImpactController:
         adm.update_force(f_meas, target, cfg.dt, gate)
 
     def _detect_impact(self, t: float, st: DynamicsState, f_meas: np.ndarray) -> bool:
+        """An impact at this step: the normal force above its threshold, or an approach
+        velocity that departs from its one-step prediction.
+
+        The prediction is v_n of the previous step plus Δt times the normal acceleration the
+        command acting since then planned. Nominally that is the previous step's command;
+        under the robust form's unknown delay it may be any of the last 1 + d_max commands,
+        and a jump is reported only when the velocity departs from every one of them (a
+        command that is simply late is not an impact).
+        """
         cfg = self.config
         f_n = float(self.normal @ f_meas)
-        if f_n > cfg.impact_force_threshold:
+        if f_n > max(cfg.impact_force_threshold, self.contact_threshold):
             return True
         prev = self._prev
         # The velocity test needs exactly one control period since the previous step: a state
@@ -427,8 +457,12 @@ class ImpactController:
         # says nothing about a jump.
         if prev is None or not 0.5 * cfg.dt < t - prev['t'] < 1.5 * cfg.dt:
             return False
-        v_pred = prev['v_n'] + cfg.dt * prev['a_n']
-        return abs(T.approach_velocity(st, self.normal) - v_pred) > \
+        v = T.approach_velocity(st, self.normal)
+        open_delays = (self.uncertainty is not None and self._n_delayed and
+                       self.delay_identifier.identified is None)
+        candidates = (self._a_n_history if open_delays and self._a_n_history
+                      else (prev['a_n'],))
+        return min(abs(v - (prev['v_n'] + cfg.dt * a)) for a in candidates) > \
             cfg.impact_velocity_jump_threshold
 
     # ----------------------------------------------------------------- main step
@@ -439,27 +473,59 @@ class ImpactController:
         With ``control_delay_steps`` k > 0 (the commands reach the arm k periods late), the
         step plans from the state at t + kΔt instead, rolled forward through the k commands
         still in flight (:func:`impact_qp.core.delay.state_after_delay`; not in the paper).
+        In the robust form with ``uncertainty_delay_steps`` d_max > 0, the states at
+        t + (k + d)Δt, d = 1..d_max, rolled forward through the k + d last commands, get
+        (16), (17), (20) of their own
+        (:func:`~impact_qp.core.constraints.impact_limits_after_delay`).
         """
-        k = self.config.control_delay_steps
+        cfg = self.config
+        robust = self.uncertainty is not None and self._n_delayed > 0
+        ident = self.delay_identifier
         t_measured = t
-        if k > 0 and len(self._in_flight) == k:
-            try:
-                qa = np.asarray(q, dtype=float).reshape(-1)
-                dqa = np.asarray(dq, dtype=float).reshape(-1)
-                fa = np.zeros(3) if f_measured is None else \
-                    np.asarray(f_measured, dtype=float).reshape(-1)
-                self.model.check_state(qa, dqa)
-                if fa.shape == (3,) and np.all(np.isfinite(fa)):
-                    touching = float(self._n @ fa) > self.config.contact_force_threshold
-                    q, dq, self._delay_wall = state_after_delay(
-                        self.model, qa, dqa, self._in_flight, self.config.dt, self._n,
+        delayed: List[Optional[DynamicsState]] = [None] * self._n_delayed
+        history = list(self._history)
+        qa = dqa = fa = None
+        try:
+            qa = np.asarray(q, dtype=float).reshape(-1)
+            dqa = np.asarray(dq, dtype=float).reshape(-1)
+            fa = np.zeros(3) if f_measured is None else \
+                np.asarray(f_measured, dtype=float).reshape(-1)
+            self.model.check_state(qa, dqa)
+            usable = fa.shape == (3,) and bool(np.all(np.isfinite(fa)))
+        except InputError:
+            usable = False                 # the step below reports the bad state
+        touching = usable and float(self._n @ fa) > self.contact_threshold
+        extra = None
+        if robust:
+            before = ident.identified
+            extra = ident.observe(t, dqa, usable and not touching and self.phase == 'approach')
+            if extra is not None and before is None:
+                self.counters['delay_identified'] = extra
+                self._a_n_history.clear()      # planned from another state from here on
+                self._prev = None
+        # Planned from the state after the known delay, and after the identified extra one.
+        k = cfg.control_delay_steps + (extra or 0)
+        if usable and (k > 0 or (robust and extra is None)):
+            if robust and extra is None:
+                for d in range(1, self._n_delayed + 1):
+                    if len(history) < k + d:
+                        break
+                    qd, dqd, self._delay_wall = state_after_delay(
+                        self.model, qa, dqa, history[-(k + d):], cfg.dt, self._n,
                         self._delay_wall, touching)
-                    t = t + k * self.config.dt
-            except InputError:
-                pass                      # the step below reports the bad state
+                    delayed[d - 1] = self.model.update(qd, dqd, checked=True)
+            if k > 0 and len(history) >= k:
+                q, dq, self._delay_wall = state_after_delay(
+                    self.model, qa, dqa, history[-k:], cfg.dt, self._n, self._delay_wall,
+                    touching)
+                t = t + k * cfg.dt
+        self._delayed_states = delayed
         out = self._step_now(t, q, dq, f_measured)
+        if robust:
+            ident.record(out.ddq, out.ok)
+        if cfg.control_delay_steps > 0 or self._n_delayed:
+            self._history.append(np.array(out.tau, dtype=float))
         if k > 0:
-            self._in_flight.append(np.array(out.tau, dtype=float))
             out.t = t_measured      # reported against the state it answers
         return out
 
@@ -490,7 +556,7 @@ class ImpactController:
         self.last_good_state = st
         t_update = time.perf_counter()
         f_n = float(self.normal @ f_meas)
-        touching = f_n > cfg.contact_force_threshold
+        touching = f_n > self.contact_threshold
         if self.reference is None:
             self.reference = st
             self._plane_point = st.p.copy()
@@ -530,7 +596,8 @@ class ImpactController:
         for limits in windows:
             prob = self._assembly.assemble(self.layout, st, limits, cfg.dt, tasks, self._reg,
                                            self._imp, cfg.formulation, contact, f_meas,
-                                           band_ok, self._K, clearance=clearance)
+                                           band_ok, self._K, clearance=clearance,
+                                           delayed=self._delayed_states)
             t_assemble = time.perf_counter()
             res = self.solver.solve(prob)
             if res.retried:
@@ -545,7 +612,8 @@ class ImpactController:
                 prob = self._assembly.assemble(self.layout, st, limits, cfg.dt, tasks,
                                                self._reg, self._imp, cfg.formulation,
                                                contact, f_meas, band_ok, self._K,
-                                               separating=True, clearance=clearance)
+                                               separating=True, clearance=clearance,
+                                               delayed=self._delayed_states)
                 res = self.solver.solve(prob)
             if res.ok:
                 break
@@ -578,6 +646,7 @@ class ImpactController:
         v_n = T.approach_velocity(st, self.normal)
         a_n = float(-self.normal @ (st.J @ ddq + st.dJ_dq))
         self._prev = {'t': t, 'v_n': v_n, 'a_n': a_n}
+        self._a_n_history.appendleft(a_n)
         return StepOutput(
             t=t, ddq=ddq, tau=tau, status='ok', qp_status=res.status, phase=self.phase,
             formulation=cfg.formulation, task_set=cfg.task_set,
@@ -634,6 +703,7 @@ class ImpactController:
         ddq = np.zeros(self.n) if st is None else st.M_inv @ (tau - st.N)
         v_n = 0.0 if st is None else T.approach_velocity(st, self.normal)
         self._prev = None
+        self._a_n_history.clear()
         zeros = np.zeros(self.n)
         return StepOutput(
             t=t, ddq=ddq, tau=tau, status='fallback:' + reason, qp_status=qp_status,

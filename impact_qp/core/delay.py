@@ -21,7 +21,8 @@ contact point presses on it (the wall supplies whatever force that takes).
 
 from __future__ import annotations
 
-from typing import Iterable, Optional, Tuple
+import collections
+from typing import Deque, Iterable, Optional, Tuple
 
 import numpy as np
 
@@ -69,3 +70,69 @@ def state_after_delay(model, q: np.ndarray, dq: np.ndarray, in_flight: Iterable[
         q = q + 0.5 * (dq + dq_next) * dt
         dq = dq_next
     return q, dq, wall_reach
+
+
+class DelayIdentifier:
+    """Which delay d ∈ {0, ..., d_max} the arm has, from how its velocity follows the commands.
+
+    Not in the paper; part of the robust form (:mod:`impact_qp.core.robust`). Under a delay of
+    d periods, the velocity change over [t_{k-1}, t_k] is the acceleration of the command
+    computed d + 1 steps before: r_d = q̇_k − q̇_{k-1} − Δt q̈_{k-1-d} is then model error and
+    noise only, while the other hypotheses leave the difference of two commands. Hedging for
+    every delay at once has a cost of its own: a command bounded under both d = 0 and d = 1
+    counts the previous command's acceleration twice under one of them, and the fastest
+    admissible commands alternate (a period-2 oscillation of the approach velocity that grew
+    to ±0.1 m/s before an impact at 1.7 × the bound). That oscillation is also what makes the
+    hypotheses distinguishable: an exponentially weighted sum S_d of |r_d|² over free-motion
+    steps (no contact force, no impact, consecutive periods) rejects every hypothesis whose
+    S_d exceeds ``ratio`` times the smallest by more than ``floor``; once one is left it is
+    the arm's delay, kept until :meth:`reset`. Where the commands do not vary, the hypotheses
+    stay open and the robust rows cover all of them.
+    """
+
+    def __init__(self, d_max: int, dt: float, window: float = 20.0, ratio: float = 10.0,
+                 min_samples: int = 10, floor: float = 1e-3) -> None:
+        self.d_max = int(d_max)
+        self.dt = float(dt)
+        self.decay = 1.0 - 1.0 / float(window)
+        self.ratio = float(ratio)
+        self.min_samples = int(min_samples)
+        self.floor = float(floor)          # [(rad/s)²]
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the evidence and any decision (after a reset of the controller)."""
+        self._ddq: Deque[np.ndarray] = collections.deque(maxlen=self.d_max + 1)
+        self._last: Optional[Tuple[float, np.ndarray]] = None
+        self.S = np.zeros(self.d_max + 1)
+        self.samples = 0
+        self.identified: Optional[int] = None if self.d_max > 0 else 0
+
+    def observe(self, t: float, dq: np.ndarray, usable: bool) -> Optional[int]:
+        """The measured velocity at ``t`` (before this step's command); ``usable`` false where
+        something but the commands moved the arm (contact, impact) or the state is bad. Returns
+        the identified delay, or None while more than one hypothesis is open."""
+        if self.identified is not None:
+            return self.identified
+        last, self._last = self._last, ((t, np.array(dq, dtype=float)) if usable else None)
+        if last is None or len(self._ddq) <= self.d_max or \
+                not 0.5 * self.dt < t - last[0] < 1.5 * self.dt:
+            return None
+        change = self._last[1] - last[1]
+        for d in range(self.d_max + 1):
+            r = change - self.dt * self._ddq[d]
+            self.S[d] = self.decay * self.S[d] + float(r @ r)
+        self.samples += 1
+        if self.samples >= self.min_samples:
+            best = int(np.argmin(self.S))
+            others = np.delete(self.S, best)
+            if np.all(others > self.ratio * self.S[best] + self.floor):
+                self.identified = best
+        return self.identified
+
+    def record(self, ddq: np.ndarray, ok: bool) -> None:
+        """The acceleration the command just computed asks for (a fallback's too); ``ok``
+        false breaks the chain of consecutive observations."""
+        self._ddq.appendleft(np.array(ddq, dtype=float))
+        if not ok:
+            self._last = None

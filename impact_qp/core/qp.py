@@ -102,11 +102,15 @@ def assemble_problem(layout: Layout, st: DynamicsState, lim: JointLimits, dt: fl
                      formulation: str, contact_active: bool, f_measured: np.ndarray,
                      impact_constraints_active: bool = True,
                      K: Optional[np.ndarray] = None, separating: bool = False,
-                     clearance: Optional[cons.Rows] = None) -> QPProblem:
+                     clearance: Optional[cons.Rows] = None,
+                     delayed: Sequence[Optional[DynamicsState]] = ()) -> QPProblem:
     """Build H, g, A, b, C, l, u for the generic (10) or the impact-aware (23) QP.
 
     Row order is fixed: (7), (8), torque ((9) or (21)), (16), (17), (20), λ ≥ 0, the separation
-    gate's row, then ``clearance`` when given (the link-clearance rows of
+    gate's row, the robust form's delay rows (3n per entry of ``delayed``: the state a command
+    acts from when it is 1, 2, ... periods late, or None where it is not known, see
+    :func:`~impact_qp.core.constraints.impact_limits_after_delay`; active with (16)-(20)),
+    then ``clearance`` when given (the link-clearance rows of
     :func:`~impact_qp.core.constraints.link_clearance_velocity_damper`, built by the caller, which
     keeps their number fixed); equality (22).
     Generic: (9) with the measured force, (16)/(17)/(20) inactive; (22) still predicts δq̇.
@@ -138,6 +142,14 @@ def assemble_problem(layout: Layout, st: DynamicsState, lim: JointLimits, dt: fl
             cons.joint_velocity_limits_eq8(layout, st, lim, dt),
             torque, eq16, eq17, eq20,
             cons.friction_cone_weights(layout, contact_active), gate]
+    impact_rows_on = not generic and impact_constraints_active and not gated
+    for st_d in delayed:
+        if st_d is None or not impact_rows_on:
+            ineq.append(cons.impact_limits_after_delay_inactive(layout))
+        else:
+            _, B_d, T_d = impact_matrices(st_d, imp)
+            ineq.append(cons.impact_limits_after_delay(layout, st_d, lim, T_d, B_d, dt,
+                                                       -dtau_max, dtau_max))
     if clearance is not None:
         ineq.append(clearance)
     eqs = [cons.jump_prediction_eq22(layout, st, B, dt)]
@@ -197,9 +209,9 @@ class QPAssembly:
     caller may write directly into :attr:`clearance_rows`.
     """
 
-    def __init__(self, layout: Layout, n_clearance: int) -> None:
+    def __init__(self, layout: Layout, n_clearance: int, n_delayed: int = 0) -> None:
         n, nx = layout.n, layout.size
-        sizes = [n] * 6 + [layout.n_generators, 1, n_clearance]
+        sizes = [n] * 6 + [layout.n_generators, 1] + [3 * n] * n_delayed + [n_clearance]
         starts = np.cumsum([0] + sizes)
         self.layout = layout
         self.H, self.g = np.zeros((nx, nx)), np.zeros(nx)
@@ -208,7 +220,9 @@ class QPAssembly:
         self._groups = [cons.Rows('', self.C[a:z], LU[0, a:z], LU[1, a:z], LU[:, a:z])
                         for a, z in zip(starts[:-1], starts[1:])]
         (self._eq7, self._eq8, self._torque, self._eq16, self._eq17, self._eq20,
-         self._lambda, self._gate, self.clearance_rows) = self._groups
+         self._lambda, self._gate) = self._groups[:8]
+        self._delayed = self._groups[8:8 + n_delayed]
+        self.clearance_rows = self._groups[-1]
         self._impact_rows = LU[:, starts[3]:starts[6]]         # (16), (17), (20)
         self._impact_off = np.array([np.full(3 * n, -INF), np.full(3 * n, INF)])
         self._eq22 = cons.Equality('eq22_jump_prediction', self.A, self.b)
@@ -228,13 +242,14 @@ class QPAssembly:
                  formulation: str, contact_active: bool, f_measured: np.ndarray,
                  impact_constraints_active: bool = True, K: Optional[np.ndarray] = None,
                  separating: bool = False,
-                 clearance: Optional[cons.Rows] = None) -> QPProblem:
+                 clearance: Optional[cons.Rows] = None,
+                 delayed: Sequence[Optional[DynamicsState]] = ()) -> QPProblem:
         """:func:`assemble_problem` in place (same arguments, same QP)."""
         key = (dt, imp.literal_eq16_17, formulation)
         if key != self._key:
             return self._rebuild(key, layout, st, lim, dt, tasks, reg, imp, formulation,
                                  contact_active, f_measured, impact_constraints_active, K,
-                                 separating, clearance)
+                                 separating, clearance, delayed)
         if K is None:
             K = cons.friction_cone_generators(imp.normal, imp.mu, imp.n_generators)
         G, B, T19 = impact_matrices(st, imp)
@@ -254,7 +269,15 @@ class QPAssembly:
                                           imp.impact_duration, dt, dtau[1], dtau[2],
                                           imp.jump_model, G, T=T19, out=self._eq20)
         gated = not generic and impact_constraints_active and separating
-        if generic or not impact_constraints_active or gated:
+        impact_rows_on = not (generic or not impact_constraints_active or gated)
+        for st_d, rows in zip(delayed, self._delayed):
+            if st_d is None or not impact_rows_on:
+                cons.impact_limits_after_delay_inactive(layout, out=rows)
+            else:
+                _, B_d, T_d = impact_matrices(st_d, imp)
+                cons.impact_limits_after_delay(layout, st_d, lim, T_d, B_d, dt, dtau[1],
+                                               dtau[2], out=rows)
+        if not impact_rows_on:
             self._impact_rows[...] = self._impact_off
         else:
             cons.position_limits_under_jump_eq16(layout, st, lim, dt, imp.literal_eq16_17,
@@ -283,11 +306,12 @@ class QPAssembly:
         dst.ub[...] = src.ub
 
     def _rebuild(self, key, layout, st, lim, dt, tasks, reg, imp, formulation, contact_active,
-                 f_measured, impact_constraints_active, K, separating, clearance) -> QPProblem:
+                 f_measured, impact_constraints_active, K, separating, clearance,
+                 delayed) -> QPProblem:
         """Write every block from :func:`assemble_problem` (periods or formulation changed)."""
         ref = assemble_problem(layout, st, lim, dt, tasks, reg, imp, formulation,
                                contact_active, f_measured, impact_constraints_active, K,
-                               separating, clearance)
+                               separating, clearance, delayed)
         if ref.C.shape != self.C.shape:
             raise ConfigurationError(f'QP rows changed: expected {self.C.shape[0]}, got '
                                      f'{ref.C.shape[0]}')

@@ -108,12 +108,16 @@ def run_study(scenario: str, modes: Sequence[str], samples: int, uncertainty: st
               controller: Optional[Dict[str, Any]] = None, scheduler: Optional[str] = None,
               workers: Optional[int] = None, interval: str = 'clopper-pearson',
               timeout_s: Optional[float] = None, plots: bool = True,
-              known: Sequence[str] = ()) -> Dict[str, Any]:
+              known: Sequence[str] = (), certify: Optional[float] = None) -> Dict[str, Any]:
     """Run (or resume) the study; write its outputs into ``out``; return study.json's dict.
 
     ``known``: parameters of both nodes whose drawn value the controller is given too in
     each sample (``--controller-knows``), e.g. a control delay measured on the robot.
+    ``certify``: a target P(success); at least the samples a certificate needs
+    (:func:`~impact_qp.study.stats.samples_to_certify`) are run, and study.json gets each
+    mode's :func:`~impact_qp.study.stats.certificate` (``result['certificates']``).
     """
+    from impact_qp.study.stats import certificate, samples_to_certify
     from impact_qp.experiment import MODES, SCENARIOS, build_parameters
     if scenario not in SCENARIOS:
         raise ConfigurationError(f'unknown scenario {scenario!r}; choose one of '
@@ -123,6 +127,10 @@ def run_study(scenario: str, modes: Sequence[str], samples: int, uncertainty: st
             raise ConfigurationError(f'unknown mode {mode!r}; choose one of {", ".join(MODES)}')
     if path not in PATHS:
         raise ConfigurationError(f'unknown path {path!r}; choose one of {", ".join(PATHS)}')
+    if certify is not None:
+        if not 0.0 < certify < 1.0:
+            raise ConfigurationError(f'--certify takes a probability in (0, 1), got {certify}')
+        samples = max(samples or 0, samples_to_certify(certify))
     if samples < 1:
         raise ConfigurationError(f'--samples must be >= 1, got {samples}')
     controller = dict(controller or {})
@@ -183,7 +191,34 @@ def run_study(scenario: str, modes: Sequence[str], samples: int, uncertainty: st
                   label=f'study {scenario}', done=sum(1 for k in done if k[1] < samples),
                   total=total, on_error=on_error)
     rows = _final_rows(out_dir, modes, samples)
-    return write_outputs(out_dir, rows, inputs, dists, interval, plots, bound)
+    result = write_outputs(out_dir, rows, inputs, dists, interval, plots, bound)
+    if certify is not None:
+        result['certificates'] = {mode: certificate(s, certify)
+                                  for mode, s in result['statistics'].items()}
+        (out_dir / 'study.json').write_text(json.dumps(result, indent=1, default=float))
+        for mode, cert in result['certificates'].items():
+            print(format_certificate(inputs['scenario'], mode, cert))
+    return result
+
+
+def format_certificate(scenario: str, mode: str, cert: Dict[str, Any]) -> str:
+    """The lines ``--certify`` prints for one mode."""
+    verdict = 'CERTIFIED' if cert['certified'] else 'NOT CERTIFIED'
+    lines = [f'certificate {scenario} {mode}: {verdict}: P(success) >= {cert["target"]} with '
+             f'{cert["confidence"]:.0%} confidence? {cert["successes"]}/{cert["samples"]} '
+             f'samples succeeded, Clopper-Pearson lower bound {cert["lower_bound"]:.4f} '
+             f'({cert["samples_needed_without_failure"]} samples without failure are the '
+             f'fewest that can certify it)']
+    for row in cert['failed_samples'][:5]:
+        params = ', '.join(f'{k}={_short(v)}' for k, v in row['parameters'].items())
+        lines.append(f'  sample {row["sample"]}: {row["outcome"]} '
+                     f'({", ".join(row.get("failures") or [])}), ratio '
+                     f'{row["safety_ratio"]:.4f}; {params}')
+    return '\n'.join(lines)
+
+
+def _short(value) -> str:
+    return f'{value:.4g}' if isinstance(value, float) else str(value)
 
 
 def _parameters_of(dists, seed: int, sample: int) -> Dict[str, Any]:
@@ -245,7 +280,8 @@ def write_outputs(out: Path, rows: List[Dict[str, Any]], inputs: Dict[str, Any],
         print(f'{inputs["scenario"]} {mode}: {s["samples_ok"]}/{s["samples"]} runs ok; '
               f'P(ratio <= 1.0) = {_fmt(p1)}, P(ratio <= 1.05) = {_fmt(p105)}, worst ratio '
               f'{worst.get("safety_ratio", float("nan")):.4f} (sample {worst.get("sample")}), '
-              f'P(QP failure) = {_fmt(s["p_qp_failure"])}'
+              f'P(QP failure) = {_fmt(s["p_qp_failure"])}, P(success) = '
+              f'{_fmt(s["p_success"])}'
               + (f', P(|f - f*| <= 5 %) = {_fmt(s["p_force_within_5pct"])}'
                  if 'p_force_within_5pct' in s else ''))
     print(f'study: {out / "study.json"}, {out / "study.csv"}')

@@ -30,8 +30,9 @@ import numpy as np
 from impact_qp.names import BRIDGE, CONTROLLER
 
 # The figures of a summary a study keeps per sample (besides its drawn parameters).
-SUMMARY_FIELDS = ('outcome', 'wall_distance_m', 'first_contact_velocity_mps',
-                  'closed_form_max_normal_velocity_mps', 'max_impulsive_torque_ratio',
+SUMMARY_FIELDS = ('outcome', 'failures', 'wall_distance_m', 'first_contact_velocity_mps',
+                  'closed_form_max_normal_velocity_mps',
+                  'closed_form_max_normal_velocity_controller_mps', 'max_impulsive_torque_ratio',
                   'max_impulsive_torque_ratio_tip', 'impact_count', 'other_link_impacts',
                   'qp_failures', 'fallback_steps', 'max_torque_ratio',
                   'impacts_detected_by_controller', 'post_impact_force_mean_N',
@@ -65,7 +66,7 @@ def direct_summary(scenario: str, mode: str, params: Dict[str, Dict[str, Any]],
     """Run one sample on the direct path; the summary dict of :func:`summarize`, built from
     the same reports and impact records the ROS path writes."""
     from impact_qp.direct import run_direct
-    from impact_qp.summary import controller_config, force_metrics, summarize
+    from impact_qp.summary import controller_config, force_metrics, judge, summarize
     from sim_bridge.params import world_config
     cfg = controller_config(params[CONTROLLER])
     values = bridge_values(params[BRIDGE])
@@ -95,6 +96,7 @@ def direct_summary(scenario: str, mode: str, params: Dict[str, Dict[str, Any]],
         # The measurement a state carries is the wrench of the step before it: stamped, as on
         # the ROS path, with the time of that state.
         force_metrics(summary, np.asarray(run.t), np.asarray(run.normal_force), cfg)
+        judge(summary, scenario)
     summary['path'] = 'direct'
     return summary
 
@@ -105,6 +107,7 @@ def ros_summary(scenario: str, mode: str, bridge: Dict[str, Any],
     """Run one sample as ``impact_qp experiment`` (its own processes and ROS domain); its
     summary. The bag is recorded only where the summary needs it (stabilization's force)."""
     from impact_qp.study.engine import ros_domain
+    from impact_qp.summary import OUTCOME_EXIT_CODES
     out.mkdir(parents=True, exist_ok=True)
     argv = [sys.executable, '-m', 'impact_qp.cli', 'experiment', '--scenario', scenario,
             '--mode', mode, '--out', str(out), '--duration', repr(float(duration)), '--quiet']
@@ -120,7 +123,7 @@ def ros_summary(scenario: str, mode: str, bridge: Dict[str, Any],
         code = subprocess.call(argv + ['--domain-id', str(domain)], stdout=log,
                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
     path = out / 'summary.json'
-    if code not in (0, 3) or not path.is_file():
+    if code not in OUTCOME_EXIT_CODES.values() or not path.is_file():
         tail = (out / 'experiment.log').read_text(errors='replace').splitlines()[-3:]
         raise RuntimeError(f'impact_qp experiment exited with code {code}: ' + ' | '.join(tail))
     summary = json.loads(path.read_text())

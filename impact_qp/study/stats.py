@@ -9,9 +9,11 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-# The safety figure's thresholds of a study: the bound itself and 5 % above it.
-SAFE_THRESHOLDS = (1.0, 1.05)
-FORCE_TOLERANCE = 0.05     # stabilization: |f - f*| <= 5 % of f*
+from impact_qp.summary import BOUND_TOLERANCE, FORCE_TOLERANCE
+
+# The safety figure's thresholds of a study: the bound, the 0.3 % a run is judged by, 5 %.
+SAFE_THRESHOLDS = (1.0, BOUND_TOLERANCE, 1.05)
+CONFIDENCE = 0.95
 
 
 def clopper_pearson(successes: int, n: int, confidence: float = 0.95) -> Tuple[float, float]:
@@ -79,8 +81,20 @@ def mode_statistics(rows: List[Dict[str, Any]], params: Sequence[str], scenario:
     for r in ok:
         outcomes[str(r.get('outcome'))] = outcomes.get(str(r.get('outcome')), 0) + 1
     out['outcomes'] = outcomes
-    # The task done as well: the tip struck first, no QP failure (summary 'outcome' ok).
-    out['p_outcome_ok'] = proportion(outcomes.get('ok', 0), n, method)
+    # Success: the task done, and done safely (summary.failures_of: the tip struck first,
+    # every impact within 1.003 x the bound, no QP failure, for stabilization the force).
+    out['p_success'] = out['p_outcome_ok'] = proportion(outcomes.get('ok', 0), n, method)
+    reached = [r for r in ok if r.get('outcome') != 'no_impact']
+    out[f'p_ratio_le_{BOUND_TOLERANCE:g}_reached'] = proportion(
+        sum(1 for r in reached if float(r['safety_ratio']) <= BOUND_TOLERANCE), len(reached),
+        method)
+    failed = sorted((r for r in ok if r.get('outcome') != 'ok'),
+                    key=lambda r: -float(r['safety_ratio']))
+    out['failed_samples'] = [{'sample': r['sample'], 'outcome': r.get('outcome'),
+                              'failures': r.get('failures'),
+                              'safety_ratio': r['safety_ratio'],
+                              'parameters': {p: r.get(p) for p in params}}
+                             for r in failed[:10]]
     if scenario == 'stabilization':
         errors = [r.get('post_impact_force_error_ratio') for r in ok]
         held = sum(1 for e in errors if e is not None and e <= FORCE_TOLERANCE)
@@ -104,3 +118,22 @@ def mode_statistics(rows: List[Dict[str, Any]], params: Sequence[str], scenario:
         p: spearman([r[p] for r in ok if r.get(p) is not None],
                     [r['safety_ratio'] for r in ok if r.get(p) is not None]) for p in params}
     return out
+
+
+def samples_to_certify(target: float, confidence: float = CONFIDENCE) -> int:
+    """Fewest samples, all successes, whose two-sided Clopper-Pearson interval at
+    ``confidence`` has its lower end at ``target`` or above: (1 − c)/2 ^ (1/N) ≥ target."""
+    if not 0.0 < target < 1.0:
+        raise ValueError(f'a certificate target is a probability in (0, 1), got {target}')
+    return int(math.ceil(math.log((1.0 - confidence) / 2.0) / math.log(target)))
+
+
+def certificate(stats: Dict[str, Any], target: float) -> Dict[str, Any]:
+    """Whether a mode's P(success) has its 95 % Clopper-Pearson lower end at ``target`` or
+    above, with the samples it took and the worst failed samples."""
+    p = stats['p_success']
+    lower = clopper_pearson(p['successes'], p['n'], CONFIDENCE)[0] if p['n'] else 0.0
+    return {'target': target, 'confidence': CONFIDENCE, 'certified': bool(lower >= target),
+            'samples': p['n'], 'successes': p['successes'], 'lower_bound': lower,
+            'samples_needed_without_failure': samples_to_certify(target),
+            'failed_samples': stats.get('failed_samples', [])}
