@@ -257,6 +257,8 @@ def summarize(out_dir: Path, params: Dict[str, Dict[str, Any]], scenario: str, m
         'fallback_steps': counters.get('fallback_steps', 0),
         'separation_gate_steps': counters.get('separation_gate_steps', 0),
         'qp_cold_retries': counters.get('qp_cold_retries', 0),
+        # The robust form's identified extra delay (core.delay.DelayIdentifier; None: open).
+        'delay_identified': counters.get('delay_identified'),
         'controller_steps': counters.get('steps', 0),
         'impacts_detected_by_controller': ctl_report.get('impacts_detected', 0),
         # (22) at each tip impact's measured pre-impact state, with the restitution the

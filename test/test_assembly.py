@@ -114,16 +114,20 @@ def test_in_place_assembly_matches_the_reference_in_a_closed_loop(monkeypatch):
     monkeypatch.setattr(assembly, 'assemble', checked_assemble)
     phases, formulations = set(), set()
     try:
-        for k in range(360):
+        # The robust default touches the wall at k ≈ 255 (0.115 m/s after the bound tightens):
+        # the formulation changes once the arm presses on it.
+        for k in range(460):
             if k == 120:      # live reconfigure: weights, gains, the impact model, its bounds
                 ctl.configure(w_posture=0.02, kp_plane=80.0, restitution_max=0.7,
                               impulsive_torque_max=[150.0], desired_force=30.0)
-            if k == 200:
+            if k == 300:
                 ctl.configure(formulation='generic')
-            if k == 230:
+            if k == 330:
                 ctl.configure(formulation='impact-aware', literal_eq16_17=True)
-            if k == 260:
+            if k == 360:
                 ctl.configure(literal_eq16_17=False)
+            if k == 400:
+                ctl.configure(robust=False)
             q, dq = world.state()
             force, _ = world.contact_wrench()
             out = ctl.step(world.time, q, dq, force)
@@ -135,5 +139,5 @@ def test_in_place_assembly_matches_the_reference_in_a_closed_loop(monkeypatch):
     print({k: f'{v:.1e}' for k, v in checked.items()}, calls, ctl.counters)
     assert phases == {'approach', 'contact'} and formulations == {'generic', 'impact-aware'}
     assert ctl.counters['ramp_steps'] > 100 and ctl.counters['qp_failures'] == 0
-    assert calls['assemble'] >= 360 and calls['support'] >= 300 and calls['rows'] >= 300
+    assert calls['assemble'] >= 460 and calls['support'] >= 400 and calls['rows'] >= 400
     assert set('HgAbClu') <= set(checked) and 'support rows' in checked

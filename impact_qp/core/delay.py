@@ -115,7 +115,7 @@ class DelayIdentifier:
         if self.identified is not None:
             return self.identified
         last, self._last = self._last, ((t, np.array(dq, dtype=float)) if usable else None)
-        if last is None or len(self._ddq) <= self.d_max or \
+        if self._last is None or last is None or len(self._ddq) <= self.d_max or \
                 not 0.5 * self.dt < t - last[0] < 1.5 * self.dt:
             return None
         change = self._last[1] - last[1]

@@ -36,7 +36,7 @@ SUMMARY_FIELDS = ('outcome', 'failures', 'wall_distance_m', 'first_contact_veloc
                   'max_impulsive_torque_ratio_tip', 'impact_count', 'other_link_impacts',
                   'qp_failures', 'fallback_steps', 'max_torque_ratio',
                   'impacts_detected_by_controller', 'post_impact_force_mean_N',
-                  'post_impact_force_error_ratio', 'contact_maintained')
+                  'post_impact_force_error_ratio', 'contact_maintained', 'delay_identified')
 
 
 def bridge_values(bridge: Dict[str, Any]) -> Dict[str, Any]:

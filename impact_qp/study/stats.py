@@ -99,6 +99,13 @@ def mode_statistics(rows: List[Dict[str, Any]], params: Sequence[str], scenario:
         errors = [r.get('post_impact_force_error_ratio') for r in ok]
         held = sum(1 for e in errors if e is not None and e <= FORCE_TOLERANCE)
         out['p_force_within_5pct'] = proportion(held, n, method)
+    if 'control_delay_steps' in params:
+        # The robust form's delay identification against the drawn delay.
+        named = [r for r in ok if r.get('delay_identified') is not None]
+        out['delay_identification'] = {
+            'identified': len(named), 'open': n - len(named),
+            'wrong': sum(1 for r in named if r['delay_identified'] !=
+                         r.get('control_delay_steps'))}
     # Parameters drawn from a few values (a delay of 0 or 1 period): the figures per value.
     by_value: Dict[str, Dict[str, Any]] = {}
     for p in params:
