@@ -24,8 +24,8 @@ def _config(scenario, **extra):
     return ControllerConfig(**values)
 
 
-def _run(scenario, sim_delay, assumed):
-    cfg = _config(scenario, control_delay_steps=assumed)
+def _run(scenario, sim_delay, assumed, robust=False):
+    cfg = _config(scenario, control_delay_steps=assumed, robust=robust)
     run = run_direct(cfg, 3.0, world_options=dict(wall_distance=WALL_M,
                                                   control_delay_steps=sim_delay))
     worst = max((float(np.max(np.abs(ev['whole_arm_impulsive_torque_Nm']) / 200.0))
@@ -73,6 +73,7 @@ def test_on_the_wall_the_roll_forward_does_not_enter_it():
 
 @pytest.mark.parametrize('scenario', ['feasibility', 'stabilization'])
 def test_a_known_delay_keeps_the_bound_and_the_force(scenario):
+    # The paper's nominal form: planned from the measured state, then from the rolled one.
     blind, blind_worst = _run(scenario, sim_delay=1, assumed=0)
     known, known_worst = _run(scenario, sim_delay=1, assumed=1)
     print(f'{scenario}: one period late, whole-arm ratio {blind_worst:.4f} planned from the '
@@ -96,3 +97,21 @@ def test_the_study_gives_the_controller_only_drawn_controller_parameters():
         _check_known(['wall_tilt_deg'], dists)
     with pytest.raises(ConfigurationError, match='no parameter restitution'):
         _check_known(['restitution'], dists)
+
+
+@pytest.mark.parametrize('scenario', ['feasibility', 'stabilization'])
+@pytest.mark.parametrize('known', [0, 1])
+def test_the_robust_form_needs_no_known_delay(scenario, known):
+    """The robust default with a delay of one period it is not told of (known = 0), and with a
+    known one on top of which one more may come (known = 1, the arm has 1): it identifies
+    the delay, keeps the bound and, in stabilization, the force."""
+    run, worst = _run(scenario, sim_delay=1, assumed=known, robust=True)
+    print(f'{scenario}, known {known}: whole-arm ratio {worst:.4f}, delay identified '
+          f'{run.controller.counters["delay_identified"]}')
+    assert run.impacts and run.impacts[0]['tip_impact']
+    assert worst <= 0.9                   # measured 0.81-0.86: the robust bound is 0.85 x
+    assert sum(s != 'ok' for s in run.status) == 0
+    assert run.controller.counters['delay_identified'] == 1 - known
+    if scenario == 'stabilization':
+        last = run.normal_force[run.t >= run.t[-1] - 0.5]
+        assert abs(last.mean() - 57.0) <= 0.01 * 57.0

@@ -125,7 +125,8 @@ class ImpactController:
         self._a_n_history: Deque[float] = collections.deque(
             maxlen=1 + cfg.uncertainty_delay_steps)
         self._delayed_states: List[Optional[DynamicsState]] = [None] * self._n_delayed
-        self.delay_identifier = DelayIdentifier(self._n_delayed, cfg.dt)
+        self.delay_identifier = DelayIdentifier(self._n_delayed, cfg.dt,
+                                                known=cfg.control_delay_steps)
         self.reset(counters=True)
 
     # ----------------------------------------------------------------- configuration
@@ -460,8 +461,11 @@ class ImpactController:
         v = T.approach_velocity(st, self.normal)
         open_delays = (self.uncertainty is not None and self._n_delayed and
                        self.delay_identifier.identified is None)
-        candidates = (self._a_n_history if open_delays and self._a_n_history
-                      else (prev['a_n'],))
+        if open_delays and len(self._a_n_history) <= self._n_delayed:
+            # A longer delay would still be applying a command from before the history (the
+            # bridge's hold at a start): nothing to predict the velocity from.
+            return False
+        candidates = self._a_n_history if open_delays else (prev['a_n'],)
         return min(abs(v - (prev['v_n'] + cfg.dt * a)) for a in candidates) > \
             cfg.impact_velocity_jump_threshold
 

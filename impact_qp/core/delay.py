@@ -75,7 +75,8 @@ def state_after_delay(model, q: np.ndarray, dq: np.ndarray, in_flight: Iterable[
 class DelayIdentifier:
     """Which delay d ∈ {0, ..., d_max} the arm has, from how its velocity follows the commands.
 
-    Not in the paper; part of the robust form (:mod:`impact_qp.core.robust`). Under a delay of
+    Not in the paper; part of the robust form (:mod:`impact_qp.core.robust`). The hypotheses
+    are the known delay k plus d (``known``; the returned d is the extra one). Under a delay of
     d periods, the velocity change over [t_{k-1}, t_k] is the acceleration of the command
     computed d + 1 steps before: r_d = q̇_k − q̇_{k-1} − Δt q̈_{k-1-d} is then model error and
     noise only, while the other hypotheses leave the difference of two commands. Hedging for
@@ -90,9 +91,10 @@ class DelayIdentifier:
     stay open and the robust rows cover all of them.
     """
 
-    def __init__(self, d_max: int, dt: float, window: float = 20.0, ratio: float = 10.0,
-                 min_samples: int = 10, floor: float = 1e-3) -> None:
+    def __init__(self, d_max: int, dt: float, known: int = 0, window: float = 20.0,
+                 ratio: float = 10.0, min_samples: int = 10, floor: float = 1e-3) -> None:
         self.d_max = int(d_max)
+        self.known = int(known)            # the known delay k: hypotheses are k + d
         self.dt = float(dt)
         self.decay = 1.0 - 1.0 / float(window)
         self.ratio = float(ratio)
@@ -102,7 +104,7 @@ class DelayIdentifier:
 
     def reset(self) -> None:
         """Forget the evidence and any decision (after a reset of the controller)."""
-        self._ddq: Deque[np.ndarray] = collections.deque(maxlen=self.d_max + 1)
+        self._ddq: Deque[np.ndarray] = collections.deque(maxlen=self.known + self.d_max + 1)
         self._last: Optional[Tuple[float, np.ndarray]] = None
         self.S = np.zeros(self.d_max + 1)
         self.samples = 0
@@ -115,12 +117,12 @@ class DelayIdentifier:
         if self.identified is not None:
             return self.identified
         last, self._last = self._last, ((t, np.array(dq, dtype=float)) if usable else None)
-        if self._last is None or last is None or len(self._ddq) <= self.d_max or \
+        if self._last is None or last is None or len(self._ddq) <= self.known + self.d_max or \
                 not 0.5 * self.dt < t - last[0] < 1.5 * self.dt:
             return None
         change = self._last[1] - last[1]
         for d in range(self.d_max + 1):
-            r = change - self.dt * self._ddq[d]
+            r = change - self.dt * self._ddq[self.known + d]
             self.S[d] = self.decay * self.S[d] + float(r @ r)
         self.samples += 1
         if self.samples >= self.min_samples:
