@@ -17,7 +17,7 @@ from impact_qp.core.impact_model import max_normal_velocity_closed_form
 TOL = 1e-6
 DT = 0.005
 DELTA_T = 0.005
-C_MAX = 0.8
+C_MAX = 0.8          # the scenarios' c̄ (the nominal form's restitution)
 
 
 def make(robot, formulation, contact=False, **kw):
@@ -66,7 +66,9 @@ def independent_violations(ctl, q, dq, out, f_meas, contact):
             # no impact possible at the next step: the contact point must not approach then
             box('separation gate', -n @ st.J @ (dq + ddq * DT), -np.inf, 0.0)
         else:
-            box('(20) impulsive torque', st.M @ jump / DELTA_T, -ctl.dtau_max, ctl.dtau_max)
+            # robust: δτ_max / (1 + ρ); nominal: δτ_max itself (core/robust.py)
+            bound = ctl.impact_parameters().dtau_max
+            box('(20) impulsive torque', st.M @ jump / DELTA_T, -bound, bound)
             dq_post = dq + ddq * DT + jump
             box('(17) velocity after jump', dq_post, -lim.dq_max, lim.dq_max)
             box('(16) position after jump', q + dq * DT + dq_post * DT, lim.q_min, lim.q_max)
@@ -74,8 +76,10 @@ def independent_violations(ctl, q, dq, out, f_meas, contact):
     dq_minus = dq + ddq * DT
     impulse = np.linalg.lstsq(st.J.T, st.M @ jump, rcond=None)[0]
     viol['(22) impulse in range of Jᵀ'] = float(np.max(np.abs(st.M @ jump - st.J.T @ impulse)))
+    c = 0.9 if cfg.robust else C_MAX        # the robust form's c_max, or c̄
+    assert ctl.impact_parameters().restitution_max == c
     viol['(22) contact velocity jump'] = float(np.max(np.abs(
-        st.J @ jump + (1 + C_MAX) * np.outer(n, n) @ st.J @ dq_minus)))
+        st.J @ jump + (1 + c) * np.outer(n, n) @ st.J @ dq_minus)))
     return viol
 
 
@@ -83,11 +87,12 @@ def independent_violations(ctl, q, dq, out, f_meas, contact):
 def test_every_solution_satisfies_every_constraint(robot):
     rng = np.random.default_rng(11)
     solved, worst, worst_name = 0, 0.0, ''
-    ctls = {(f, c): make(robot, f, c) for f in ('generic', 'impact-aware') for c in (False, True)}
+    ctls = {(f, c, r): make(robot, f, c, robust=r) for f in ('generic', 'impact-aware')
+            for c in (False, True) for r in (False, True)}
     trials = 0
     while solved < 1000 and trials < 3000:
         trials += 1
-        key = list(ctls)[trials % 4]
+        key = list(ctls)[trials % 8]
         ctl = ctls[key]
         m = ctl.model
         lo, hi = np.maximum(m.limits.q_min, -np.pi), np.minimum(m.limits.q_max, np.pi)
@@ -128,17 +133,18 @@ def test_generic_breaks_impulsive_bounds_where_impact_aware_keeps_them():
     assert results['impact-aware'] <= 1.0 + 1e-6, results
 
 
-def admitted_normal_velocity(bound):
+def admitted_normal_velocity(bound, robust=True):
     """Largest next-step approach velocity the QP picks under |δτ| ≤ bound, and the closed form.
 
     The arm starts just below the closed-form limit v* (evaluated at its configuration), so one
     step of "maximise v_n" is enough to reach whatever the QP admits.
     """
-    ctl = make('ur5', 'impact-aware', impulsive_torque_max=[bound])
+    ctl = make('ur5', 'impact-aware', impulsive_torque_max=[bound], robust=robust)
     q = ctl.model.neutral()
     st = ctl.model.update(q, np.zeros(ctl.n))
-    v_star = max_normal_velocity_closed_form(st.J, st.M_inv, ctl.normal, C_MAX, DELTA_T,
-                                             ctl.dtau_max)
+    imp = ctl.impact_parameters()      # the robust form's c_max and δτ_max / (1 + ρ)
+    v_star = max_normal_velocity_closed_form(st.J, st.M_inv, ctl.normal, imp.restitution_max,
+                                             DELTA_T, imp.dtau_max)
     q, dq = approaching_state(ctl, 0.97 * v_star)
     out = ctl.step(0.0, q, dq)
     assert out.ok, out.status
@@ -146,11 +152,12 @@ def admitted_normal_velocity(bound):
     return float(-ctl.normal @ st.J @ (dq + out.ddq * DT)), v_star
 
 
-def test_largest_admitted_normal_velocity_matches_closed_form_and_scales_linearly():
+@pytest.mark.parametrize('robust', [True, False])
+def test_largest_admitted_normal_velocity_matches_closed_form_and_scales_linearly(robust):
     bounds = [50.0, 100.0, 200.0]
     admitted = []
     for bound in bounds:
-        v_qp, v_star = admitted_normal_velocity(bound)
+        v_qp, v_star = admitted_normal_velocity(bound, robust)
         assert abs(v_qp - v_star) / v_star <= 0.02, (bound, v_qp, v_star)
         admitted.append(v_qp)
     per_newton_metre = np.array(admitted) / np.array(bounds)
