@@ -1,54 +1,136 @@
 # SPDX-License-Identifier: BSD-3-Clause
-"""Per-step time of the impact-aware controller, and the same QPs under other solvers.
+"""Per-step time of the impact-aware controller against TSID's step, and the same QPs under other
+solvers.
 
-Run: .venv/bin/python bench/bench_controller.py [--steps 3000]
-Prints, for the UR5 and the Panda, p50/p99 of the model update, the QP assembly, the proxsuite
-solve and the full step over consecutive steps of a moving state (a closed loop integrating the
-controller's own q̈, so the QP changes every step), then the recorded QPs solved again by the
-other solvers installed (cvxopt, as the paper's authors used; quadprog; OSQP; DAQP) with the ratio
-to proxsuite (``--compare 0`` skips them). The rest of a step (the phase logic, the solution's
-check, the torque, the margins) is the full step less the three parts. The last line is
-`controller_step_ms p50=<x> p99=<y> step/(update+solve)=<r>` for the full UR5 step, r the ratio
-of the p50s measured in this run.
+Run: .venv/bin/python bench/bench_controller.py [--steps 3000] [--rounds 6]
+(bench/make_tsid_env.sh first creates the TSID peer's environment, .venv-tsid).
+
+On the UR5, three loops run alternately in one window, ``--rounds`` blocks each: our
+impact-aware step with link clearance, TSID's step (bench/tsid_peer.py in its own process and
+environment: an SE3 task on tool0, posture, joint position/velocity/acceleration and actuation
+bounds, eiquadprog) and our generic QP (10) without link clearance. Each is a closed loop on its
+own q̈ that starts again every 400 steps, so the QP changes every step. For ours the bench
+prints p50/p99 of the model update, the QP assembly, the proxsuite solve (with its iteration
+count) and the full step; the rest of a step (the phase logic, the solution's check, the
+torque, the margins) is the full step less the three parts. Then the Panda (``--robots``), and
+the recorded QPs solved again by the other solvers installed (cvxopt, as the paper's authors
+used; quadprog; OSQP; DAQP) with the ratio to proxsuite (``--compare 0`` skips them).
+Without the peer's environment the bench says so and prints ours alone.
+
+The last two lines: ``controller_step_ms p50=<x> p99=<y> step/(update+solve)=<r>`` for the UR5
+impact-aware step (r the ratio of the p50s), then ``ratios: impact-aware/tsid p50=.. p99=..
+generic/tsid p50=.. p99=.. step/(update+solve)=..`` (the goals of issue 26: ≤ 5, ≤ 3, ≤ 1.3).
 """
 
 import argparse
+import json
+import os
+import subprocess
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
 from impact_qp.core.config import ControllerConfig
 from impact_qp.core.controller import ImpactController
+from impact_qp.core.robots import prepared_urdf_text
 
 DT = 0.005          # control period [s]
 WARMUP = 50         # steps excluded from the statistics
+EPISODE = 400       # steps between restarts (a new approach, as in repeated impacts)
+ROOT = Path(__file__).resolve().parent.parent
 
 
-def moving_loop(robot: str, steps: int):
-    """Closed loop on the controller's own prediction; returns step outputs and the QPs."""
-    cfg = ControllerConfig(robot=robot, formulation='impact-aware')
-    ctl = ImpactController(cfg)
-    q = ctl.model.neutral()
-    dq = np.zeros(ctl.n)
-    outs, problems = [], []
-    captured = {}
-    orig_solve = ctl.solver.solve
+class MovingLoop:
+    """Closed loop on the controller's own prediction, run in blocks of steps."""
 
-    def capture(prob):
-        captured['p'] = prob.copy()        # the assembly's arrays change in place
-        return orig_solve(prob)
-    ctl.solver.solve = capture
-    for k in range(steps + WARMUP):
-        out = ctl.step(k * DT, q, dq)
-        if k >= WARMUP:
-            outs.append(out)
-            problems.append(captured['p'])
-        dq = dq + out.ddq * DT
-        q = q + dq * DT
-        if k % 400 == 399:        # back to the start: a new approach, as in repeated impacts
-            q, dq = ctl.model.neutral(), np.zeros(ctl.n)
-            ctl.reset()
-    return outs, problems
+    def __init__(self, robot: str, formulation: str = 'impact-aware',
+                 link_clearance: bool = True, capture: bool = False) -> None:
+        cfg = ControllerConfig(robot=robot, formulation=formulation,
+                               link_clearance=link_clearance)
+        self.ctl = ImpactController(cfg)
+        self.q = self.ctl.model.neutral()
+        self.dq = np.zeros(self.ctl.n)
+        self.k = 0
+        self.outs, self.problems = [], []
+        self._captured = {}
+        if capture:
+            orig_solve = self.ctl.solver.solve
+
+            def solve(prob):
+                self._captured['p'] = prob.copy()    # the assembly's arrays change in place
+                return orig_solve(prob)
+            self.ctl.solver.solve = solve
+        self.run(WARMUP, keep=False)
+
+    def run(self, steps: int, keep: bool = True) -> None:
+        ctl = self.ctl
+        for _ in range(steps):
+            out = ctl.step(self.k * DT, self.q, self.dq)
+            if keep:
+                self.outs.append(out)
+                if 'p' in self._captured:
+                    self.problems.append(self._captured['p'])
+            self.dq = self.dq + out.ddq * DT
+            self.q = self.q + self.dq * DT
+            self.k += 1
+            if self.k % EPISODE == 0:
+                self.q, self.dq = ctl.model.neutral(), np.zeros(ctl.n)
+                ctl.reset()
+
+
+class TsidPeer:
+    """bench/tsid_peer.py in its own interpreter (the env of bench/make_tsid_env.sh)."""
+
+    def __init__(self, python: str, robot: str) -> None:
+        ctl = ImpactController(ControllerConfig(robot=robot, link_clearance=False))
+        spec = ctl.model.spec
+        self._urdf = tempfile.NamedTemporaryFile('w', suffix='.urdf', delete=False)
+        self._urdf.write(prepared_urdf_text(spec))     # the very model of our controller
+        self._urdf.close()
+        q0 = ','.join(repr(float(v)) for v in ctl.model.neutral())
+        self.proc = subprocess.Popen(
+            [python, str(ROOT / 'bench' / 'tsid_peer.py'), '--urdf', self._urdf.name,
+             '--frame', spec.contact_frame, '--q0', q0, '--dt', str(DT)],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        line = self.proc.stdout.readline()
+        if not line:
+            raise RuntimeError(f'the TSID peer ({python}) exited with {self.proc.wait()}')
+        self.info = json.loads(line)
+        self.step, self.data, self.solve, self.failed = [], [], [], 0
+        self._ask(WARMUP)
+
+    def _ask(self, steps: int) -> dict:
+        self.proc.stdin.write(f'run {steps}\n')
+        self.proc.stdin.flush()
+        return json.loads(self.proc.stdout.readline())
+
+    def run(self, steps: int) -> None:
+        res = self._ask(steps)
+        self.step += res['step']
+        self.data += res['data']
+        self.solve += res['solve']
+        self.failed += res['failed']
+
+    def close(self) -> None:
+        self.proc.stdin.write('quit\n')
+        self.proc.stdin.flush()
+        self.proc.wait(timeout=10)
+        os.unlink(self._urdf.name)
+
+
+def start_peer(python: str, robot: str):
+    """The TSID peer, or None with the reason printed."""
+    if not Path(python).exists():
+        print(f'TSID peer: not available ({python} does not exist; create it with '
+              f'bench/make_tsid_env.sh): ours alone')
+        return None
+    try:
+        return TsidPeer(python, robot)
+    except (OSError, RuntimeError, ValueError) as exc:
+        print(f'TSID peer: not available ({exc}): ours alone')
+        return None
 
 
 def pct(values, p):
@@ -115,45 +197,91 @@ def other_solvers():
     return solvers
 
 
+def print_ours(name: str, outs) -> None:
+    ok = sum(o.ok for o in outs)
+    iters = [o.iterations for o in outs]
+    print(f'{name}: {len(outs)} steps ({ok} solved), proxsuite iterations p50 '
+          f'{np.percentile(iters, 50):.0f} / p99 {np.percentile(iters, 99):.0f}, ms p50 / p99:')
+    rest = [o.step_time_s - o.update_time_s - o.assemble_time_s - o.solve_time_s for o in outs]
+    for label, vals in (('model update', [o.update_time_s for o in outs]),
+                        ('QP assembly', [o.assemble_time_s for o in outs]),
+                        (' of it clearance', [o.clearance_time_s for o in outs]),
+                        ('proxsuite solve', [o.solve_time_s for o in outs]),
+                        ('rest of the step', rest),
+                        ('full step', [o.step_time_s for o in outs])):
+        print(f'  {label:<16} {pct(vals, 50):7.3f} / {pct(vals, 99):7.3f}')
+
+
+def compare_solvers(loop: MovingLoop, count: int) -> None:
+    outs, problems = loop.outs[:count], loop.problems[:count]
+    p50_prox = pct([o.solve_time_s for o in outs], 50)
+    for name, fn in other_solvers().items():
+        times, errs = [], []
+        for prob, out in zip(problems, outs):
+            t0 = time.perf_counter()
+            x = fn(prob)
+            times.append(time.perf_counter() - t0)
+            if out.ok:
+                errs.append(np.max(np.abs(x[:len(out.ddq)] - out.ddq)))
+        print(f'  {name:<24} p50 {pct(times, 50):7.3f} ms = {pct(times, 50) / p50_prox:6.1f}x '
+              f'proxsuite; max |q̈ - q̈_proxsuite| {max(errs):.1e}')
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--steps', type=int, default=3000)
+    parser.add_argument('--steps', type=int, default=3000, help='steps per loop')
+    parser.add_argument('--rounds', type=int, default=6, help='alternated blocks per loop')
     parser.add_argument('--compare', type=int, default=300, help='QPs per other solver')
+    parser.add_argument('--robots', default='ur5,panda',
+                        help='arms; the first runs against the peer')
+    parser.add_argument('--tsid-python', default=str(ROOT / '.venv-tsid' / 'bin' / 'python'),
+                        help='interpreter of the TSID peer (bench/make_tsid_env.sh)')
     args = parser.parse_args()
-    ur5 = []
-    for robot in ('ur5', 'panda'):
-        outs, problems = moving_loop(robot, args.steps)
-        ok = sum(o.ok for o in outs)
-        print(f'{robot}: {len(outs)} steps ({ok} solved), ms p50 / p99:')
-        rest = [o.step_time_s - o.update_time_s - o.assemble_time_s - o.solve_time_s
-                for o in outs]
-        for name, vals in (('model update', [o.update_time_s for o in outs]),
-                           ('QP assembly', [o.assemble_time_s for o in outs]),
-                           (' of it clearance', [o.clearance_time_s for o in outs]),
-                           ('proxsuite solve', [o.solve_time_s for o in outs]),
-                           ('rest of the step', rest),
-                           ('full step', [o.step_time_s for o in outs])):
-            print(f'  {name:<16} {pct(vals, 50):7.3f} / {pct(vals, 99):7.3f}')
-        if robot == 'ur5':
-            ur5 = outs
-        if args.compare <= 0:
-            continue
-        prox = [o.solve_time_s for o in outs[:args.compare]]
-        p50_prox = pct(prox, 50)
-        for name, fn in other_solvers().items():
-            times, errs = [], []
-            for prob, out in zip(problems[:args.compare], outs[:args.compare]):
-                t0 = time.perf_counter()
-                x = fn(prob)
-                times.append(time.perf_counter() - t0)
-                if out.ok:
-                    errs.append(np.max(np.abs(x[:len(out.ddq)] - out.ddq)))
-            print(f'  {name:<24} p50 {pct(times, 50):7.3f} ms = {pct(times, 50) / p50_prox:6.1f}x '
-                  f'proxsuite; max |q̈ - q̈_proxsuite| {max(errs):.1e}')
-    step = [o.step_time_s for o in ur5]
-    floor = pct([o.update_time_s for o in ur5], 50) + pct([o.solve_time_s for o in ur5], 50)
+    robots = args.robots.split(',')
+    main_robot = robots[0]
+    capture = args.compare > 0
+    ia = MovingLoop(main_robot, 'impact-aware', True, capture)
+    generic = MovingLoop(main_robot, 'generic', False)
+    peer = start_peer(args.tsid_python, main_robot)
+    block = max(1, args.steps // args.rounds)
+    for _ in range(args.rounds):
+        ia.run(block)
+        if peer is not None:
+            peer.run(block)
+        generic.run(block)
+    print_ours(f'{main_robot} impact-aware, link clearance', ia.outs)
+    if capture:
+        compare_solvers(ia, args.compare)
+    print_ours(f'{main_robot} generic (10), no link clearance', generic.outs)
+    if peer is not None:
+        peer.close()
+        print(f'{main_robot} TSID {peer.info["tsid"]} (pin {peer.info["pin"]}) peer: '
+              f'{len(peer.step)} steps '
+              f'({peer.failed} failed), {peer.info["n_var"]} variables, {peer.info["n_eq"]} '
+              f'equalities, {peer.info["n_in"]} inequalities, ms p50 / p99:')
+        for label, vals in (('computeProblemData', peer.data), ('eiquadprog solve', peer.solve),
+                            ('full step', peer.step)):
+            print(f'  {label:<18} {pct(vals, 50):7.3f} / {pct(vals, 99):7.3f}')
+    for robot in robots[1:]:
+        loop = MovingLoop(robot, 'impact-aware', True, capture)
+        loop.run(args.steps)
+        print_ours(f'{robot} impact-aware, link clearance', loop.outs)
+        if capture:
+            compare_solvers(loop, args.compare)
+    step = [o.step_time_s for o in ia.outs]
+    floor = pct([o.update_time_s for o in ia.outs], 50) + pct([o.solve_time_s for o in ia.outs],
+                                                              50)
+    own = pct(step, 50) / floor
     print(f'controller_step_ms p50={pct(step, 50):.3f} p99={pct(step, 99):.3f} '
-          f'step/(update+solve)={pct(step, 50) / floor:.2f}')
+          f'step/(update+solve)={own:.2f}')
+    if peer is None:
+        print(f'ratios: no TSID peer step/(update+solve)={own:.2f}')
+        return
+    gen = [o.step_time_s for o in generic.outs]
+    t50, t99 = pct(peer.step, 50), pct(peer.step, 99)
+    print(f'ratios: impact-aware/tsid p50={pct(step, 50) / t50:.1f} '
+          f'p99={pct(step, 99) / t99:.1f} generic/tsid p50={pct(gen, 50) / t50:.1f} '
+          f'p99={pct(gen, 99) / t99:.1f} step/(update+solve)={own:.2f}')
 
 
 if __name__ == '__main__':
