@@ -390,7 +390,12 @@ class ProxQPSolver:
         self.retries = 0          # failed warm solves retried cold
 
     def _new_qp(self):
-        qp = proxsuite.proxqp.dense.QP(*self.dims)
+        # The primal-dual factorisation, named: proxsuite's automatic choice switches to its
+        # primal one (H + ρI + CᵀC/μ) once the rows outnumber the variables enough (for the
+        # UR5's 16 variables and 6 equalities at 48 inequality rows, the count with link
+        # clearance; 47 keep the primal-dual one), and on these QPs the primal one takes 6
+        # iterations where the primal-dual one takes 2-3, whether the added rows bind or not.
+        qp = proxsuite.proxqp.dense.QP(*self.dims, False, _DENSE_HESSIAN, _PRIMAL_DUAL)
         qp.settings.eps_abs = self.eps_abs
         qp.settings.eps_rel = 0.0
         qp.settings.max_iter = self.max_iter          # outer (proximal) iterations
@@ -465,6 +470,8 @@ class ProxQPSolver:
 
 
 _SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
+_DENSE_HESSIAN = proxsuite.proxqp.dense.HessianType.Dense
+_PRIMAL_DUAL = proxsuite.proxqp.dense.DenseBackend.PrimalDualLDLT
 _COLD_START = proxsuite.proxqp.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS
 _WARM_START = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
 _STATUS_NAMES = {}
