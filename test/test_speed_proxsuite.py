@@ -7,6 +7,8 @@ variables); on these QPs that one takes 6 iterations where the primal-dual one t
 whether the added rows bind or not. ProxQPSolver names the primal-dual one.
 """
 
+import dataclasses
+
 import numpy as np
 import proxsuite
 
@@ -67,10 +69,9 @@ def test_inactive_rows_leave_the_solution_and_the_iterations_unchanged():
     padded = ProxQPSolver(16, 6, 49)
     for prob in problems:
         a = plain.solve(prob)
-        wide = prob.copy()
-        wide.C = np.vstack([prob.C, np.zeros((7, 16))])
-        wide.l = np.concatenate([prob.l, np.full(7, -INF)])
-        wide.u = np.concatenate([prob.u, np.full(7, INF)])
+        wide = dataclasses.replace(prob, C=np.vstack([prob.C, np.zeros((7, 16))]),
+                                   l=np.concatenate([prob.l, np.full(7, -INF)]),
+                                   u=np.concatenate([prob.u, np.full(7, INF)]))
         b = padded.solve(wide)
         assert a.ok and b.ok
         assert a.iterations == b.iterations
