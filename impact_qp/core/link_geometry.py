@@ -162,16 +162,16 @@ class LinkGeometry:
 
     def support(self, model: pin.Model, data: pin.Data, n: np.ndarray, q: np.ndarray,
                 dq: np.ndarray) -> Support:
-        """Support points along −n at (q, q̇), after Pinocchio's forward kinematics at q are up
-        to date in ``data`` (computeAllTerms); the joint Jacobians and their time variation
-        are computed here."""
+        """Support points along −n at (q, q̇), from ``data`` as :meth:`RobotModel.update` (one
+        computeAllTerms) left it at (q, q̇): the joint placements, the world-frame joint
+        Jacobians ``data.J`` and their time variation ``data.dJ`` (computeAllTerms fills both,
+        equal to computeJointJacobiansTimeVariation's to the last bit)."""
         if self._masks is None:
             self._prepare(model)
         d = -np.asarray(n, dtype=float)
         cross_d = (d @ _SKEW).reshape(3, 3)       # x @ cross_d = x × d, row-wise
         # World-frame joint Jacobians J and J̇ (spatial, at the world origin): a body's
         # (v₀, ω) = J q̇ and, at q̈ = 0, (a₀, α) = J̇ q̇, over the joints that move it.
-        pin.computeJointJacobiansTimeVariation(model, data, q, dq)
         placements = np.array([data.oMi[j].homogeneous for j in self._joints])
         R, t = placements[:, :3, :3], placements[:, :3, 3]
         local_dir = d @ R                                   # Rᵀ d per body (bodies × 3)

@@ -202,7 +202,7 @@ class RobotModel:
                 spec.contact_frame), placement, pin.FrameType.OP_FRAME))
         self.data = self.model.createData()
         self.n = self.model.nv
-        self._lower = np.tril_indices(self.n, -1)
+        self._lower_mask = np.tri(self.n, k=-1, dtype=bool)    # strictly below the diagonal
         self.joint_names = [self.model.names[i] for i in range(1, self.model.njoints)]
         self.limits = JointLimits(
             q_min=self._override('q_min', q_min, self.model.lowerPositionLimit),
@@ -278,27 +278,27 @@ class RobotModel:
         if not checked:
             self.check_state(q, dq)
         model, data, fid = self.model, self.data, self.contact_frame_id
-        # computeAllTerms: kinematics with q̈ = 0 (so frame accelerations are the bias J̇q̇),
-        # the upper triangle of M, nle = N(q, q̇) and the joint Jacobians.
+        # One pass of computeAllTerms: kinematics with q̈ = 0 (so frame accelerations are the
+        # bias J̇q̇), the upper triangle of M, nle = N(q, q̇), g(q), the joint Jacobians J and
+        # their time variation J̇ (link clearance reads the last two from data).
         pin.computeAllTerms(model, data, q, dq)
-        pin.updateFramePlacements(model, data)
+        # M⁻¹ (whole) from the Cholesky factors of the M just computed: no second pass over the
+        # tree (computeMinverse runs one) and several times cheaper than numpy's inv.
+        pin.cholesky.decompose(model, data)
+        M_inv = pin.cholesky.computeMinv(model, data)
         M = data.M.copy()
-        M[self._lower] = M.T[self._lower]      # Pinocchio fills the upper triangle only
-        # M⁻¹ by Pinocchio's O(n) algorithm (also upper triangle only): several times cheaper
-        # than numpy's inv for these sizes.
-        M_inv = pin.computeMinverse(model, data, q).copy()
-        M_inv[self._lower] = M_inv.T[self._lower]
-        N = data.nle.copy()
-        g = data.g.copy()                      # computeAllTerms also fills g(q)
+        np.copyto(M, M.T, where=self._lower_mask)   # Pinocchio fills the upper triangle only
+        # The contact frame alone is placed; each call below returns a new array the state
+        # owns, so its fields are views into them (no further copies).
+        pin.updateFramePlacement(model, data, fid)
+        H = data.oMf[fid].homogeneous
         J6 = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
-        acc = pin.getFrameClassicalAcceleration(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
-        vel = pin.getFrameVelocity(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
-        oMf = data.oMf[fid]
+        acc = pin.getFrameClassicalAcceleration(model, data, fid, pin.LOCAL_WORLD_ALIGNED).vector
+        vel = pin.getFrameVelocity(model, data, fid, pin.LOCAL_WORLD_ALIGNED).vector
         return DynamicsState(
-            q=q, dq=dq, M=M, M_inv=M_inv, N=N, g=g, p=oMf.translation.copy(),
-            R=oMf.rotation.copy(), J=J6[:3].copy(), J_ang=J6[3:].copy(),
-            dJ_dq=acc.linear.copy(), dJ_ang_dq=acc.angular.copy(), v=vel.linear.copy(),
-            omega=vel.angular.copy())
+            q=q, dq=dq, M=M, M_inv=M_inv, N=data.nle.copy(), g=data.g.copy(), p=H[:3, 3],
+            R=H[:3, :3], J=J6[:3], J_ang=J6[3:], dJ_dq=acc[:3], dJ_ang_dq=acc[3:], v=vel[:3],
+            omega=vel[3:])
 
     def contact_position(self, q: Sequence[float]) -> np.ndarray:
         """Contact point in the world [m] (forward kinematics only)."""
