@@ -139,8 +139,8 @@ def main() -> None:
     if args.check:
         res = peer.run(20)
         print(f'tsid peer ok: tsid {version("tsid")} on pin {pin.__version__}, '
-              f'{peer.form.nVar} variables, {peer.form.nEq} equalities, {peer.form.nIn} inequalities, '
-              f'{res["failed"]} of 20 steps failed')
+              f'{peer.form.nVar} variables, {peer.form.nEq} equalities, '
+              f'{peer.form.nIn} inequalities, {res["failed"]} of 20 steps failed')
         return
     print(json.dumps({'ready': True, 'tsid': version('tsid'), 'pin': pin.__version__,
                       'n_var': peer.form.nVar,
