@@ -226,6 +226,9 @@ def summarize(out_dir: Path, params: Dict[str, Dict[str, Any]], scenario: str, m
                    r['normal_velocity_pre_mps'] >= cfg.restitution_velocity_threshold]
 
     counters = ctl_report.get('counters', {})
+    if ctl_report.get('desired_force') is not None:
+        # f* in force at the end of the run: a live change sets the task it is judged by.
+        cfg.update({'desired_force': float(ctl_report['desired_force'])})
     sim_duration = float(bridge.get('sim_time_s', 0.0))
     summary: Dict[str, Any] = {
         'scenario': scenario, 'mode': mode, 'robot': cfg.robot,

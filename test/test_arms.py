@@ -12,7 +12,7 @@ from impact_qp.core.config import ControllerConfig, load_param_file
 from impact_qp.direct import run_direct
 from impact_qp.experiment import CONTROLLER, SCENARIOS, config_file
 
-DURATION_S = 3.0
+DURATION_S = 4.0     # the robust default touches the ur10 at 0.188 m after 1.6 s
 
 
 def _config(scenario, robot):

@@ -2,6 +2,8 @@
 """The paper's three experiments in the direct closed loop (controller + pybullet, no DDS).
 
 The same runs go through ROS processes in test_experiment.py; here many wall positions are cheap.
+The paper's figures are those of its nominal form (``robust=False``, a perfect model); the
+robust default gets its own 20-seed test.
 """
 
 import numpy as np
@@ -16,6 +18,7 @@ from impact_qp.summary import max_static_normal_force
 
 def scenario_config(name, **overrides):
     params = load_param_file(str(config_file(name)), 'impact_qp_controller')
+    params['robust'] = False
     params.update(overrides)
     return ControllerConfig(**params)
 
@@ -71,6 +74,30 @@ def test_impact_aware_keeps_bounds_over_20_wall_positions_at_near_maximal_speed(
           f'speed vs closed form: max error {max(speed_errors):.4f}')
     assert worst <= 1.02
     # A consistency check (the closed form uses the controller's own model and code).
+    assert max(speed_errors) <= 0.01
+
+
+def test_the_robust_default_keeps_bounds_over_20_wall_positions_at_its_own_speed():
+    """The shipped default (robust form) on a perfect model: slower at contact by its c_max and
+    inertia margins, 1.9/1.8 x 1.17 = 1.235, so every impact within 1/1.235 = 0.81 of the
+    bound, and the first contact at the closed form of its own c_max and bound."""
+    cfg = scenario_config('feasibility.yaml', formulation='impact-aware', robust=True)
+    worst, speed_errors = 0.0, []
+    for seed in range(20):
+        run = run_direct(cfg, 2.2, world_options=dict(seed=seed))
+        assert run.impacts and run.impacts[0]['tip_impact'], f'seed {seed}: no impact'
+        assert run.controller.counters['qp_failures'] == 0, f'seed {seed}'
+        assert run.world_stats['other_contact_steps'] == 0, f'seed {seed}'
+        worst = max(worst, worst_ratio(run))
+        ev = run.impacts[0]
+        m, imp = run.controller.model, run.controller.impact_parameters()
+        st = m.update(np.asarray(ev['q']), np.zeros(m.n))
+        v_max = max_normal_velocity_closed_form(st.J, st.M_inv, run.controller.normal,
+                                                imp.restitution_max, 0.005, imp.dtau_max)
+        speed_errors.append(abs(ev['normal_velocity_pre_mps'] - v_max) / v_max)
+    print(f'robust default: worst whole-arm ratio over 20 seeds {worst:.4f}; first contact vs '
+          f'its closed form: max error {max(speed_errors):.4f}')
+    assert worst <= 0.83
     assert max(speed_errors) <= 0.01
 
 

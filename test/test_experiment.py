@@ -18,7 +18,7 @@ import pytest
 
 from impact_qp.plot import plot_bag
 from impact_qp.report import format_summary
-from impact_qp.summary import read_bag_topics
+from impact_qp.summary import OUTCOME_EXIT_CODES, read_bag_topics
 
 TOPIC_OF_BRIDGE_COUNT = {'/clock': '/clock', '/joint_states': '/joint_states',
                          '/force_torque_sensor_broadcaster/wrench': 'wrench',
@@ -42,16 +42,23 @@ def test_the_results_table_does_not_round_a_ratio_to_its_threshold():
     assert rows['first contact velocity'] == '-'
 
 
-def experiment(tmp_path_factory, scenario, mode, duration, seed, *extra, video=False):
+def experiment(tmp_path_factory, scenario, mode, duration, seed, *extra, video=False,
+               outcome='ok'):
+    """One `impact_qp experiment` run; it must exit with the code of ``outcome``."""
     out = tmp_path_factory.mktemp(f'{scenario}_{mode}')
     extra = extra if video else extra + ('--no-video',)
     proc = subprocess.run([sys.executable, '-m', 'impact_qp.cli', 'experiment', '--scenario',
                            scenario, '--mode', mode, '--out', str(out), '--duration',
                            str(duration), '--seed', str(seed), '--quiet', *extra],
                           capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert proc.returncode == OUTCOME_EXIT_CODES[outcome], \
+        proc.stdout[-3000:] + proc.stderr[-3000:]
     assert 'first contact velocity' in proc.stdout       # the human-readable table
-    return out, json.loads((out / 'summary.json').read_text())
+    if outcome != 'ok':
+        assert 'task not done safely' in proc.stderr and f'outcome {outcome}' in proc.stderr
+    summary = json.loads((out / 'summary.json').read_text())
+    assert summary['outcome'] == outcome
+    return out, summary
 
 
 STAMPED = ('/clock', '/joint_states', '/force_torque_sensor_broadcaster/wrench')
@@ -110,12 +117,15 @@ def assert_nothing_lost(out):
 
 @pytest.fixture(scope='module')
 def generic(tmp_path_factory):
-    return experiment(tmp_path_factory, 'feasibility', 'generic', 1.2, 3)
+    # (10) crashes into the wall and becomes infeasible after it: exit 5, qp_failure
+    return experiment(tmp_path_factory, 'feasibility', 'generic', 1.2, 3, outcome='qp_failure')
 
 
 @pytest.fixture(scope='module')
 def aware(tmp_path_factory):
-    return experiment(tmp_path_factory, 'feasibility', 'impact-aware', 1.6, 3)
+    # The README's row of the paper's nominal form (a perfect model).
+    return experiment(tmp_path_factory, 'feasibility', 'impact-aware', 1.6, 3, '-p',
+                      'robust:=false')
 
 
 @pytest.fixture(scope='module')
@@ -150,6 +160,7 @@ def test_generic_qp_breaks_the_impulsive_torque_bounds(generic):
     assert s['first_contact_velocity_mps'] >= 0.5
     assert s['max_impulsive_torque_ratio'] > 2.0
     assert s['qp_failures'] >= 1 and s['outcome'] == 'qp_failure'
+    assert s['failures'] == ['qp_failure', 'bound_exceeded']
     assert s['jump_prediction_error_median'] is not None
     assert_bag_agrees_with_summary(out, s)
     assert_nothing_lost(out)
@@ -184,6 +195,10 @@ def test_stabilization_regulates_the_contact_force(stabilization):
     assert assert_bag_agrees_with_summary(out, s) <= 1.02
     assert s['jump_prediction_error_median'] <= 0.15
     assert s['qp_failures'] == 0
+    # The robust default: first contact at the closed form of its own c_max and bound.
+    assert s['robust'] is True
+    v, v_max = s['first_contact_velocity_mps'], s['closed_form_max_normal_velocity_controller_mps']
+    assert abs(v - v_max) / v_max <= 0.01
 
 
 def test_plots_read_from_the_bag_alone(stabilization):
@@ -251,7 +266,7 @@ def test_the_default_run_can_be_watched(stabilization):
 
 
 def test_max_impulse_beats_statics(tmp_path_factory):
-    out, s = experiment(tmp_path_factory, 'max-impulse', 'impact-aware', 1.5, 0, '--no-plots')
+    out, s = experiment(tmp_path_factory, 'max-impulse', 'impact-aware', 2.0, 0, '--no-plots')
     assert s['average_impulsive_force_N'] > s['max_static_normal_force_N']
     assert s['impulsive_to_static_force_ratio'] > 1.0
     assert s['max_impulsive_torque_ratio'] <= 1.02
@@ -333,7 +348,7 @@ def test_desired_force_set_live_moves_the_regulated_force(tmp_path):
 
 
 def test_nothing_lost_at_1khz_control(tmp_path_factory):
-    out, s = experiment(tmp_path_factory, 'stabilization', 'impact-aware', 1.5, 1,
+    out, s = experiment(tmp_path_factory, 'stabilization', 'impact-aware', 3.0, 1,
                         '--control-rate', '1000', '--no-plots')
     data = assert_nothing_lost(out)
     assert len(data['/joint_states']) >= 1500

@@ -122,7 +122,7 @@ def test_the_foreign_arm_hits_the_wall_and_holds_the_force(urdf, tmp_path):
            '--contact-offset', *map(str, F.CONTACT_OFFSET), '--tool-axis',
            *map(str, F.TOOL_AXIS), '--gravity', *map(str, F.Y_UP_GRAVITY),
            '--torque-limit', *map(str, F.UR5_TORQUE), '--q0', *map(str, F.UR5_Q0),
-           '--duration', '2.0', '--seed', '0', '--out', str(out), '--no-plots', '--quiet']
+           '--duration', '3.0', '--seed', '0', '--out', str(out), '--no-plots', '--quiet']
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(
         [str(Path(__file__).resolve().parents[1])] + sys.path))
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=elsewhere,
@@ -135,9 +135,10 @@ def test_the_foreign_arm_hits_the_wall_and_holds_the_force(urdf, tmp_path):
     assert summary['qp_failures'] == 0
     assert summary['max_impulsive_torque_ratio'] <= 1.02
     assert abs(summary['post_impact_force_mean_N'] - 57.0) <= 0.02 * 57.0
-    # The first contact is the closed form of (19)-(20) from the controller's model.
+    # The first contact is the closed form of (19)-(20) from the controller's model, with the
+    # robust default's c_max and bound.
     v = summary['first_contact_velocity_mps']
-    v_max = summary['closed_form_max_normal_velocity_mps']
+    v_max = summary['closed_form_max_normal_velocity_controller_mps']
     assert abs(v - v_max) <= 0.02 * v_max
     for log in ('sim_bridge.log', 'controller.log'):
         text = (out / 'logs' / log).read_text()

@@ -145,3 +145,26 @@ def test_a_certificate_needs_its_samples_without_failure():
              'failed_samples': [{'sample': 4, 'outcome': 'bound_exceeded'}]}
     cert = certificate(stats, 0.99)
     assert not cert['certified'] and cert['failed_samples'][0]['sample'] == 4
+
+
+def test_certify_runs_the_samples_it_needs_and_exits_non_zero_when_it_fails(tmp_path):
+    """`impact_qp study --certify P`: P = 0.5 needs 6 samples without failure; 0.4 s is too
+    short to reach any wall, so every sample fails (no_impact) and the verdict says so."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, '-m', 'impact_qp.cli', 'study', '--scenario',
+                           'feasibility', '--mode', 'impact-aware', '--uncertainty',
+                           str(root / 'config' / 'uncertainty.yaml'), '--certify', '0.5',
+                           '--duration', '0.4', '--workers', '1', '--no-plots', '--out',
+                           str(tmp_path)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 1, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert samples_to_certify(0.5) == 6
+    assert 'certificate feasibility impact-aware: NOT CERTIFIED' in proc.stdout
+    assert '0/6 samples succeeded' in proc.stdout
+    assert 'sample 0: no_impact (no_impact)' in proc.stdout
+    cert = json.loads((tmp_path / 'study.json').read_text())['certificates']['impact-aware']
+    assert cert['samples'] == 6 and cert['successes'] == 0 and not cert['certified']
+    assert len(cert['failed_samples']) == 6

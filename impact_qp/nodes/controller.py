@@ -560,6 +560,8 @@ class ControllerNode(Node):
         return {
             'node': NODE_NAME, 'formulation': self.core.config.formulation,
             'task_set': self.core.config.task_set, 'counters': self._all_counters(),
+            # f* in force at the end (a live change moves the task the run is judged by)
+            'desired_force': self.core.config.desired_force,
             'impacts_detected': self.core.impacts_detected,
             'controller_step_ms': self.step_times.summary_ms(),
             'max_torque_ratio': self.max_torque_ratio,

@@ -84,6 +84,7 @@ def direct_summary(scenario: str, mode: str, params: Dict[str, Dict[str, Any]],
         'missed_commands': 0, 'rejected_commands': 0,
     }
     ctl_report = {'counters': dict(run.controller.counters),
+                  'desired_force': run.controller.config.desired_force,
                   'impacts_detected': run.controller.impacts_detected,
                   'max_torque_ratio': float(np.max(np.abs(run.tau) / lim)) if len(run.tau)
                   else 0.0}
