@@ -412,6 +412,7 @@ class ProxQPSolver:
         self._settings = None
         self.solves = 0
         self.retries = 0          # failed warm solves retried cold
+        self.last_complementarity = math.inf   # of the last solve (see complementarity)
 
     def _new_qp(self):
         # The primal-dual factorisation, named: proxsuite's automatic choice switches to its
@@ -475,22 +476,50 @@ class ProxQPSolver:
         self.solves += 1
         solved = status == _SOLVED
         Cx = slack = None
-        violation = eq_residual = math.inf
+        violation = eq_residual = self.last_complementarity = math.inf
         if math.isfinite(float(x.sum())):
             Cx = prob.C @ x
             slack = prob.slack(x, Cx)
             eq_residual = float(np.abs(prob.A @ x - prob.b).max()) if prob.b.size else 0.0
             violation = max(0.0, -float(slack.min()), eq_residual)
+            self.last_complementarity = complementarity(prob, Cx, np.asarray(res.z))
         ok = bool(solved and violation <= self.check_tolerance)
         name = _status_name(status)
         if solved and not ok:
             name = 'PROXQP_SOLVED_BUT_VIOLATED'
+        elif ok and self.last_complementarity > COMPLEMENTARITY_TOLERANCE:
+            # Stationary and feasible, but a row the solution does not touch keeps a multiplier:
+            # not the optimum (seen after warm starts: an objective 3119 against -38.8).
+            ok = False
+            name = 'PROXQP_SOLVED_BUT_NOT_COMPLEMENTARY'
         if not ok:
             self.reset()
         return SolveResult(ok=ok, status=name, x=x if ok else None,
                            iterations=int(res.info.iter), solve_time_s=elapsed,
                            max_violation=float(violation), Cx=Cx if ok else None,
                            slack=slack if ok else None, eq_residual=eq_residual)
+
+
+# Largest |z_i| × min(gap_i, 1) accepted, gap_i the distance of row i from the bound its
+# multiplier z_i presses on. Converged solves stay below 1e-6 (a 3 s run of each scenario:
+# measured in test_core_qp); the wrong solve it was written for had 3.6e3.
+COMPLEMENTARITY_TOLERANCE = 1e-4
+ACTIVE_GAP = 1e-6
+
+
+def complementarity(prob: QPProblem, Cx: np.ndarray, z: np.ndarray) -> float:
+    """max_i |z_i| · min(gap_i, 1) over rows off their bound (gap_i > ``ACTIVE_GAP``): 0 at
+    an optimum of the QP (KKT complementarity).
+
+    proxsuite's sign convention: z_i > 0 presses on the upper bound u_i, z_i < 0 on the lower
+    bound l_i. Its own stopping test checks stationarity and feasibility; a warm start can end
+    at a stationary feasible point whose multipliers sit on rows it has left (the multiplier of
+    a row that was active a step earlier), which is not the optimum of a convex QP.
+    """
+    gap = np.where(z > 0.0, prob.u - Cx, Cx - prob.l)
+    np.minimum(gap, 1.0, out=gap)
+    gap[gap <= ACTIVE_GAP] = 0.0          # rows on their bound (to 100 × eps_abs) are active
+    return float(np.max(np.abs(z) * gap)) if z.size else 0.0
 
 
 _SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
