@@ -5,24 +5,36 @@ from __future__ import annotations
 
 import contextlib
 import os
-import random
 import signal
 import subprocess
 import sys
 import time
 from typing import Callable, Iterator, List, Optional
 
-_DOMAIN = None
+_LEASE = None     # (the lease's context manager, its domain) for the life of this process
 
 
 def isolate_domain() -> int:
-    """A ROS domain of this test run (1..100), localhost only, set before rclpy.init."""
-    global _DOMAIN
-    if _DOMAIN is None:
-        _DOMAIN = random.Random(os.getpid() ^ time.time_ns()).randint(1, 100)
-    os.environ['ROS_DOMAIN_ID'] = str(_DOMAIN)
+    """The ROS domain of this test run, localhost only, set before rclpy.init.
+
+    The domain is leased for the life of the process (:func:`impact_qp.study.engine.ros_domain`,
+    a lock file per id), as studies, sweeps and other test runs on this host lease theirs: two
+    of them never share a domain. A random id without a lease could (a pytest run beside a
+    study or another pytest run, 1 in 100 per pair)."""
+    global _LEASE
+    if _LEASE is None:
+        from impact_qp.study.engine import ros_domain
+        lease = ros_domain()
+        _LEASE = (lease, lease.__enter__())   # released when the process exits
+    os.environ['ROS_DOMAIN_ID'] = str(_LEASE[1])
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    return _DOMAIN
+    return _LEASE[1]
+
+
+def domain_env(**extra) -> dict:
+    """The environment of a child process on this run's leased domain."""
+    isolate_domain()
+    return dict(os.environ, **extra)
 
 
 @contextlib.contextmanager

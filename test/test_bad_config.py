@@ -15,8 +15,8 @@ def run(module, *args, timeout=120):
 
 
 def _env():
-    import os
-    return dict(os.environ, ROS_DOMAIN_ID='96', ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    from ros_helpers import domain_env
+    return domain_env()   # the run's leased domain (a fixed id could be another run's)
 
 
 @pytest.mark.parametrize('module', NODES)

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from ros_helpers import isolate_domain, node_process, stop
+from ros_helpers import domain_env, isolate_domain, node_process, stop
 
 ROOT = Path(__file__).resolve().parent.parent
 EXECUTABLES = ('controller', 'sim_bridge', 'recorder', 'impact_qp')
@@ -87,7 +87,7 @@ def test_setup_lists_every_python_package():
 def test_installed_executable_starts_and_reports_bad_configuration(colcon_install):
     """lib/impact_qp/controller (what `ros2 run` execs) runs; a bad robot exits non-zero."""
     exe = colcon_install / 'lib' / 'impact_qp' / 'controller'
-    env = dict(os.environ, ROS_DOMAIN_ID='97', ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    env = domain_env()   # the run's leased domain (a fixed id could be another run's)
     site = next((colcon_install / 'lib').glob('python3*/site-packages'))
     env['PYTHONPATH'] = str(site) + os.pathsep + env.get('PYTHONPATH', '')
     proc = subprocess.run([sys.executable, str(exe), '--ros-args', '-p', 'robot:=kuka_kr5'],

@@ -3,7 +3,6 @@
 
 import json
 import os
-import random
 import signal
 import subprocess
 import sys
@@ -19,9 +18,12 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-# Isolate the ROS graph of this test run before rclpy is initialised (also for the children).
-os.environ['ROS_DOMAIN_ID'] = str(random.randint(1, 100))
-os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+# Isolate the ROS graph of this test run before rclpy is initialised (also for the children):
+# the run's leased domain.
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from ros_helpers import isolate_domain  # noqa: E402
+
+isolate_domain()
 
 import rclpy  # noqa: E402
 from rcl_interfaces.msg import Parameter as ParameterMsg  # noqa: E402
