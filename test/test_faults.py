@@ -33,6 +33,7 @@ class Watcher:
         rclpy.init()
         self.node = rclpy.create_node('fault_watcher')
         self.commands, self.status, self.bridge, self.states = [], [], [], 0
+        self.efforts = []      # the torque the bridge applied, from each state's effort
         self.node.create_subscription(Float64MultiArray, '/effort_controller/commands',
                                       lambda m: self.commands.append(np.array(m.data)), 1000)
         self.node.create_subscription(String, '/impact_qp_controller/status',
@@ -43,6 +44,7 @@ class Watcher:
 
     def _on_state(self, msg):
         self.states += 1
+        self.efforts.append(np.array(msg.effort))
 
     def until(self, predicate, timeout_s, proc=None):
         return spin_until(rclpy, self.node, predicate, timeout_s, proc)
@@ -50,6 +52,16 @@ class Watcher:
     def close(self):
         self.node.destroy_node()
         rclpy.shutdown()
+
+
+def assert_finite_and_within_limits(w):
+    """Every command seen and every torque applied is finite and within the limits."""
+    def bad(values):
+        return [v.tolist() for v in values if v.shape != TAU_MAX.shape or
+                not np.all(np.isfinite(v)) or np.any(np.abs(v) > TAU_MAX * (1 + 1e-9))]
+    assert w.commands and w.efforts
+    assert not bad(w.commands), bad(w.commands)[:3]
+    assert not bad(w.efforts), bad(w.efforts)[:3]
 
 
 def ok_steps(w):
@@ -81,6 +93,7 @@ def test_bridge_killed_and_restarted(tmp_path):
             assert ctl.poll() is None
             counters = [s for s in w.status if 'counters' in s][-1]['counters']
             assert counters['stale_commands'] >= 1
+            assert_finite_and_within_limits(w)
     finally:
         w.close()
 
@@ -100,5 +113,8 @@ def test_controller_killed_bridge_goes_safe_and_keeps_publishing(tmp_path):
             assert bridge.poll() is None
             last = w.bridge[-1]
             assert last['missed_commands'] >= 3
+            assert last['mode'] == 'safe', last
+            # The safe hold's torques too (gravity compensation and damping, by the bridge).
+            assert_finite_and_within_limits(w)
     finally:
         w.close()

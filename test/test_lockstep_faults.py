@@ -8,7 +8,8 @@ stamped joint command for that state, with the status and phase of the full stat
 that time: a change of either publishes one). Lag j means the applied torque is the command
 computed j states earlier. Each test ends with a window starting 1 s of sim time after the last
 fault, in which every step must have lag 0, no step may fall back and the arm must be on task
-(pressing f* on the wall).
+(in contact and pressing f* within ON_TASK_TOLERANCE in every step). Every test also checks
+that no command and no applied torque was ever non-finite or above the torque limits.
 """
 
 import bisect
@@ -40,7 +41,10 @@ TAU_MAX = np.array([150, 150, 150, 28, 28, 28], dtype=float)
 F_DESIRED = 57.0
 PERIOD_NS = 5_000_000
 IMPULSIVE_TORQUE_MAX = 200.0     # Nm, config/stabilization.yaml
+IMPACT_RATIO_MAX = 1.003         # every impact within 0.3 % of the bound (README)
 COMPUTED_REFRESH_S = 0.05      # the watcher's command table is rebuilt at most this often
+# "On task": in contact and the wall force within f* ± 5 % in every step of the window.
+ON_TASK_TOLERANCE = 0.05
 CTL = 'impact_qp.nodes.controller'
 SIM = 'sim_bridge.node'
 HERE = Path(__file__).resolve().parent
@@ -187,6 +191,7 @@ def window(w, t0_ns, t1_ns):
     dq = [float(np.max(np.abs(w.states[s][1]))) for s in stamps]
     return {
         'steps': len(stamps),
+        'forces': len(forces),
         'lag_hist': dict(collections.Counter('none' if v is None else v for v in lags)),
         'lag0_fraction': (sum(1 for v in lags if v == 0) / len(lags)) if lags else 0.0,
         'fallbacks': sum(1 for c in computed if c[1] != 'ok'),
@@ -198,9 +203,22 @@ def window(w, t0_ns, t1_ns):
     }
 
 
+def assert_finite_and_within_limits(w, label):
+    """Every command the watcher saw and every torque the bridge applied (the effort of each
+    state) is finite and within the torque limits."""
+    bad = [(s, c.tolist()) for s, c in w.commands.items()
+           if c.shape != TAU_MAX.shape or not np.all(np.isfinite(c)) or
+           np.any(np.abs(c) > TAU_MAX * (1 + 1e-9))]
+    bad += [(s, e.tolist()) for s, (e, _) in w.states.items()
+            if e.shape != TAU_MAX.shape or not np.all(np.isfinite(e)) or
+            np.any(np.abs(e) > TAU_MAX * (1 + 1e-9))]
+    assert w.commands and w.states, f'{label}: nothing recorded'
+    assert not bad, f'{label}: {len(bad)} non-finite or over the limits, first {bad[:3]}'
+
+
 def assert_in_step_and_on_task(w, t_fault_end_ns, label, extra=''):
     """From 1 s of sim time after the fault, for 0.5 s: lag 0, no fallback, and the arm on
-    task (in contact, f* within 20 %) or at rest (|q̇| < 0.1 rad/s)."""
+    task: in contact in every step, the wall force within f* ± ON_TASK_TOLERANCE."""
     t0 = t_fault_end_ns + 1_000_000_000
 
     # States and wrenches reach the watcher on two subscriptions. Twice in fresh CI runs the
@@ -212,15 +230,14 @@ def assert_in_step_and_on_task(w, t_fault_end_ns, label, extra=''):
     fig = window(w, t0, t0 + 500_000_000)
     last = [b for b in w.bridge if 'commands_ignored' in b][-1:] or w.bridge[-1:]
     msg = f'{label}: {fig}; bridge {last}; {extra}'
-    assert fig['steps'] >= 90, msg
-    assert fig['lag_hist'] == {0: fig['steps']}, msg
+    assert fig['steps'] == 100, msg                  # 0.5 s at 200 Hz, every state recorded
+    assert fig['lag_hist'] == {0: 100}, msg
     assert fig['fallbacks'] == 0, msg
-    assert fig['force_max'] is not None, f'no wrench recorded in the window: {msg}'
-    assert fig['force_max'] < 1.5 * F_DESIRED, msg
-    on_task = (fig['contact_phase'] == fig['steps'] and fig['force_min'] > 0.8 * F_DESIRED and
-               fig['force_max'] < 1.2 * F_DESIRED)
-    at_rest = fig['max_abs_dq'] < 0.1
-    assert on_task or at_rest, msg
+    assert fig['forces'] == 100, f'wrenches missing in the window: {msg}'
+    assert fig['contact_phase'] == fig['steps'], f'not in contact in every step: {msg}'
+    assert abs(fig['force_min'] / F_DESIRED - 1) <= ON_TASK_TOLERANCE, msg
+    assert abs(fig['force_max'] / F_DESIRED - 1) <= ON_TASK_TOLERANCE, msg
+    assert_finite_and_within_limits(w, label)
     return fig
 
 
@@ -246,12 +263,13 @@ def loop_on_the_wall(tmp_path):
         w.close()
 
 
-# After SIGCONT the controller is normally back in step within the first second. Once, in a
-# fresh CI run under load, it got no joint state for 4.2 s after answering one (its log: "no
-# joint state for 1.00 s", then "joint states are back" 3.2 s later) while the bridge, holding
-# the arm, published at 200 Hz; the cause is not established (Fast DDS rebuilds a
-# shared-memory port whose reader missed its 1 s health check, which fits). The loop must be
-# back in step within this much sim time; the bridge holds the arm in real time meanwhile.
+# After SIGCONT the controller is normally back in step in the first window (1 s). A stop of
+# a second or more makes the other processes' Fast DDS shared-memory watchdogs mark the
+# stopped process's ports as broken; when it runs again, it and its writers rebuild them, and
+# sometimes the controller then gets no state for about 3 s while the bridge publishes
+# (docs/reliability.md: 3-4 of 30 stops of 2.5 s; once 147 s before the controller moved its
+# inputs to a new participant after a stall). The loop must be back in step within this much
+# sim time; the bridge holds the arm in real time meanwhile.
 SIGSTOP_RECOVERY_S = 8.0
 
 
@@ -291,6 +309,16 @@ def test_sigstop_controller_three_times_back_in_step(tmp_path):
         assert ctl.poll() is None and bridge.poll() is None
 
 
+# The flood slows the bridge (it shares the 2 cores with the flood, the controller and the
+# watcher): 10 s of flood are 450-600 steps here. Fewer than this means the loop stalled.
+FLOOD_MIN_STEPS = 300
+# Steps of the flood not at lag 0 (a late answer: the bridge holds the arm) at most this
+# fraction: 5 of 321 measured under load, held at 3 times that.
+FLOOD_LAG0_MISS_MAX = 0.05
+# Rogue stamped commands counted as ignored, at least this fraction of those sent (0.878).
+ROGUE_COUNTED_MIN = 0.75
+
+
 def test_joint_state_flood_and_rogue_commands(tmp_path):
     """A third process floods /joint_states at 10 kHz for 10 s (copies of recent states) and
     sends stamped and bare commands as a second controller: all ignored and counted."""
@@ -314,13 +342,34 @@ def test_joint_state_flood_and_rogue_commands(tmp_path):
                  f'{ctl_counters}')
         print(extra)
         assert counts['states'] > 20000, extra   # a real flood reached the graph
+        # No step of the flood applied a rogue command: the rogue's torque is exactly zero,
+        # the bridge never took it as its source, and every step applied the controller's
+        # answer to its state (lag 0) but for the few in which the starved controller's answer
+        # came too late and the bridge held the arm (the lead's studies loading both cores:
+        # 316 of 321, 1 lag 1, 4 safe hold; 597 of 597 on a quiet machine).
+        assert during['steps'] >= FLOOD_MIN_STEPS, extra
+        assert during['lag_hist'].get(0, 0) >= (1 - FLOOD_LAG0_MISS_MAX) * during['steps'], \
+            extra
+        assert during['fallbacks'] == 0 and during['max_abs_dq'] < 2.0, extra
+        assert last and last[0]['source_changes'] == 0, extra   # never taken over
+        flood_steps = [s for s in w.states if t_start <= s < t_end]
+        assert not [s for s in flood_steps if not np.any(w.states[s][0])], extra
+        # Counted: its stamped answers as from an unknown source (measured 878 of the 1000
+        # sent: the rest did not reach the bridge while its writer's history of 10 turned
+        # over under the flood), its bare ones as superseded (with the controller's own).
+        ignored = last[0]['ignore_reasons']
+        rogue = ignored['unknown_source'] + ignored['unknown_stamp']
+        assert ROGUE_COUNTED_MIN * counts['rogue_stamped'] <= rogue <= counts['rogue_stamped'], \
+            extra
+        assert ignored['bare_superseded'] >= counts['rogue_bare'], extra
         assert_in_step_and_on_task(w, t_end, 'after the flood', extra)
-        assert during['max_abs_dq'] < 2.0, extra
-        ignored = last[0]['ignore_reasons'] if last else {}
-        rogue = sum(ignored.get(k, 0) for k in ('unknown_source', 'stale', 'duplicate'))
-        assert rogue > 0.5 * counts['rogue_stamped'], extra
-        assert ignored.get('bare_superseded', 0) > 0.5 * counts['rogue_bare'], extra
         assert ctl.poll() is None and bridge.poll() is None
+
+
+def _impact_ratios(events):
+    """Each impact's largest whole-arm impulsive torque over the bound."""
+    return [round(float(np.max(np.abs(ev['whole_arm_impulsive_torque_Nm']))) /
+                  IMPULSIVE_TORQUE_MAX, 4) for ev in events]
 
 
 def _restart_figures(w, t_restart, steps=400):
@@ -337,16 +386,36 @@ def _restart_figures(w, t_restart, steps=400):
             'steps': len(stamps)}
 
 
+# Largest per-step change of the applied torque (over the limit) after a restart or reset, and
+# the force peak, as measured here (docs/reliability.md) and held with a margin of about twice
+# the run-to-run spread seen: controller restart 0.10-0.12 (held at 0.2), reset 0.046-0.05
+# (0.1), bridge restart 0.36 (0.5, its new approach starts from rest at q0).
+STEP_CHANGE_MAX = {'controller restart': 0.2, 'controller reset': 0.1, 'bridge restart': 0.5}
+# A start in contact: the force peak after it [× f*] (measured 1.02-1.04).
+ON_WALL_FORCE_PEAK_MAX = 1.15
+# A start off the wall: its re-contact is an impact within this fraction of the whole-arm
+# impulsive-torque bound (measured 0.009-0.02: the arm is a hair off the wall) and the force
+# peak stays below this many f* (measured 1.02-1.03; a fresh CI run under load saw 1.68).
+RECONTACT_RATIO_MAX = 0.1
+RECONTACT_FORCE_PEAK_MAX = 2.0
+
+
 def _assert_bumpless(fig, label, on_wall=True):
-    """Smooth torque; then the force below 1.5 f* (``on_wall``) or, for a start off the
-    wall, every re-contact within the whole-arm impulsive-torque bound."""
+    """Smooth torque; the force peak and every impact after it within the bound, in both
+    branches: a start in contact keeps the force near f*; a start off the wall (the bridge's
+    safe hold stopped the push) re-contacts as a small impact."""
     assert fig['steps'] >= 200, f'{label}: {fig}'
-    assert max(fig['max_step_change_over_limit']) <= 0.5, f'{label}: {fig}'
-    if not on_wall:
-        assert fig['impact_ratios'] and max(fig['impact_ratios']) <= 1.05, f'{label}: {fig}'
-        return
+    assert max(fig['max_step_change_over_limit']) <= STEP_CHANGE_MAX[label], f'{label}: {fig}'
     assert fig['force_max'] is not None, f'{label}: no wrench recorded: {fig}'
-    assert fig['force_max'] < 1.5 * F_DESIRED, f'{label}: {fig}'
+    ratios = fig.get('impact_ratios') or []
+    assert all(r <= IMPACT_RATIO_MAX for r in ratios), f'{label}: {fig}'   # whole-arm bound
+    if on_wall:
+        assert fig['force_max_over_f_desired'] <= ON_WALL_FORCE_PEAK_MAX, f'{label}: {fig}'
+        assert max(ratios, default=0.0) <= RECONTACT_RATIO_MAX, f'{label}: {fig}'
+        return
+    assert ratios, f'{label}: started off the wall and no re-contact impact recorded: {fig}'
+    assert max(ratios) <= RECONTACT_RATIO_MAX, f'{label}: {fig}'
+    assert fig['force_max_over_f_desired'] <= RECONTACT_FORCE_PEAK_MAX, f'{label}: {fig}'
 
 
 def test_controller_restart_on_the_wall_is_bumpless(tmp_path):
@@ -377,12 +446,9 @@ def test_controller_restart_on_the_wall_is_bumpless(tmp_path):
                 phases = [w.computed[k][2] for k in sorted(w.computed) if k >= t_restart][:3]
                 fig['started_in'] = phases[0] if phases else None
                 again = [ev for ev in w.impacts if ev['t_s'] * 1e9 >= t_restart - PERIOD_NS]
-                fig['impact_ratios'] = [round(float(np.max(np.abs(
-                    ev['whole_arm_impulsive_torque_Nm']))) / IMPULSIVE_TORQUE_MAX, 3)
-                    for ev in again]
+                fig['impact_ratios'] = _impact_ratios(again)
                 print('controller restart:', fig)
-                _assert_bumpless(fig, 'controller restart on the wall',
-                                 on_wall=fig['started_in'] != 'approach')
+                _assert_bumpless(fig, 'controller restart', on_wall=fig['started_in'] != 'approach')
                 counters = [s['counters'] for s in w.status if 'counters' in s][-1:]
                 log = (tmp_path / 'ctl2.log').read_text()[-1500:]
                 assert_in_step_and_on_task(w, t_restart, 'after the controller restart',
@@ -404,7 +470,9 @@ def test_controller_reset_on_the_wall_is_bumpless(tmp_path):
         w.until(lambda: False, 0.3)
         fig = _restart_figures(w, t_reset - PERIOD_NS)
         print('controller reset:', fig)
-        _assert_bumpless(fig, 'controller reset on the wall')
+        again = [ev for ev in w.impacts if ev['t_s'] * 1e9 >= t_reset - PERIOD_NS]
+        fig['impact_ratios'] = _impact_ratios(again)
+        _assert_bumpless(fig, 'controller reset')
         assert_in_step_and_on_task(w, t_reset, 'after the controller reset',
                                    f'reset {fig}')
         assert ctl.poll() is None and bridge.poll() is None
@@ -424,14 +492,24 @@ def test_bridge_restart_back_in_step(tmp_path):
             w.forget_states()
             w.forget_commands()
             w.force.clear()
+            w.impacts.clear()          # the first bridge's
             with node_process(SIM, args, tmp_path / 'bridge2.log') as b2:
                 on_wall(w, b2, seconds=1.5)
                 w.until(lambda: False, 0.3)
                 fig = _restart_figures(w, 0)
                 first = window(w, 0, 1_000_000_000)
+                fig['impact_ratios'] = _impact_ratios(w.impacts)
                 print('bridge restart:', fig, first)
-                assert max(fig['max_step_change_over_limit']) <= 0.5, f'{fig} {first}'
-                assert first['lag_hist'].get(0, 0) >= first['steps'] - 1, f'{fig} {first}'
+                assert max(fig['max_step_change_over_limit']) <= \
+                    STEP_CHANGE_MAX['bridge restart'], f'{fig} {first}'
+                # The new time base is taken at once: every step of its first second in step.
+                assert first['steps'] == 200 and first['lag_hist'] == {0: 200}, \
+                    f'{fig} {first}'
+                assert first['fallbacks'] == 0, f'{fig} {first}'
+                # Its approach hits the wall as a first impact does: within the bound to the
+                # precision every impact is held to (README: 0.3 %; measured 1.0019).
+                assert fig['impact_ratios'] and max(fig['impact_ratios']) <= IMPACT_RATIO_MAX, \
+                    fig
                 assert_in_step_and_on_task(w, w.contact_since(), 'after the bridge restart',
                                            f'restart {fig}, first second {first}')
                 assert ctl.poll() is None and b2.poll() is None
