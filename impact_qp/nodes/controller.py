@@ -41,8 +41,7 @@ from std_srvs.srv import Trigger
 from impact_qp.core.config import CONTROLLER_PARAMS, ControllerConfig
 from impact_qp.core.controller import ImpactController, StepOutput
 from impact_qp.core.errors import ConfigurationError, ImpactQPError
-from impact_qp.nodes.fastwait import (SubscriptionWaiter, spin_with_fast_path, take_all,
-                                      take_latest)
+from impact_qp.nodes.fastwait import Intake, take_all, take_latest
 from impact_qp.nodes.graph import outputs_ready
 from impact_qp.nodes.params import declare_all, init_rclpy, install_callbacks, warn_unknown
 from impact_qp.stats import DurationHistogram
@@ -70,6 +69,12 @@ TIME_BASE_RESET_S = 1.0
 # long enough to empty a deep backlog (a flood, a stall), short enough that timers and services
 # still run under a flood faster than the take.
 STATE_DRAIN_BUDGET_S = 0.05
+# The input subscriptions are moved to a new DDS participant (impact_qp.nodes.fastwait.Intake)
+# when the node's loop finds it did not run for this long (the process was frozen: its
+# shared-memory port is being rebuilt, which can leave it deaf) ...
+STALL_REBUILD_S = 0.5
+# ... and while no state comes (the watchdog's stale state), at most this often.
+INTAKE_REBUILD_PERIOD_S = 2.0
 
 _STOP = {'requested': False}
 
@@ -121,7 +126,6 @@ class ControllerNode(Node):
         for message in self.core.warnings:
             self.get_logger().warning(message)
 
-        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         # Outputs keep a deep history so a recorder acknowledging late loses nothing.
         out_qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
         self.joint_cmd_pub = self.create_publisher(JointState, JOINT_COMMAND_TOPIC, out_qos)
@@ -135,11 +139,28 @@ class ControllerNode(Node):
         # as sensor data: a lost state is republished by the simulator while it waits, and a
         # reliable reader under a flood spends its time acknowledging and receiving
         # retransmissions of states that are already old (compatible with reliable writers).
-        self.state_sub = self.create_subscription(
-            JointState, '/joint_states', self.on_joint_state,
-            QoSProfile(depth=200, reliability=ReliabilityPolicy.BEST_EFFORT))
-        self.wrench_sub = self.create_subscription(WrenchStamped, WRENCH_TOPIC, self.on_wrench,
-                                                   qos)
+        # Both live on a participant of their own that a stall or a stale input replaces
+        # (Intake: a frozen process can come back deaf to its shared-memory port). Their
+        # names are resolved here, remaps and namespace included.
+        state_qos = QoSProfile(depth=200, reliability=ReliabilityPolicy.BEST_EFFORT)
+        state_topic = self.resolve_topic_name('/joint_states')
+        wrench_topic = self.resolve_topic_name(WRENCH_TOPIC)
+
+        # The wrench best effort too: a reliable reader delivers in order, so one wrench lost
+        # on the way (a shared-memory port full under a flood) held every later one back
+        # until the writer's next heartbeat (up to 3 s; seen as 2.2 s in the lockstep-fault
+        # watcher), and the step would use a force that old. The newest is what counts.
+        wrench_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+
+        def subscribe(node):
+            self.state_sub = node.create_subscription(JointState, state_topic,
+                                                      self.on_joint_state, state_qos)
+            self.wrench_sub = node.create_subscription(WrenchStamped, wrench_topic,
+                                                       self.on_wrench, wrench_qos)
+            return [(self.state_sub, self.on_joint_state), (self.wrench_sub, self.on_wrench)]
+        self.intake = Intake(self.get_name() + '_intake', subscribe,
+                             self.context.get_domain_id())
+        self._intake_built = time.monotonic()
         # The watchdog runs on the steady clock: with use_sim_time a sim-time timer would stop
         # exactly when it is needed (the bridge, and so /clock, died).
         self.watchdog = self.create_timer(0.05, self.on_watchdog,
@@ -187,7 +208,8 @@ class ControllerNode(Node):
             'states': 0, 'bad_state': 0, 'bad_wrench': 0, 'stamp_backwards': 0,
             'stale_commands': 0, 'unknown_joint_names': 0, 'waiting_for_subscribers': 0,
             'states_skipped': 0, 'stale_states': 0, 'duplicate_states': 0, 'reanswered': 0,
-            'time_base_resets': 0, 'waiting_for_wrench': 0, 'bumpless_starts': 0}
+            'time_base_resets': 0, 'waiting_for_wrench': 0, 'bumpless_starts': 0,
+            'intake_rebuilds': 0}
         self.step_times = DurationHistogram()      # constant memory, however long the run
         self.published = {'commands': 0, 'status': 0, 'step_status': 0}
         # Wall time of the answered states' phases, summed [s] (report: ms per answer):
@@ -343,6 +365,31 @@ class ControllerNode(Node):
         if wrench is not None:
             self.on_wrench(wrench)
         self._answer(msg)
+
+    def rebuild_intake(self, reason: str) -> None:
+        """Move the input subscriptions to a new participant (see STALL_REBUILD_S)."""
+        self.intake.rebuild()
+        self._intake_built = time.monotonic()
+        self.counters['intake_rebuilds'] += 1
+        self.warn_limited('intake', f'{reason}: joint state and wrench subscriptions moved to '
+                          'a new DDS participant')
+
+    def spin(self, executor, ok, service_period_s: float = 0.02) -> None:
+        """Serve the input subscriptions at once and the rest through ``executor`` every
+        period; after a stall of the loop (STALL_REBUILD_S) rebuild the intake first."""
+        last_poll = 0.0
+        last = time.monotonic()
+        while ok():
+            now = time.monotonic()      # a stop anywhere in the last pass shows here
+            if now - last > STALL_REBUILD_S:
+                self.rebuild_intake(f'the node did not run for {now - last:.1f} s')
+                now = time.monotonic()
+            last = now
+            got = self.intake.wait(service_period_s)
+            now = time.monotonic()
+            if not got or now - last_poll >= service_period_s:
+                last_poll = now
+                executor.spin_once(timeout_sec=0.0)
 
     def _restart(self) -> None:
         """Back to the approach phase (or contact, if touching) with a bumpless ramp."""
@@ -555,6 +602,8 @@ class ControllerNode(Node):
                 self.stale = True
             self.counters['stale_commands'] += 1
             self.publish_fallback('stale_state')
+            if time.monotonic() - self._intake_built >= INTAKE_REBUILD_PERIOD_S:
+                self.rebuild_intake(f'no joint state for {limit:.2f} s')
 
     def report(self) -> dict:
         return {
@@ -590,9 +639,7 @@ def main(argv=None) -> int:
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         context = node.context
-        spin_with_fast_path(executor, SubscriptionWaiter(node, node.state_sub,
-                                                         node.on_joint_state),
-                            lambda: not _STOP['requested'] and rclpy.ok(context=context))
+        node.spin(executor, lambda: not _STOP['requested'] and rclpy.ok(context=context))
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except ImpactQPError as exc:
@@ -608,6 +655,7 @@ def main(argv=None) -> int:
                 node.write_report()
             except OSError as exc:
                 print(f'{NODE_NAME}: cannot write report: {exc}', file=sys.stderr)
+            node.intake.close()
             node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()

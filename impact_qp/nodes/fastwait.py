@@ -123,3 +123,100 @@ def spin_with_fast_path(executor, waiter: SubscriptionWaiter, ok: Callable[[], b
         if not got or now - last_poll >= service_period_s:
             last_poll = now
             executor.spin_once(timeout_sec=0.0)
+
+
+# Participants an Intake keeps after replacing them (see Intake.rebuild).
+RETIRED_MAX = 8
+
+
+class Intake:
+    """Subscriptions on a DDS participant of their own, which can be built anew.
+
+    Fast DDS (2.14, the Jazzy wheels) on one host delivers through a shared-memory port per
+    participant. When a process is frozen for a second or more (SIGSTOP, a debugger, swap),
+    the other processes' shared-memory watchdogs mark its port as broken; when it runs again,
+    its listener and the writers all rebuild the port, and they can race: the writer goes on
+    pushing into a segment nobody reads any more while the reader listens on a new one. The
+    reader then gets nothing from that writer until its port breaks again (seen: 3 s to
+    147 s). rmw_fastrtps always adds the shared-memory transport for
+    ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, so it cannot be turned off from here.
+
+    A new participant has a new port (and is discovered anew within tens of milliseconds), so
+    the input subscriptions live on one that :meth:`rebuild` replaces, in this process.
+    ``make(node)`` creates the subscriptions on the new node and returns
+    ``[(subscription, callback), ...]``, the first being the one :meth:`wait` blocks on.
+    """
+
+    def __init__(self, name: str, make: Callable[[Any], List[Tuple[Any, Callable]]],
+                 domain_id: Optional[int] = None) -> None:
+        self._name = name
+        self._make = make
+        self._domain_id = domain_id
+        self.context = self.node = self.executor = self.waiter = None
+        self.subscriptions: List[Any] = []
+        self.rebuilds = 0
+        self._retired: List[Tuple[Any, Any, Any]] = []   # (context, node, executor)
+        self._build()
+
+    def _build(self) -> None:
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.signals import SignalHandlerOptions
+        context = rclpy.Context()
+        kwargs = {} if self._domain_id is None else {'domain_id': self._domain_id}
+        # No command-line arguments: the owner resolves the topic names (remaps included).
+        rclpy.init(args=[], context=context, signal_handler_options=SignalHandlerOptions.NO,
+                   **kwargs)
+        self.context = context
+        self.node = rclpy.create_node(self._name, context=context, use_global_arguments=False,
+                                      start_parameter_services=False,
+                                      enable_rosout=False)
+        pairs = self._make(self.node)
+        self.subscriptions = [sub for sub, _ in pairs]
+        self.executor = SingleThreadedExecutor(context=context)
+        self.executor.add_node(self.node)
+        self.waiter = SubscriptionWaiter(self.node, *pairs[0], *pairs[1:])
+
+    def rebuild(self) -> None:
+        """Replace the participant (and so its shared-memory port) and the subscriptions.
+
+        The old participant is kept, without its subscriptions, while the new one is made and
+        afterwards (at most RETIRED_MAX of them): a new participant takes the lowest free
+        participant id, and with it the port number, and the writers' cached handle of the old
+        port may be the orphan, so that number must not come back."""
+        old = (self.context, self.node, self.executor)
+        for sub in self.subscriptions:
+            with contextlib.suppress(Exception):
+                self.node.destroy_subscription(sub)
+        self._build()
+        self._retired.append(old)
+        while len(self._retired) > RETIRED_MAX:
+            self._close(*self._retired.pop(0))
+        self.rebuilds += 1
+
+    def wait(self, timeout_s: float) -> bool:
+        """Wait for one message and hand it to its callback; True if one came."""
+        if self.waiter.available:
+            return self.waiter.wait(timeout_s)
+        self.executor.spin_once(timeout_sec=timeout_s)
+        return True
+
+    def close(self) -> None:
+        """Destroy the nodes and shut their participants down (idempotent)."""
+        for retired in self._retired:
+            self._close(*retired)
+        self._retired.clear()
+        if self.context is not None:
+            self._close(self.context, self.node, self.executor)
+        self.context = self.node = self.executor = self.waiter = None
+
+    @staticmethod
+    def _close(context, node, executor) -> None:
+        import rclpy
+        with contextlib.suppress(Exception):
+            executor.shutdown(timeout_sec=0.0)
+        with contextlib.suppress(Exception):
+            node.destroy_node()
+        with contextlib.suppress(Exception):
+            if rclpy.ok(context=context):
+                rclpy.shutdown(context=context)
