@@ -160,7 +160,7 @@ class ControllerNode(Node):
             return [(self.state_sub, self.on_joint_state), (self.wrench_sub, self.on_wrench)]
         self.intake = Intake(self.get_name() + '_intake', subscribe,
                              self.context.get_domain_id())
-        self._intake_built = time.monotonic()
+        self._intake_built = self._state_msg_wall = time.monotonic()
         # The watchdog runs on the steady clock: with use_sim_time a sim-time timer would stop
         # exactly when it is needed (the bridge, and so /clock, died).
         self.watchdog = self.create_timer(0.05, self.on_watchdog,
@@ -351,6 +351,7 @@ class ControllerNode(Node):
     def on_joint_state(self, msg: JointState) -> None:
         """Answer the newest queued state (a backlog after a stall or a flood is skipped)."""
         self._t_callback = time.perf_counter()
+        self._state_msg_wall = time.monotonic()
         backlog = take_all(self.state_sub, max_count=1_000_000, budget_s=STATE_DRAIN_BUDGET_S)
         self.counters['states'] += 1 + len(backlog)
         if backlog:
@@ -602,7 +603,11 @@ class ControllerNode(Node):
                 self.stale = True
             self.counters['stale_commands'] += 1
             self.publish_fallback('stale_state')
-            if time.monotonic() - self._intake_built >= INTAKE_REBUILD_PERIOD_S:
+            # Deaf, not just refusing what comes (old copies, a bad state): nothing at all on
+            # the state subscription for as long.
+            now = time.monotonic()
+            if (now - self._state_msg_wall > limit and
+                    now - self._intake_built >= INTAKE_REBUILD_PERIOD_S):
                 self.rebuild_intake(f'no joint state for {limit:.2f} s')
 
     def report(self) -> dict:
