@@ -71,6 +71,9 @@ class Probe:
         msg.velocity = [0.0] * len(position) if velocity is None else [float(v) for v in velocity]
         m = len(self.status)
         self.answers.pop(self.stamp, None)
+        # After a second without states the controller moves its inputs to a new participant
+        # (controller.INTAKE_REBUILD_PERIOD_S): publish once that one has matched.
+        self.spin_until(lambda: self.state_pub.get_subscription_count() >= 1, timeout_s)
         self.state_pub.publish(msg)
 
         def answered():
@@ -85,6 +88,7 @@ class Probe:
         msg = WrenchStamped()
         msg.header.frame_id = frame
         msg.wrench.force.x, msg.wrench.force.y, msg.wrench.force.z = [float(v) for v in force]
+        self.spin_until(lambda: self.wrench_pub.get_subscription_count() >= 1, 5.0)
         self.wrench_pub.publish(msg)
         self.spin_until(lambda: False, 0.1)
 

@@ -198,5 +198,11 @@ def test_readme_commands_run(tmp_path):
             stop(proc, signal.SIGTERM)
     print('ran:', ran, '; not run:', skipped)
     assert len(studies) == 2 and len(background) == 2, (ran, skipped)
-    assert studies[0] == studies[1]          # the cluster computed the same runs
+    # The cluster computed the same runs: the same figures to 1e-6 (they differed by 7e-10
+    # relative, the last digits of a solve in another process).
+    assert sorted(studies[0]) == sorted(studies[1])
+    for key, figures in studies[0].items():
+        for a, b in zip(figures, studies[1][key]):
+            assert (a is None and b is None) or abs(a - b) <= 1e-6 * max(abs(a), 1.0), \
+                (key, figures, studies[1][key])
     assert all(p.returncode is not None for p in background)     # stopped
