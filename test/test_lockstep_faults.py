@@ -449,7 +449,8 @@ def test_controller_restart_on_the_wall_is_bumpless(tmp_path):
                 again = [ev for ev in w.impacts if ev['t_s'] * 1e9 >= t_restart - PERIOD_NS]
                 fig['impact_ratios'] = _impact_ratios(again)
                 print('controller restart:', fig)
-                _assert_bumpless(fig, 'controller restart', on_wall=fig['started_in'] != 'approach')
+                _assert_bumpless(fig, 'controller restart',
+                                 on_wall=fig['started_in'] != 'approach')
                 counters = [s['counters'] for s in w.status if 'counters' in s][-1:]
                 log = (tmp_path / 'ctl2.log').read_text()[-1500:]
                 assert_in_step_and_on_task(w, t_restart, 'after the controller restart',
