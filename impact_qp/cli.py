@@ -44,17 +44,31 @@ def _node_help(command: str) -> str:
             f'goes to the node.\nIts parameters: impact_qp params-table --node {node}\n')
 
 
-def _add_run_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument('--scenario', required=True,
-                   choices=['feasibility', 'stabilization', 'max-impulse'])
-    p.add_argument('--mode', default='impact-aware', choices=['generic', 'impact-aware'])
-    p.add_argument('--out', required=True, help='output directory')
-    p.add_argument('--duration', type=float, default=3.0, help='simulated time [s]')
+class _ContactOffset(argparse.Action):
+    """``--contact-offset X Y Z`` (three numbers) or ``--contact-offset auto``."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        if values == ['auto']:
+            setattr(namespace, self.dest, 'auto')
+            return
+        try:
+            numbers = [float(v) for v in values]
+        except ValueError:
+            numbers = []
+        if len(numbers) != 3:
+            parser.error(f'{option_string}: give 3 numbers X Y Z [m] or auto, got '
+                         f'{" ".join(values)}')
+        setattr(namespace, self.dest, numbers)
+
+
+def _add_robot_options(p: argparse.ArgumentParser) -> None:
+    """The robot description options (experiment, sweep, check-robot)."""
     p.add_argument('--robot', help='example-robot-data name or URDF path (default: ur5)')
     p.add_argument('--contact-frame', help='frame carrying the contact point (default: the '
                    'registry default; required for a URDF path)')
-    p.add_argument('--contact-offset', type=float, nargs=3, metavar=('X', 'Y', 'Z'),
-                   help='contact point in the contact frame [m]')
+    p.add_argument('--contact-offset', nargs='+', action=_ContactOffset, metavar='X Y Z | auto',
+                   help='contact point in the contact frame [m]; auto: 20 mm ahead of the '
+                   "tool's collision geometry along the tool axis (impact_qp check-robot)")
     p.add_argument('--tool-axis', type=float, nargs=3, metavar=('X', 'Y', 'Z'),
                    help='direction the tool faces, in the contact frame (default 0 0 1)')
     p.add_argument('--gravity', type=float, nargs=3, metavar=('X', 'Y', 'Z'),
@@ -63,8 +77,10 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help='torque limits per joint [Nm] (needed where the URDF has none)')
     p.add_argument('--q0', type=float, nargs='+', metavar='RAD',
                    help='start configuration [rad], model joint order')
-    p.add_argument('--control-rate', type=float, help='control rate [Hz] (default 200)')
-    p.add_argument('--physics-rate', type=float, help='physics rate [Hz] (default 1000)')
+
+
+def _add_param_options(p: argparse.ArgumentParser) -> None:
+    """The parameter file and overrides of both nodes (experiment, sweep, check-robot)."""
     p.add_argument('--params-file', help='ROS 2 parameter YAML keyed by node name '
                    '(impact_qp_controller, sim_bridge)')
     p.add_argument('-p', '--param', action='append', default=[], metavar='NAME:=VALUE',
@@ -73,6 +89,18 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help='sim_bridge parameter override (repeatable)')
     p.add_argument('--allow-unknown', action='store_true', help='run even when a params '
                    'file, -p or -b names an unknown node or parameter (each node then warns)')
+
+
+def _add_run_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--scenario', required=True,
+                   choices=['feasibility', 'stabilization', 'max-impulse'])
+    p.add_argument('--mode', default='impact-aware', choices=['generic', 'impact-aware'])
+    p.add_argument('--out', required=True, help='output directory')
+    p.add_argument('--duration', type=float, default=3.0, help='simulated time [s]')
+    _add_robot_options(p)
+    p.add_argument('--control-rate', type=float, help='control rate [Hz] (default 200)')
+    p.add_argument('--physics-rate', type=float, help='physics rate [Hz] (default 1000)')
+    _add_param_options(p)
     p.add_argument('--no-record', action='store_true', help='do not record a bag')
     p.add_argument('--no-plots', action='store_true', help='do not write plots')
     p.add_argument('--no-video', action='store_true', help='do not write the video '
@@ -107,7 +135,7 @@ def cmd_experiment(args) -> int:
     summary = run_experiment(args.scenario, args.mode, args.out, record=not args.no_record,
                              timeout_s=args.timeout, quiet=args.quiet, seed=args.seed,
                              wall_distance=args.wall_distance, domain_id=args.domain_id,
-                             **opts)
+                             force=args.force, **opts)
     if not args.no_record and not args.no_plots:
         from impact_qp.plot import plot_bag
         plot_bag(f'{args.out}/bag', f'{args.out}/plots')
@@ -128,6 +156,24 @@ def cmd_experiment(args) -> int:
         print(f'impact_qp experiment: task not done safely: {what} (outcome '
               f'{summary["outcome"]}, exit {code})', file=sys.stderr)
     return code
+
+
+def cmd_check_robot(args) -> int:
+    from impact_qp.check_robot import check_robot
+    from impact_qp.experiment import build_parameters, parse_overrides
+    from impact_qp.names import BRIDGE, CONTROLLER
+    params = build_parameters(args.scenario, args.mode, params_file=args.params_file,
+                              controller=parse_overrides(args.param),
+                              bridge=parse_overrides(args.bridge_param), robot=args.robot,
+                              allow_unknown=args.allow_unknown,
+                              robot_description=_robot_description(args), q0=args.q0,
+                              wall_distance=args.wall_distance)
+    result = check_robot(params[CONTROLLER], params[BRIDGE])
+    for line in result.lines():
+        print(line)
+    if result.exit_code:
+        print(f'impact_qp check-robot: a run would fail: {result.reason()}', file=sys.stderr)
+    return result.exit_code
 
 
 def cmd_sweep(args) -> int:
@@ -236,7 +282,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--seed', type=int, help='seed of the random wall position')
     p.add_argument('--wall-distance', type=float, help='fixed wall distance [m]')
     p.add_argument('--domain-id', type=int, help='ROS_DOMAIN_ID (default: random 1-100)')
+    p.add_argument('--force', action='store_true', help='run even when the robot check '
+                   '(impact_qp check-robot, printed first) predicts a failed run')
     p.set_defaults(func=cmd_experiment)
+    p = add('check-robot', help='check a robot description before a run: every value to set, '
+            'exit 10-16 when a run would fail')
+    p.add_argument('--scenario', default='stabilization',
+                   choices=['feasibility', 'stabilization', 'max-impulse'])
+    p.add_argument('--mode', default='impact-aware', choices=['generic', 'impact-aware'])
+    _add_robot_options(p)
+    p.add_argument('--wall-distance', type=float, help='fixed wall distance [m] (default: the '
+                   "scenario's range, wall_distance_min to wall_distance_max)")
+    _add_param_options(p)
+    p.set_defaults(func=cmd_check_robot)
     p = add('sweep', help='run a scenario over N wall positions (Monte Carlo)')
     _add_run_options(p)
     p.set_defaults(mode='both')
@@ -337,7 +395,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         return args.func(args)
     except ImpactQPError as exc:
         print(f'impact_qp {args.command}: error: {exc}', file=sys.stderr)
-        return 1
+        return int(getattr(exc, 'exit_code', 1))
     except KeyboardInterrupt:
         print(f'impact_qp {args.command}: interrupted', file=sys.stderr)
         return 130

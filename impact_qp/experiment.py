@@ -133,6 +133,8 @@ def build_parameters(scenario: str, mode: str, *, params_file: Optional[str] = N
 
     ``robot_description``: values of :data:`SHARED_PARAMETERS` (the experiment's
     ``--contact-frame``, ``--tool-axis``, ...) given to both nodes; ``q0`` is the bridge's.
+    ``contact_offset`` ``'auto'`` (from any source) becomes the offset of
+    :func:`impact_qp.check_robot.auto_contact_offset` for both.
 
     An unknown node key or parameter name (see :func:`unknown_names`) raises
     ConfigurationError listing each with the nearest valid name, unless ``allow_unknown``
@@ -181,6 +183,11 @@ def build_parameters(scenario: str, mode: str, *, params_file: Optional[str] = N
     ctl.update(controller or {})
     brg.update(bridge or {})
     _share_robot_description(ctl, brg, ctl_user, brg_user)
+    if 'auto' in (ctl.get('contact_offset'), brg.get('contact_offset')):
+        # --contact-offset auto: the number both nodes get (params.yaml records it)
+        from impact_qp.check_robot import auto_contact_offset
+        ctl['contact_offset'] = auto_contact_offset(dict(ctl, contact_offset=[]))
+        brg['contact_offset'] = list(ctl['contact_offset'])
     ctl['use_sim_time'] = True
     ctl.setdefault('min_subscribers', 0)
     brg.setdefault('min_subscribers', 0)
@@ -354,20 +361,27 @@ class _Monitor:
 
 def run_experiment(scenario: str, mode: str, out: str, *, record: bool = True,
                    domain_id: Optional[int] = None, timeout_s: Optional[float] = None,
-                   quiet: bool = False, tf: bool = True,
-                   **param_options) -> Dict[str, Any]:
+                   quiet: bool = False, tf: bool = True, check: bool = True,
+                   force: bool = False, **param_options) -> Dict[str, Any]:
     """Run one experiment end to end; return the summary (also written to out/summary.json).
 
-    With ``record`` and ``tf``, ``impact_qp bag-tf`` then writes /tf and /tf_static into the
-    bag.
+    With ``check``, the robot check (:mod:`impact_qp.check_robot`) runs first on both nodes'
+    parameters, before any process starts: its lines go to the console (only the warnings and
+    failures when ``quiet``) and to out/robot_check.txt, and a failure it predicts stops the
+    run unless ``force``. With ``record`` and ``tf``, ``impact_qp bag-tf`` then writes /tf and
+    /tf_static into the bag.
 
-    Raises ExperimentError naming the node that died or timed out, with its log tail.
+    Raises ExperimentError naming the node that died or timed out, with its log tail;
+    :class:`impact_qp.check_robot.RobotCheckError` (with the check's exit code) for a predicted
+    failure.
     """
     out_dir = Path(out).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
     log_dir = out_dir / 'logs'
     log_dir.mkdir(exist_ok=True)
     params = build_parameters(scenario, mode, **param_options)
+    if check:
+        _robot_check(params, out_dir, quiet, force)
     duration = params[BRIDGE]['duration_s']
     params[CONTROLLER]['report_path'] = str(out_dir / 'controller_report.json')
     params[BRIDGE]['report_path'] = str(out_dir / 'bridge_report.json')
@@ -449,6 +463,23 @@ def run_experiment(scenario: str, mode: str, out: str, *, record: bool = True,
                         bag_dir if record else None)
     (out_dir / 'summary.json').write_text(json.dumps(summary, indent=1))
     return summary
+
+
+def _robot_check(params: Dict[str, Dict[str, Any]], out_dir: Path, quiet: bool,
+                 force: bool) -> None:
+    """The robot check of a run on the console and in out/robot_check.txt; raise its
+    RobotCheckError for a predicted failure unless ``force``."""
+    from impact_qp.check_robot import RobotCheckError, check_robot
+    result = check_robot(params[CONTROLLER], params[BRIDGE], run=True)
+    (out_dir / 'robot_check.txt').write_text('\n'.join(result.lines()) + '\n')
+    for line in result.lines(only_problems=quiet):
+        print(line, flush=True)
+    if result.exit_code and not force:
+        raise RobotCheckError(f'the robot check predicts a failed run (exit '
+                              f'{result.exit_code}): {result.reason()} Set the values above, '
+                              'or give --force to run anyway.', result.exit_code)
+    if result.exit_code:
+        print('--force: running although the robot check predicts a failed run', flush=True)
 
 
 def _check_alive(procs: Processes, names: Sequence[str]) -> None:

@@ -93,6 +93,28 @@ def _shape_points(geometry) -> Tuple[np.ndarray, float]:
     raise ConfigurationError(f'collision shape {kind} is not supported by the clearance model')
 
 
+def collision_points(model: pin.Model, urdf_text: str) -> List[Tuple[int, str, np.ndarray,
+                                                                     np.ndarray]]:
+    """Every collision shape of a moving link as (joint, link, points, radius): the points
+    (k×3, in the frame of the Pinocchio joint that moves the link) and the swept radius of
+    each, as :class:`LinkGeometry` reads them (shapes fixed to the world are left out)."""
+    try:
+        geom = pin.buildGeomFromUrdfString(model, urdf_text, pin.GeometryType.COLLISION)
+    except (RuntimeError, ValueError) as exc:
+        raise ConfigurationError(f'cannot load the collision geometry: {exc}') from exc
+    out = []
+    for obj in geom.geometryObjects:
+        if obj.parentJoint == 0:
+            continue
+        pts, radius = _shape_points(obj.geometry)
+        scale = (np.asarray(obj.meshScale, dtype=float) if hasattr(obj.geometry, 'vertices')
+                 else 1.0)
+        pts = (obj.placement.rotation @ (pts * scale).T).T + obj.placement.translation
+        out.append((int(obj.parentJoint), model.frames[obj.parentFrame].name, pts,
+                    np.full(len(pts), radius)))
+    return out
+
+
 class LinkGeometry:
     """Collision points of every moving link, from the URDF the model was built from."""
 
