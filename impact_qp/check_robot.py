@@ -249,7 +249,8 @@ def _setup(ctl: Mapping[str, Any], brg: Mapping[str, Any], run: bool) -> _Setup:
             limits[name] = limit_with_override(name, np.asarray(ref[name], dtype=float),
                                                getattr(cfg, name), names)
         except ConfigurationError as exc:
-            error = error or str(exc)
+            who = 'both nodes refuse' if name == 'torque_limit' else 'the controller refuses'
+            error = error or f'{who} it: {exc}'
             limits[name] = np.asarray(ref[name], dtype=float)
     missing = {}
     for name in ('torque_limit', 'velocity_limit'):
