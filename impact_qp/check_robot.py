@@ -128,8 +128,15 @@ class RobotCheck:
         return CHECK_EXIT_CODES[failures[0].check] if failures else 0
 
     def reason(self) -> str:
-        """The failed checks in one sentence each (empty when none failed)."""
-        return ' '.join(f'{CHECK_TITLES[f.check]}: {f.text}' for f in self.failures)
+        """The first failed check with its finding, and the names of the others (empty when
+        none failed)."""
+        failures = self.failures
+        if not failures:
+            return ''
+        first = failures[0]
+        others = [CHECK_TITLES[f.check] for f in failures[1:] if f.check != first.check]
+        also = f' (failed too: {", ".join(dict.fromkeys(others))})' if others else ''
+        return f'{CHECK_TITLES[first.check]}: {first.text}{also}'
 
     def lines(self, width: int = 99, only_problems: bool = False) -> List[str]:
         """The findings, one wrapped paragraph each, and the values for a run (with
@@ -150,7 +157,7 @@ class RobotCheck:
                 opts, width, initial_indent='  values for a run: ', subsequent_indent=' ' * 7,
                 break_on_hyphens=False, break_long_words=False)]
         code = self.exit_code
-        failed = ', '.join(CHECK_TITLES[f.check] for f in self.failures)
+        failed = ', '.join(dict.fromkeys(CHECK_TITLES[f.check] for f in self.failures))
         out.append(f'  a run would fail ({failed}): exit {code}' if code else
                    '  a run can start')
         return out

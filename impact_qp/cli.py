@@ -159,7 +159,7 @@ def cmd_experiment(args) -> int:
 
 
 def cmd_check_robot(args) -> int:
-    from impact_qp.check_robot import check_robot
+    from impact_qp.check_robot import CHECK_TITLES, check_robot
     from impact_qp.experiment import build_parameters, parse_overrides
     from impact_qp.names import BRIDGE, CONTROLLER
     params = build_parameters(args.scenario, args.mode, params_file=args.params_file,
@@ -172,7 +172,9 @@ def cmd_check_robot(args) -> int:
     for line in result.lines():
         print(line)
     if result.exit_code:
-        print(f'impact_qp check-robot: a run would fail: {result.reason()}', file=sys.stderr)
+        failed = ', '.join(dict.fromkeys(CHECK_TITLES[f.check] for f in result.failures))
+        print(f'impact_qp check-robot: a run would fail ({failed}): exit {result.exit_code}',
+              file=sys.stderr)
     return result.exit_code
 
 

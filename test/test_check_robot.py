@@ -246,7 +246,7 @@ def test_the_command_prints_the_values_and_exits_with_the_check_code(capsys, urd
     out = capsys.readouterr()
     assert code == 11, out.out
     assert 'fail limits: no torque limit for joint(s) shoulder_pan_joint' in out.out
-    assert 'impact_qp check-robot: a run would fail: limits: no torque limit' in out.err
+    assert 'impact_qp check-robot: a run would fail (limits): exit 11' in out.err
     code = cli.main(['check-robot', '--robot', urdf, '--contact-frame', 'tool0',
                      '--contact-offset', 'auto', '--tool-axis', '1', '0', '0', '--gravity',
                      '0', '-9.81', '0', '--torque-limit'] +
