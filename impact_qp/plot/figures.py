@@ -75,11 +75,29 @@ def _shade_impacts(ax: Axes, data: BagData, span: Tuple[float, float]) -> int:
 
 
 def _notes(data: BagData, extra: Iterable[str] = ()) -> List[str]:
+    """The title's notes. Fallbacks are counted as the summary counts them: the controller's
+    ``fallback_steps`` (its last status's counter), and apart from those the node's fallback
+    commands outside the control steps (its watchdog's stale_state once the last joint state
+    is old, a rejected state, an exception), by reason."""
     notes = list(extra)
     if not data.impacts:
         notes.append('no impacts')
-    if data.status_reduced:
-        notes.append(f'{data.status_reduced} fallback status msgs skipped')
+    steps = 0
+    for rec in reversed(data.status):
+        counters = rec.get('counters')
+        if isinstance(counters, dict) and 'fallback_steps' in counters:
+            value = _num(counters['fallback_steps'])
+            steps = int(value) if math.isfinite(value) else 0
+            break
+    if steps:
+        notes.append(f'{steps} fallback steps')
+    fallbacks = getattr(data, 'fallbacks', None) or {}
+    if fallbacks:
+        notes.append(', '.join(f'{n} {reason}' for reason, n in sorted(fallbacks.items())) +
+                     ' fallback commands (not control steps)')
+    unreadable = data.status_reduced - sum(fallbacks.values())
+    if unreadable > 0:
+        notes.append(f'{unreadable} unreadable status msgs skipped')
     malformed = sum(data.skipped.values())
     if malformed:
         notes.append(f'{malformed} malformed msgs skipped')

@@ -51,6 +51,10 @@ class BagData:
             a numeric ``t_s`` (reduced status messages are counted in ``status_reduced``).
         wall_normal: ``wall_normal`` of the first status message carrying one, or ``None``.
         counts: messages read per topic.
+        fallbacks: of the reduced status messages, the controller node's fallback commands
+            per reason (``{"status": "fallback:REASON"}``: stale_state from its watchdog,
+            bad_state, exception), which are not control steps and so not in the status
+            counters' ``fallback_steps`` (the summary's).
 
     """
 
@@ -65,6 +69,7 @@ class BagData:
     skipped: Dict[str, int]
     wall_normal: Optional[np.ndarray]
     counts: Dict[str, int]
+    fallbacks: Dict[str, int] = dataclasses.field(default_factory=dict)
 
 
 def _mcap_paths(bag_dir: pathlib.Path) -> List[pathlib.Path]:
@@ -135,6 +140,7 @@ class _Collector:
         self.impacts: List[Dict[str, Any]] = []
         self.counts = dict.fromkeys(TOPICS, 0)
         self.skipped = dict.fromkeys(TOPICS, 0)
+        self.fallbacks: Dict[str, int] = {}
 
     def add(self, topic: str, msg: Any) -> None:
         """Take one decoded message; a malformed one is counted in ``skipped``."""
@@ -153,6 +159,9 @@ class _Collector:
                 self.wrench_t.append(t)
             elif topic == STATUS_TOPIC:
                 self.status.add_full(msg.data)   # the reduced fallback form is counted there
+                reason = _fallback_reason(msg.data)
+                if reason:
+                    self.fallbacks[reason] = self.fallbacks.get(reason, 0) + 1
             elif topic == STEP_STATUS_TOPIC:
                 before = self.status.malformed_steps
                 self.status.add_step(msg)
@@ -165,6 +174,18 @@ class _Collector:
                     self.impacts.append(record)
         except (AttributeError, TypeError, ValueError):
             self.skipped[topic] += 1
+
+
+def _fallback_reason(text: str) -> Optional[str]:
+    """REASON of a reduced status ``{"status": "fallback:REASON", ...}`` without a time, else
+    None."""
+    record = json_object(text)
+    if record is None or 't' in record:
+        return None
+    status = record.get('status')
+    if isinstance(status, str) and status.startswith('fallback:'):
+        return status[len('fallback:'):] or 'unknown'
+    return None
 
 
 def read_bag(bag_dir: Union[str, os.PathLike]) -> BagData:
@@ -209,7 +230,7 @@ def read_bag(bag_dir: Union[str, os.PathLike]) -> BagData:
         wrench_t=np.array(acc.wrench_t, dtype=float),
         wrench_force=np.array(acc.wrench_force, dtype=float).reshape(-1, 3), status=status,
         status_reduced=acc.status.reduced, impacts=acc.impacts, skipped=acc.skipped,
-        wall_normal=normal, counts=acc.counts)
+        wall_normal=normal, counts=acc.counts, fallbacks=acc.fallbacks)
 
 
 def _status_scalar(data: BagData, key: str) -> Tuple[np.ndarray, np.ndarray]:
