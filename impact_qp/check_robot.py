@@ -208,7 +208,7 @@ class _Setup:
     distances: List[float]        # wall distances of the run [m]
     distance_text: str
     clearance_margin: float
-    link_clearance: bool
+    link_clearance: bool          # the controller's clearance rows are on (impact-aware)
     force: float                  # the stabilization's f* (0 for the other task sets)
     task_set: str
     tau_max: Optional[np.ndarray]   # None where a limit is missing (see missing)
@@ -283,7 +283,8 @@ def _setup(ctl: Mapping[str, Any], brg: Mapping[str, Any], run: bool) -> _Setup:
     return _Setup(
         spec=spec, model=model, urdf_text=prepared_urdf_text(spec), joint_names=names, q0=q0,
         n=n / np.linalg.norm(n), distances=distances, distance_text=text,
-        clearance_margin=float(cfg.clearance_margin), link_clearance=bool(cfg.link_clearance),
+        clearance_margin=float(cfg.clearance_margin),
+        link_clearance=bool(cfg.link_clearance) and cfg.formulation == 'impact-aware',
         force=float(cfg.desired_force) if cfg.task_set == 'stabilization' else 0.0,
         task_set=cfg.task_set, tau_max=None if 'torque_limit' in missing else tau,
         limits_error=error, missing=missing, q_min=limits['position_limit_lower'],
