@@ -712,7 +712,7 @@ def _check_reach(s: _Setup, data: Dict[str, Any]) -> Tuple[Finding, Optional[flo
     if far <= d_max:
         text += f"; the run's wall is at {s.distance_text}"
     if far > d_max:
-        fix = 'a q0 further from the limit'
+        fix = 'another q0'
         if d_max >= 0.01:
             fix = (f'--wall-distance {_num(d_max, 3)} or less, -b wall_distance_max:='
                    f'{_num(d_max, 3)}, or {fix}')

@@ -476,8 +476,8 @@ def _robot_check(params: Dict[str, Dict[str, Any]], out_dir: Path, quiet: bool,
         print(line, flush=True)
     if result.exit_code and not force:
         raise RobotCheckError(f'the robot check predicts a failed run (exit '
-                              f'{result.exit_code}): {result.reason()} Set the values above, '
-                              'or give --force to run anyway.', result.exit_code)
+                              f'{result.exit_code}): {result.reason()}. Set the values '
+                              'above, or give --force to run anyway.', result.exit_code)
     if result.exit_code:
         print('--force: running although the robot check predicts a failed run', flush=True)
 
