@@ -43,30 +43,35 @@ def closed_loop(formulation, link_clearance, steps=300):
 
 def test_the_solver_keeps_the_primal_dual_backend_with_link_clearance():
     ctl, _, problems = closed_loop('impact-aware', True, steps=2)
-    assert problems[0].C.shape == (48, 16)
+    # 6 n + N_c + 1 + 7 clearance rows, and the robust form's 3 n delay rows
+    assert problems[0].C.shape == (66, 16)
     backend = proxsuite.proxqp.dense.DenseBackend
     assert ctl.solver._qp.which_dense_backend() == backend.PrimalDualLDLT
-    # proxsuite's own choice for these dimensions is the primal one.
-    assert proxsuite.proxqp.dense.QP(16, 6, 48).which_dense_backend() == backend.PrimalLDLT
+    # proxsuite's own choice for these dimensions (and from 48 rows on) is the primal one.
+    for rows in (48, 66):
+        assert proxsuite.proxqp.dense.QP(16, 6, rows).which_dense_backend() == \
+            backend.PrimalLDLT
 
 
 def test_link_clearance_rows_add_no_iterations():
     """The same loop with and without the clearance rows (bounded in every impact-aware step
     here, none binding; all ±INF in generic mode): the same iterations, step by step."""
-    for formulation, typical in (('impact-aware', 2), ('generic', 3)):
+    for formulation, typical in (('impact-aware', 1), ('generic', 3)):
         _, with_rows, _ = closed_loop(formulation, True)
         _, without, _ = closed_loop(formulation, False)
         np.testing.assert_array_equal(with_rows, without)
-        # Measured: 298 of 300 impact-aware steps take 2 iterations, 290 generic ones 3 (the
-        # automatic backend took 6 at the median with the clearance rows, in both).
+        # Measured: the robust default's impact-aware steps take 1 iteration once the arm
+        # rides its impulsive-torque bound (2 in the paper's nominal form), 290 of 300 generic
+        # ones 3 (the automatic backend took 6 at the median with the clearance rows, in both).
         assert np.median(with_rows) == typical, formulation
 
 
 def test_inactive_rows_leave_the_solution_and_the_iterations_unchanged():
     """Seven zero rows with bounds ±INF appended to the generic QP without clearance."""
-    _, _, problems = closed_loop('generic', False, steps=120)
-    plain = ProxQPSolver(16, 6, 42)
-    padded = ProxQPSolver(16, 6, 49)
+    ctl, _, problems = closed_loop('generic', False, steps=120)
+    n_x, n_eq, n_in = ctl.solver.dims
+    plain = ProxQPSolver(n_x, n_eq, n_in)
+    padded = ProxQPSolver(n_x, n_eq, n_in + 7)
     for prob in problems:
         a = plain.solve(prob)
         wide = dataclasses.replace(prob, C=np.vstack([prob.C, np.zeros((7, 16))]),

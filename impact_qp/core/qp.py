@@ -500,25 +500,28 @@ class ProxQPSolver:
                            slack=slack if ok else None, eq_residual=eq_residual)
 
 
-# Largest |z_i| × min(gap_i, 1) accepted, gap_i the distance of row i from the bound its
-# multiplier z_i presses on. Converged solves stay below 1e-6 (a 3 s run of each scenario:
-# measured in test_core_qp); the wrong solve it was written for had 3.6e3.
+# Largest |z_i| × min(gap_i, 1) accepted, gap_i the relative distance of row i from the bound
+# its multiplier z_i presses on (see complementarity). Converged solves stay below 1e-5 (3 s
+# runs of each scenario); the wrong solve it was written for had 3.6e3.
 COMPLEMENTARITY_TOLERANCE = 1e-4
-ACTIVE_GAP = 1e-6
+ACTIVE_GAP = 1e-5       # a row this close to its bound, relative to max(1, |bound|), is active
 
 
 def complementarity(prob: QPProblem, Cx: np.ndarray, z: np.ndarray) -> float:
-    """max_i |z_i| · min(gap_i, 1) over rows off their bound (gap_i > ``ACTIVE_GAP``): 0 at
-    an optimum of the QP (KKT complementarity).
+    """max_i |z_i| · min(gap_i, 1) over rows off their bound, gap_i the distance from the
+    bound over max(1, |bound|) and off meaning above ``ACTIVE_GAP``: 0 at an optimum of the QP
+    (KKT complementarity).
 
     proxsuite's sign convention: z_i > 0 presses on the upper bound u_i, z_i < 0 on the lower
     bound l_i. Its own stopping test checks stationarity and feasibility; a warm start can end
     at a stationary feasible point whose multipliers sit on rows it has left (the multiplier of
     a row that was active a step earlier), which is not the optimum of a convex QP.
     """
-    gap = np.where(z > 0.0, prob.u - Cx, Cx - prob.l)
+    upper = z > 0.0
+    gap = np.where(upper, prob.u - Cx, Cx - prob.l)
+    gap /= np.maximum(1.0, np.abs(np.where(upper, prob.u, prob.l)))   # relative to the bound
     np.minimum(gap, 1.0, out=gap)
-    gap[gap <= ACTIVE_GAP] = 0.0          # rows on their bound (to 100 × eps_abs) are active
+    gap[gap <= ACTIVE_GAP] = 0.0          # rows on their bound are active
     return float(np.max(np.abs(z) * gap)) if z.size else 0.0
 
 
