@@ -470,7 +470,15 @@ def _robot_check(params: Dict[str, Dict[str, Any]], out_dir: Path, quiet: bool,
     """The robot check of a run on the console and in out/robot_check.txt; raise its
     RobotCheckError for a predicted failure unless ``force``."""
     from impact_qp.check_robot import RobotCheckError, check_robot
-    result = check_robot(params[CONTROLLER], params[BRIDGE], run=True)
+    try:
+        result = check_robot(params[CONTROLLER], params[BRIDGE], run=True)
+    except ConfigurationError as exc:
+        if not force:
+            raise
+        # --force: the nodes judge their parameters themselves, and say what they refuse
+        print(f'--force: the robot check could not run ({exc}); starting the nodes anyway',
+              flush=True)
+        return
     (out_dir / 'robot_check.txt').write_text('\n'.join(result.lines()) + '\n')
     for line in result.lines(only_problems=quiet):
         print(line, flush=True)

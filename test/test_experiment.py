@@ -277,7 +277,7 @@ def test_a_dead_node_fails_the_experiment_with_a_message(tmp_path):
     proc = subprocess.run([sys.executable, '-m', 'impact_qp.cli', 'experiment', '--scenario',
                            'feasibility', '--out', str(tmp_path), '--duration', '1', '--quiet',
                            '-p', 'velocity_limit:=[1e9, 1e9, 1e9, 1e9, 1e9, 1e9]',
-                           '--no-record'],
+                           '--no-record', '--force'],     # past the start-up robot check
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0
     # the controller refuses limits looser than the URDF's at start-up (velocity_limit is the
@@ -287,7 +287,8 @@ def test_a_dead_node_fails_the_experiment_with_a_message(tmp_path):
 
 def test_desired_force_set_live_moves_the_regulated_force(tmp_path):
     """`ros2 param set impact_qp_controller desired_force 80` during a run, over the service."""
-    domain = 100 - os.getpid() % 10
+    from ros_helpers import isolate_domain
+    domain = isolate_domain()           # this pytest run's leased domain
     out = tmp_path / 'live'
     # The run must outlast this node's DDS discovery: on a quick host 4.5 s of sim time ended
     # (in 1.7 s of stepping) before the first status reached it. Any moment after t = 1.5 s
@@ -310,9 +311,13 @@ def test_desired_force_set_live_moves_the_regulated_force(tmp_path):
                              lambda m: status.append(json.loads(m.data)), 100)
     try:
         end = time.monotonic() + 120
+        t_contact = None
         while time.monotonic() < end and run.poll() is None:
             rclpy.spin_once(node, timeout_sec=0.05)
-            if status and status[-1].get('phase') == 'contact' and status[-1]['t'] > 1.5:
+            if status and status[-1].get('phase') == 'contact' and t_contact is None:
+                t_contact = status[-1]['t']
+            # pressing f* for 1 s before the change (the robust default touches at ~1.4 s)
+            if t_contact is not None and status[-1]['t'] > max(1.5, t_contact + 1.0):
                 break
         assert run.poll() is None, (
             f'the run ended before a contact status past t = 1.5 s reached this node '

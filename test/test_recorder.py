@@ -1,7 +1,6 @@
 # SPDX-License-Identifier: BSD-3-Clause
 """End-to-end tests of the recorder node, run as a separate process on an isolated ROS graph."""
 
-import itertools
 import os
 import signal
 import struct
@@ -29,10 +28,9 @@ from impact_qp.bag import recover_bag, type_description_hash
 from impact_qp.nodes.recorder import RecorderNode
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-_DOMAINS = itertools.count()
 JOINTS = ['j1', 'j2', 'j3', 'j4', 'j5', 'j6']
-# Topic names of this file only, so that other tests of the project that may share the domain
-# (same pid-based choice) neither feed these bags nor count as matched subscribers.
+# Topic names of this file only, so that other nodes of this run (which leases its own domain
+# as well) neither feed these bags nor count as matched subscribers.
 JS = '/recorder_test/joint_states'
 WRENCH = '/recorder_test/ft_sensor/wrench'
 COMMANDS = '/recorder_test/effort_controller/commands'
@@ -41,19 +39,20 @@ COMMANDS = '/recorder_test/effort_controller/commands'
 @pytest.fixture
 def ros(monkeypatch):
     """Give (node, env): a publisher node and the environment of a private ROS graph."""
-    domain = 1 + (os.getpid() * 7 + next(_DOMAINS)) % 100
-    monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
-    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    env = dict(os.environ)
-    env['PYTHONPATH'] = os.pathsep.join(filter(None, [REPO, env.get('PYTHONPATH')]))
-    context = rclpy.Context()
-    rclpy.init(context=context, domain_id=domain)
-    node = rclpy.create_node('recorder_test_publisher', context=context)
-    try:
-        yield node, env
-    finally:
-        node.destroy_node()
-        context.try_shutdown()
+    from impact_qp.study.engine import ros_domain
+    with ros_domain() as domain:     # a lock-file lease: no other run on this host shares it
+        monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
+        monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+        env = dict(os.environ)
+        env['PYTHONPATH'] = os.pathsep.join(filter(None, [REPO, env.get('PYTHONPATH')]))
+        context = rclpy.Context()
+        rclpy.init(context=context, domain_id=domain)
+        node = rclpy.create_node('recorder_test_publisher', context=context)
+        try:
+            yield node, env
+        finally:
+            node.destroy_node()
+            context.try_shutdown()
 
 
 class Recorder:

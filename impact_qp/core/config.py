@@ -86,13 +86,13 @@ CONTROLLER_PARAMS: Tuple[ParamSpec, ...] = (
        '(22) and (19)', low=0.0, high=1.0),
     # --- declared uncertainty: the robust form (not in the paper; core/robust.py) ---
     _p('robust', 'bool', True, 'robust form: (16), (17), (20), (22) and the contact threshold '
-       'hold for every robot in the declared uncertainty_* set; false = the paper\'s nominal '
+       "hold for every robot in the declared uncertainty_* set; false = the paper's nominal "
        'form (c̄ = restitution_max, exact inertia, no delay, contact_force_threshold as given)'),
     _p('uncertainty_restitution_max', 'double', 0.9, 'c_max of the declared restitution '
        'interval: the robust form uses max(restitution_max, this) in (19), (20), (22)',
        low=0.0, high=1.0),
     _p('uncertainty_inertia', 'double', 0.17, 'declared relative error ρ of the inertia an '
-       'impact sees: the robust (20) bounds the model\'s impulsive torque by δτ_max / (1 + ρ)',
+       "impact sees: the robust (20) bounds the model's impulsive torque by δτ_max / (1 + ρ)",
        low=0.0, high=1.0),
     _p('uncertainty_delay_steps', 'int', 1, 'declared largest extra delay d_max [control '
        'periods] beyond control_delay_steps: the robust form adds (16), (17), (20) at the '
