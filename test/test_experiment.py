@@ -151,7 +151,8 @@ def assert_bag_agrees_with_summary(out, s):
     summary = s['max_impulsive_torque_ratio']
     print(f'whole-arm ratio: summary {summary:.4f}, independent from the bag '
           f'{independent:.4f}, tip only {s["max_impulsive_torque_ratio_tip"]:.4f}')
-    assert abs(summary - independent) <= 0.02 * independent
+    # The README and results.md state 0.3 %; measured 0.01-0.13 % (1.0022 against 1.0011).
+    assert abs(summary - independent) <= 0.003 * independent
     return independent
 
 
@@ -169,16 +170,18 @@ def test_generic_qp_breaks_the_impulsive_torque_bounds(generic):
 def test_impact_aware_qp_keeps_them_at_the_fastest_safe_speed(aware):
     out, s = aware
     assert s['outcome'] == 'ok'
-    assert s['max_impulsive_torque_ratio'] <= 1.02
+    # The README's 0.3 % (measured 1.0022 whole arm at this seed, 1.0011 from the bag).
+    assert s['max_impulsive_torque_ratio'] <= 1.003
     assert s['other_link_impacts'] == 0 and s['other_link_contact_steps'] == 0
-    assert assert_bag_agrees_with_summary(out, s) <= 1.02
+    assert assert_bag_agrees_with_summary(out, s) <= 1.003
     assert s['qp_failures'] == 0
-    # Consistency check: the closed form uses the controller's own model and code.
+    # Consistency check: the closed form uses the controller's own model and code (measured
+    # 0.05 %: 0.1913 against 0.1912 m/s; 0.3 % allowed).
     v, v_max = s['first_contact_velocity_mps'], s['closed_form_max_normal_velocity_mps']
-    assert abs(v - v_max) / v_max <= 0.01
+    assert abs(v - v_max) / v_max <= 0.003
     # The same limit from the simulator's M, J and restitution.
     v_sim = s['closed_form_max_normal_velocity_sim_mps']
-    assert abs(v - v_sim) / v_sim <= 0.01
+    assert abs(v - v_sim) / v_sim <= 0.003
     assert s['max_joint_velocity_ratio'] <= 1.002
     assert s['joint_position_limit_violations'] == 0
     assert s['jump_prediction_error_median'] <= 0.15
@@ -188,17 +191,20 @@ def test_impact_aware_qp_keeps_them_at_the_fastest_safe_speed(aware):
 def test_stabilization_regulates_the_contact_force(stabilization):
     out, s = stabilization
     f_star = s['desired_force_N']
-    assert abs(s['post_impact_force_mean_N'] - f_star) <= 0.05 * f_star
-    assert s['post_impact_force_std_N'] <= 0.10 * f_star
+    # The README's 57.00 N: measured 57.001 N, std 0.0003 N; 0.01 N allowed for both.
+    assert abs(s['post_impact_force_mean_N'] - f_star) <= 0.01
+    assert s['post_impact_force_std_N'] <= 0.01
     assert s['contact_maintained'] is True
-    assert s['max_impulsive_torque_ratio'] <= 1.02
-    assert assert_bag_agrees_with_summary(out, s) <= 1.02
+    # The robust default keeps 0.81 of the bound on a perfect model (1 / (1.9/1.8 x 1.17)).
+    assert s['max_impulsive_torque_ratio'] <= 0.83
+    assert assert_bag_agrees_with_summary(out, s) <= 0.83
     assert s['jump_prediction_error_median'] <= 0.15
     assert s['qp_failures'] == 0
-    # The robust default: first contact at the closed form of its own c_max and bound.
+    # The robust default: first contact at the closed form of its own c_max and bound
+    # (measured 0.15106 against 0.15104 m/s, 0.013 %; 0.3 % allowed).
     assert s['robust'] is True
     v, v_max = s['first_contact_velocity_mps'], s['closed_form_max_normal_velocity_controller_mps']
-    assert abs(v - v_max) / v_max <= 0.01
+    assert abs(v - v_max) / v_max <= 0.003
 
 
 def test_plots_read_from_the_bag_alone(stabilization):
