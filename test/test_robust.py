@@ -168,3 +168,21 @@ def test_certify_runs_the_samples_it_needs_and_exits_non_zero_when_it_fails(tmp_
     cert = json.loads((tmp_path / 'study.json').read_text())['certificates']['impact-aware']
     assert cert['samples'] == 6 and cert['successes'] == 0 and not cert['certified']
     assert len(cert['failed_samples']) == 6
+
+
+def test_the_hand_margin_is_not_safe_at_the_corner_the_robust_form_covers():
+    """The study's hand-set fix before the robust form (a 15 % bound margin, a 5 N threshold,
+    the delay known) kept the bound on 200 drawn worlds, but not on the set's corner: its
+    15 % is less than c_max and the inertia error together (1.9/1.8 x 1.14)."""
+    from impact_qp.study.samples import safety_ratio
+    margin = run('feasibility', controller={'robust': False, 'impulsive_torque_max': [170.0],
+                                            'contact_force_threshold': 5.0,
+                                            'control_delay_steps': 1}, bridge=CORNER)
+    robust = run('feasibility', bridge=CORNER)
+    against_200 = safety_ratio(margin, [200.0] * 6)
+    print(f'corner: hand margin {against_200:.4f} x 200 Nm at '
+          f'{margin["first_contact_velocity_mps"]:.4f} m/s, robust '
+          f'{safety_ratio(robust, [200.0] * 6):.4f} at {robust["first_contact_velocity_mps"]:.4f}')
+    # Measured 1.0212 at 0.1592 m/s against the robust form's 0.9730 at 0.1517 m/s.
+    assert against_200 > 1.01
+    assert safety_ratio(robust, [200.0] * 6) <= 0.99
