@@ -115,10 +115,13 @@ class Probe:
 def controller(tmp_path_factory):
     log = tmp_path_factory.mktemp('ctl') / 'controller.log'
     # The full status at every step (status_period_s 0): these tests read each answer's status.
-    # The default (step_status every step, the full one when due) is test_status's.
+    # The default (step_status every step, the full one when due) is test_status's. No delay
+    # hypothesis (uncertainty_delay_steps 0): these tests compare the answers to one state sent
+    # again, which a late command still in flight would change (core/robust.py).
     with node_process('impact_qp.nodes.controller',
                       ['--ros-args', '-p', 'stale_state_periods:=10', '-p',
-                       'status_period_s:=0.0'], log) as proc:
+                       'status_period_s:=0.0', '-p', 'uncertainty_delay_steps:=0'],
+                      log) as proc:
         probe = Probe()
         try:
             # Both directions matched before the first state: an answer published before the

@@ -93,13 +93,17 @@ def _as_typed(words):
 
 
 def _shorter(words, out_dir):
-    """Shorter runs: 2 samples, 1 s of simulated time, no plots, outputs in ``out_dir``."""
+    """Shorter runs, outputs in ``out_dir``: a study with 2 samples of 1 s simulated and no
+    plots; an experiment as written (its 3 s are what reaching the wall and pressing take: the
+    outcome judges the task) without the video."""
     words = list(words)
     if '--samples' in words:
         words[words.index('--samples') + 1] = '2'
     if '--out' in words:
         i = words.index('--out')
         words[i + 1] = str(out_dir / words[i + 1].replace('/', '_'))
+    if 'experiment' in words:
+        return words + ['--no-video']
     return words + ['--duration', '1.0', '--no-plots']
 
 
@@ -140,8 +144,9 @@ def _sample_figures(out):
 
 
 def test_readme_commands_run(tmp_path):
-    """The README's commands as a new user types them (shorter: 2 samples, 1 s simulated, no
-    plots, outputs in a temporary folder, the Dask port a free one): the experiment, the study
+    """The README's commands as a new user types them (studies shorter: 2 samples, 1 s
+    simulated, no plots; outputs in a temporary folder, the Dask port a free one): the
+    experiment (as written, without its video), the study
     on a LocalCluster, a Dask scheduler and worker on localhost, and the study on that
     scheduler. Each exits 0 with its figures; the two studies (same seed, same draws) agree
     sample by sample; the scheduler and worker are stopped, even on failure.
@@ -185,8 +190,9 @@ def test_readme_commands_run(tmp_path):
                 out, = list(out_dir.iterdir())
                 if words[1] == 'experiment':
                     summary = json.loads((out / 'summary.json').read_text())
+                    assert summary['outcome'] == 'ok', summary['failures']
                     assert summary['qp_failures'] == 0, summary
-                    assert summary['controller_steps'] >= 190, summary   # 1 s at 200 Hz
+                    assert summary['controller_steps'] >= 590, summary   # 3 s at 200 Hz
                     assert summary['max_torque_ratio'] <= 1.0, summary
                 elif words[1] == 'study':
                     figures = _sample_figures(out)

@@ -45,8 +45,8 @@ def test_records_hold_the_last_full_status_fields_and_take_the_step_fields():
 def _run(tmp_path, name, *extra):
     out = tmp_path / name
     proc = subprocess.run([sys.executable, '-m', 'impact_qp.cli', 'experiment', '--scenario',
-                           'stabilization', '--out', str(out), '--duration', '1.5', '--seed',
-                           '4', '--quiet', '--no-plots', *extra],
+                           'stabilization', '--out', str(out), '--duration', '3.0', '--seed',
+                           '4', '--quiet', '--no-plots', *extra],   # the robust approach: 1.6 s
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return out, json.loads((out / 'summary.json').read_text())
