@@ -160,6 +160,10 @@ def last_counters(probe):
 
 def test_reordered_joint_names_simply_work(controller):
     probe, proc, _ = controller
+    # Let a bumpless window left by an earlier test (0.1 tau_max per step) reach the command
+    # of this state first: the two answers are then those of the same state.
+    for _ in range(20):
+        probe.send_state()
     a = probe.send_state()
     b = probe.send_state(names=NAMES[::-1], position=Q0[::-1])
     assert np.allclose(a, b, atol=1e-6)
