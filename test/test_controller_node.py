@@ -7,6 +7,7 @@ publishes no NaN, keeps the torque within the limits and counts the event in its
 
 import json
 import math
+import time
 
 import numpy as np
 import pytest
@@ -72,16 +73,22 @@ class Probe:
         m = len(self.status)
         self.answers.pop(self.stamp, None)
         # After a second without states the controller moves its inputs to a new participant
-        # (controller.INTAKE_REBUILD_PERIOD_S): publish once that one has matched.
+        # (controller.INTAKE_REBUILD_PERIOD_S): publish once that one has matched. The count
+        # can still include the old participant's reader, so a state the new one has not
+        # matched yet is lost: the same state goes again every 0.5 s until it is answered.
         self.spin_until(lambda: self.state_pub.get_subscription_count() >= 1, timeout_s)
-        self.state_pub.publish(msg)
 
         def answered():
             return self.stamp in self.answers and any(
                 s.get('t') == pytest.approx(self.stamp * 1e-9, abs=1e-12)
                 or (s['status'].startswith('fallback') and s['status'] != 'fallback:stale_state')
                 for s in self.status[m:])
-        assert self.spin_until(answered, timeout_s), 'no command and status answered'
+        end = time.monotonic() + timeout_s
+        while True:
+            self.state_pub.publish(msg)
+            if self.spin_until(answered, min(0.5, max(0.0, end - time.monotonic()))):
+                break
+            assert time.monotonic() < end, 'no command and status answered'
         return np.array(self.answers[self.stamp])
 
     def send_wrench(self, force, frame='world'):
