@@ -310,8 +310,10 @@ def test_sigstop_controller_three_times_back_in_step(tmp_path):
 
 
 # The flood slows the bridge (it shares the 2 cores with the flood, the controller and the
-# watcher): 10 s of flood are 450-600 steps here. Fewer than this means the loop stalled.
-FLOOD_MIN_STEPS = 300
+# watcher): 10 s of flood are 450-600 steps on a quiet machine and were 288 on a loaded fresh
+# CI machine. That is throughput, which a test must not hold; what it holds is that the loop
+# kept stepping: fewer than this would be about a third of the slowest rate measured.
+FLOOD_MIN_STEPS = 100
 # Steps of the flood not at lag 0 (a late answer: the bridge holds the arm) at most this
 # fraction: 5 of 321 and 101 of 754 in two runs with both cores loaded by other work (0 of 597
 # on a quiet machine), held at about twice the larger.
