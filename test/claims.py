@@ -45,9 +45,6 @@ HELD_BY = {
     ('results.md', 'within 0.3 % while going as fast'):
         'test_closed_loop.py::test_impact_aware_keeps_bounds_over_20_wall_positions_at_near_'
         'maximal_speed',
-    ('results.md', 'the admittance loop 57.00 N'):
-        'test_whole_arm.py::test_the_admittance_loop_not_the_feed_forward_holds_the_force_under_'
-        'model_error',
 }
 
 

@@ -13,7 +13,11 @@ from impact_qp.core.config import ControllerConfig, load_param_file
 from impact_qp.direct import run_direct
 from impact_qp.core.impact_model import max_normal_velocity_closed_form
 from impact_qp.paths import config_file
-from impact_qp.summary import max_static_normal_force
+from impact_qp.summary import BOUND_TOLERANCE, max_static_normal_force
+
+# The robust default on a perfect model: 1/(1.9/1.8 × 1.17) = 0.8097 of the bound, plus the
+# 0.3 % the nominal form's impacts reach above their bound.
+ROBUST_RATIO_MAX = 0.8097 * BOUND_TOLERANCE
 
 
 def scenario_config(name, **overrides):
@@ -72,9 +76,12 @@ def test_impact_aware_keeps_bounds_over_20_wall_positions_at_near_maximal_speed(
         speed_errors.append(abs(ev['normal_velocity_pre_mps'] - v_max) / v_max)
     print(f'worst whole-arm impulsive-torque ratio over 20 seeds: {worst:.4f}; first-contact '
           f'speed vs closed form: max error {max(speed_errors):.4f}')
-    assert worst <= 1.02
-    # A consistency check (the closed form uses the controller's own model and code).
-    assert max(speed_errors) <= 0.01
+    # The README's "within 0.3 % of the bound" (measured 1.0010 here; the direct loop is
+    # deterministic, so the claim itself is the tolerance).
+    assert worst <= BOUND_TOLERANCE
+    # A consistency check (the closed form uses the controller's own model and code): the
+    # docs' 0.1 % (measured 0.07 %).
+    assert max(speed_errors) <= 0.001
 
 
 def test_the_robust_default_keeps_bounds_over_20_wall_positions_at_its_own_speed():
@@ -97,8 +104,10 @@ def test_the_robust_default_keeps_bounds_over_20_wall_positions_at_its_own_speed
         speed_errors.append(abs(ev['normal_velocity_pre_mps'] - v_max) / v_max)
     print(f'robust default: worst whole-arm ratio over 20 seeds {worst:.4f}; first contact vs '
           f'its closed form: max error {max(speed_errors):.4f}')
-    assert worst <= 0.83
-    assert max(speed_errors) <= 0.01
+    # The README's 0.81 (0.8098-0.8110 in its rows; 0.8101 here): 1/1.235 = 0.8097 plus the
+    # 0.3 % of the nominal form's tracking.
+    assert worst <= ROBUST_RATIO_MAX
+    assert max(speed_errors) <= 0.001
 
 
 def test_stabilization_regulates_the_force_and_keeps_contact():
@@ -106,11 +115,12 @@ def test_stabilization_regulates_the_force_and_keeps_contact():
     run = run_direct(cfg, 3.0, world_options=dict(seed=1))
     last = run.t > run.t[-1] - 0.5
     mean, std = run.normal_force[last].mean(), run.normal_force[last].std()
-    print(f'force over the last 0.5 s: mean {mean:.3f} N, std {std:.4f} N (f* = 57 N)')
-    assert abs(mean - 57.0) <= 0.05 * 57.0
-    assert std <= 0.1 * 57.0
+    print(f'force over the last 0.5 s: mean {mean:.4f} N, std {std:.5f} N (f* = 57 N)')
+    # The README's 57.000 N, std 0.0001 N (measured the same here): 1 mN on each.
+    assert abs(mean - 57.0) <= 0.001
+    assert std <= 0.001
     assert np.all(run.normal_force[run.t > run.t[-1] - 1.0] > 1.0)
-    assert worst_ratio(run) <= 1.02
+    assert worst_ratio(run) <= BOUND_TOLERANCE
 
 
 @pytest.mark.parametrize('f_star', [30.0, 80.0])
@@ -118,7 +128,9 @@ def test_stabilization_follows_another_desired_force(f_star):
     run = run_direct(scenario_config('stabilization.yaml', desired_force=f_star), 2.5,
                      world_options=dict(seed=2))
     last = run.t > run.t[-1] - 0.5
-    assert abs(run.normal_force[last].mean() - f_star) <= 0.05 * f_star
+    mean = run.normal_force[last].mean()
+    print(f'f* = {f_star} N: {mean:.4f} N over the last 0.5 s')
+    assert abs(mean - f_star) <= 0.001
 
 
 def test_max_impulse_exceeds_what_statics_allows():
@@ -129,7 +141,7 @@ def test_max_impulse_exceeds_what_statics_allows():
                                        run.controller.normal)
     print(f'average impulsive force {ev["average_force_N"]:.1f} N vs static {f_static:.1f} N')
     assert ev['average_force_N'] > f_static
-    assert worst_ratio(run) <= 1.02
+    assert worst_ratio(run) <= BOUND_TOLERANCE
 
 
 def test_separation_gate_keeps_the_1khz_bouncing_arm_feasible():

@@ -14,6 +14,7 @@ from test_closed_loop import scenario_config
 from impact_qp.core.config import ControllerConfig
 from impact_qp.core.controller import ImpactController
 from impact_qp.direct import run_direct
+from impact_qp.summary import BOUND_TOLERANCE
 
 BOUND = 200.0      # |δτ| ≤ 200 Nm in every scenario file
 
@@ -77,7 +78,7 @@ def test_link_clearance_keeps_every_link_off_the_wall(without_clearance):
           f'{without_clearance.world_stats["other_contact_steps"]}')
     assert run.world_stats['other_contact_steps'] == 0
     assert all(ev['tip_impact'] and not ev['other_links_in_contact'] for ev in run.impacts)
-    assert worst <= 1.02
+    assert worst <= BOUND_TOLERANCE
     assert run.controller.counters['qp_failures'] == 0
 
 
@@ -94,16 +95,23 @@ def test_whole_arm_bound_holds_at_1khz(scenario):
         worst = max(worst, max(ratios(run, 'whole_arm_impulsive_torque_Nm')))
         dq_ratio = max(dq_ratio, max(run.world_stats['max_dq_ratio']))
     print(f'{scenario} at 1 kHz: whole-arm ratio {worst:.4f}, |q̇|/limit {dq_ratio:.4f}')
-    assert worst <= 1.02
+    assert worst <= BOUND_TOLERANCE
     assert dq_ratio <= 1.002
 
 
-MODEL_ERRORS = [('link masses and inertias -10 %', dict(link_mass_scale=0.9)),
-                ('link masses and inertias +10 %', dict(link_mass_scale=1.1)),
-                ('restitution 0.7 (c̄ = 0.8)', dict(restitution=0.7)),
-                ('restitution 0.9 (c̄ = 0.8)', dict(restitution=0.9)),
-                ('friction 0.5 (μ = 0.7)', dict(friction=0.5)),
-                ('friction 0.9 (μ = 0.7)', dict(friction=0.9))]
+# (label, world, the whole-arm ratio results.md states or None where it states none). The
+# nominal form breaks the bound in proportion to the error: a 10 % heavier arm 1.100, a wall
+# livelier than modelled (1 + 0.9)/(1 + 0.8) = 1.056.
+MODEL_ERRORS = [('link masses and inertias -10 %', dict(link_mass_scale=0.9), None),
+                ('link masses and inertias +10 %', dict(link_mass_scale=1.1), 1.100),
+                ('restitution 0.7 (c̄ = 0.8)', dict(restitution=0.7), None),
+                ('restitution 0.9 (c̄ = 0.8)', dict(restitution=0.9), 1.056),
+                ('friction 0.5 (μ = 0.7)', dict(friction=0.5), None),
+                ('friction 0.9 (μ = 0.7)', dict(friction=0.9), None)]
+# The stated ratios have 3 decimals: held to ±0.001.
+STATED_RATIO_TOLERANCE = 0.001
+# results.md: f* within 0.01 % under every model error.
+FORCE_UNDER_MODEL_ERROR = 1e-4
 
 
 def _held_force(run, f_star=57.0):
@@ -112,22 +120,26 @@ def _held_force(run, f_star=57.0):
     return float(run.normal_force[last].mean()), kept
 
 
-@pytest.mark.parametrize('label,world', MODEL_ERRORS, ids=[m[0] for m in MODEL_ERRORS])
-def test_force_regulation_survives_a_wrong_model(label, world):
-    """The simulator differs from the controller's model; f* = 57 N within ±2 %, contact
-    kept, over the last 0.5 s of a 3 s stabilization run."""
+@pytest.mark.parametrize('label,world,stated', MODEL_ERRORS, ids=[m[0] for m in MODEL_ERRORS])
+def test_force_regulation_survives_a_wrong_model(label, world, stated):
+    """The simulator differs from the controller's (nominal-form) model; f* = 57 N within
+    0.01 %, contact kept, over the last 0.5 s of a 3 s stabilization run; the whole-arm ratio
+    is the one results.md states."""
     run = run_direct(scenario_config('stabilization.yaml'), 3.0,
                      world_options=dict(world, seed=1))
     mean, kept = _held_force(run)
-    print(f'{label}: {mean:.3f} N, contact kept {kept}, whole-arm ratio '
-          f'{max(ratios(run, "whole_arm_impulsive_torque_Nm")):.4f}')
-    assert abs(mean - 57.0) <= 0.02 * 57.0 and kept
+    ratio = max(ratios(run, 'whole_arm_impulsive_torque_Nm'))
+    print(f'{label}: {mean:.4f} N, contact kept {kept}, whole-arm ratio {ratio:.4f}')
+    assert abs(mean - 57.0) <= FORCE_UNDER_MODEL_ERROR * 57.0 and kept
     assert run.controller.counters['qp_failures'] == 0
+    if stated is not None:
+        assert abs(ratio - stated) <= STATED_RATIO_TOLERANCE
 
 
 def test_the_admittance_loop_not_the_feed_forward_holds_the_force_under_model_error():
     """With masses 10 % off, the feed-forward −Jᵀ K λ of (21) alone (no admittance task)
-    misses f* (the controller's gravity compensation is off); the admittance loop closes it."""
+    does not hold f*: the controller's gravity compensation is off, the arm leaves the wall
+    after its impact and stays off (0 N); the admittance loop holds f*."""
     world = dict(link_mass_scale=0.9, seed=1)
     ff_only = run_direct(scenario_config('stabilization.yaml', contact_tasks=[
         'orientation', 'plane', 'force', 'posture']), 3.0, world_options=world)
@@ -135,8 +147,9 @@ def test_the_admittance_loop_not_the_feed_forward_holds_the_force_under_model_er
     (f_ff, _), (f_loop, _) = _held_force(ff_only), _held_force(closed)
     print(f'masses -10 %: feed-forward alone {f_ff:.3f} N, with the admittance loop '
           f'{f_loop:.3f} N (f* = 57 N)')
-    assert abs(f_ff - 57.0) > 0.04 * 57.0
-    assert abs(f_loop - 57.0) <= 0.02 * 57.0
+    # results.md: contact lost with the feed-forward alone (0 N), 57.00 N with the loop.
+    assert f_ff < 1.0
+    assert abs(f_loop - 57.0) <= FORCE_UNDER_MODEL_ERROR * 57.0
 
 
 def test_the_papers_literal_forms_and_what_they_give():
@@ -150,7 +163,7 @@ def test_the_papers_literal_forms_and_what_they_give():
     print(f'first contact: literal (16)-(17) {v_lit:.4f} m/s, coupled {v_cpl:.4f} m/s; '
           f'whole-arm ratio {max(ratios(literal, "whole_arm_impulsive_torque_Nm")):.4f}')
     assert abs(v_lit - v_cpl) <= 1e-3
-    assert max(ratios(literal, 'whole_arm_impulsive_torque_Nm')) <= 1.02
+    assert max(ratios(literal, 'whole_arm_impulsive_torque_Nm')) <= BOUND_TOLERANCE
     still = run_direct(scenario_config('max_impulse.yaml', impulse_v_floor=0.0), 1.2,
                        world_options=dict(seed=0))
     assert not still.impacts
