@@ -11,7 +11,11 @@ import pytest
 from impact_qp.core.config import ControllerConfig, load_param_file
 from impact_qp.direct import run_direct
 from impact_qp.experiment import CONTROLLER, SCENARIOS, config_file
+from impact_qp.summary import BOUND_TOLERANCE
 
+# The force over the last 0.5 s against f*: robots.md's 0.2 %, about twice the largest error
+# measured (0.087 %: the Panda, wall at 0.188 m, still settling at 4 s; the UR5 within 0.1 mN).
+FORCE_ERROR = 0.002
 DURATION_S = 4.0     # the robust default touches the ur10 at 0.188 m after 1.6 s
 
 
@@ -35,8 +39,11 @@ def test_each_arm_strikes_within_its_bounds_and_holds_the_force(robot, wall_dist
         first['whole_arm_impulsive_torque_Nm'])]
     worst = max(float(np.max(np.abs(ev['whole_arm_impulsive_torque_Nm']) / bound))
                 for ev in run.impacts)
-    assert worst <= 1.02, f'{robot}: whole-arm impulsive torque {worst:.4f} x the bound'
-    assert sum(s != 'ok' for s in run.status) == 0
     last = run.normal_force[run.t >= run.t[-1] - 0.5]
-    assert abs(last.mean() - cfg.desired_force) <= 0.02 * cfg.desired_force, last.mean()
+    print(f'{robot}, wall {wall_distance} m: whole arm {worst:.4f} x the bound, '
+          f'{last.mean():.4f} N (std {last.std():.5f} N)')
+    assert worst <= BOUND_TOLERANCE, f'{robot}: whole-arm impulsive torque {worst:.4f}'
+    assert sum(s != 'ok' for s in run.status) == 0
+    assert abs(last.mean() - cfg.desired_force) <= FORCE_ERROR * cfg.desired_force, \
+        last.mean()
     assert last.min() > 0.5 * cfg.desired_force       # contact kept

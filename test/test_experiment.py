@@ -18,7 +18,7 @@ import pytest
 
 from impact_qp.plot import plot_bag
 from impact_qp.report import format_summary
-from impact_qp.summary import OUTCOME_EXIT_CODES, read_bag_topics
+from impact_qp.summary import BOUND_TOLERANCE, OUTCOME_EXIT_CODES, read_bag_topics
 
 TOPIC_OF_BRIDGE_COUNT = {'/clock': '/clock', '/joint_states': '/joint_states',
                          '/force_torque_sensor_broadcaster/wrench': 'wrench',
@@ -162,7 +162,9 @@ def test_generic_qp_breaks_the_impulsive_torque_bounds(generic):
     assert s['max_impulsive_torque_ratio'] > 2.0
     assert s['qp_failures'] >= 1 and s['outcome'] == 'qp_failure'
     assert s['failures'] == ['qp_failure', 'bound_exceeded']
-    assert s['jump_prediction_error_median'] is not None
+    # results.md: 0.20 for the generic QP (its impacts with slip and other links on the wall).
+    print(f'generic: jump prediction median {s["jump_prediction_error_median"]:.4f}')
+    assert 0.15 <= s['jump_prediction_error_median'] <= 0.25
     assert_bag_agrees_with_summary(out, s)
     assert_nothing_lost(out)
 
@@ -184,7 +186,15 @@ def test_impact_aware_qp_keeps_them_at_the_fastest_safe_speed(aware):
     assert abs(v - v_sim) / v_sim <= 0.003
     assert s['max_joint_velocity_ratio'] <= 1.002
     assert s['joint_position_limit_violations'] == 0
-    assert s['jump_prediction_error_median'] <= 0.15
+    # results.md: (22) predicts the first impact's jump to 0.01-0.15 % (0.146 % at this seed),
+    # the median over the impacts above Bullet's restitution threshold is at most 0.15 %, over
+    # all 0.9-2.8 % (one impact here).
+    print(f'jump prediction: first {s["first_impact_jump_prediction_error"]:.5f}, median '
+          f'above threshold {s["jump_prediction_error_median_above_threshold"]:.5f}, all '
+          f'{s["jump_prediction_error_median"]:.4f}')
+    assert s['first_impact_jump_prediction_error'] <= 0.0015
+    assert s['jump_prediction_error_median_above_threshold'] <= 0.0015
+    assert s['jump_prediction_error_median'] <= 0.028
     assert_nothing_lost(out)
 
 
@@ -195,10 +205,13 @@ def test_stabilization_regulates_the_contact_force(stabilization):
     assert abs(s['post_impact_force_mean_N'] - f_star) <= 0.01
     assert s['post_impact_force_std_N'] <= 0.01
     assert s['contact_maintained'] is True
-    # The robust default keeps 0.81 of the bound on a perfect model (1 / (1.9/1.8 x 1.17)).
-    assert s['max_impulsive_torque_ratio'] <= 0.83
-    assert assert_bag_agrees_with_summary(out, s) <= 0.83
-    assert s['jump_prediction_error_median'] <= 0.15
+    # The robust default keeps 0.81 of the bound on a perfect model (1 / (1.9/1.8 x 1.17) =
+    # 0.8097, and the 0.3 % of BOUND_TOLERANCE; the README's row: 0.8098, 0.8093 from the bag).
+    assert s['max_impulsive_torque_ratio'] <= 0.8097 * BOUND_TOLERANCE
+    assert assert_bag_agrees_with_summary(out, s) <= 0.8097 * BOUND_TOLERANCE
+    print(f'robust default: jump prediction first {s["first_impact_jump_prediction_error"]:.5f}'
+          f', all {s["jump_prediction_error_median"]:.4f}')
+    assert s['first_impact_jump_prediction_error'] <= 0.0015     # measured 0.011 %
     assert s['qp_failures'] == 0
     # The robust default: first contact at the closed form of its own c_max and bound
     # (measured 0.15106 against 0.15104 m/s, 0.013 %; 0.3 % allowed).
@@ -275,8 +288,11 @@ def test_max_impulse_beats_statics(tmp_path_factory):
     out, s = experiment(tmp_path_factory, 'max-impulse', 'impact-aware', 2.0, 0, '--no-plots')
     assert s['average_impulsive_force_N'] > s['max_static_normal_force_N']
     assert s['impulsive_to_static_force_ratio'] > 1.0
-    assert s['max_impulsive_torque_ratio'] <= 1.02
-    assert assert_bag_agrees_with_summary(out, s) <= 1.02
+    # The README's max-impulse row: 0.8098 (robust default, 424 N vs 296 N).
+    print(f'max-impulse: ratio {s["max_impulsive_torque_ratio"]:.4f}, '
+          f'{s["average_impulsive_force_N"]:.1f} N vs {s["max_static_normal_force_N"]:.1f} N')
+    assert s['max_impulsive_torque_ratio'] <= BOUND_TOLERANCE
+    assert assert_bag_agrees_with_summary(out, s) <= BOUND_TOLERANCE
 
 
 def test_a_dead_node_fails_the_experiment_with_a_message(tmp_path):
@@ -353,9 +369,14 @@ def test_desired_force_set_live_moves_the_regulated_force(tmp_path):
     f = np.array([-m.wrench.force.x for _, m in wrench['/force_torque_sensor_broadcaster/wrench']])
     assert t[-1] - t_set > 1.5, 'the change came too late in the run to settle'
     last = t > t[-1] - 0.5
-    assert abs(f[last].mean() - 80.0) <= 0.05 * 80.0
     before = (t > t_set - 0.5) & (t < t_set)
-    assert abs(f[before].mean() - 57.0) <= 0.05 * 57.0
+    print(f'live f*: {f[before].mean():.4f} N before the set, {f[last].mean():.4f} N '
+          f'(std {f[last].std():.4f} N) over the last 0.5 s')
+    # The new f* held to the README's 0.01 N once settled (1.5 s after the set at least;
+    # measured 80.0000 N). The window before the set starts 0.5 s after the contact, still
+    # settling (measured 57.0045 N): 0.05 N.
+    assert abs(f[last].mean() - 80.0) <= 0.01
+    assert abs(f[before].mean() - 57.0) <= 0.05
 
 
 def test_nothing_lost_at_1khz_control(tmp_path_factory):
@@ -363,7 +384,9 @@ def test_nothing_lost_at_1khz_control(tmp_path_factory):
                         '--control-rate', '1000', '--no-plots')
     data = assert_nothing_lost(out)
     assert len(data['/joint_states']) >= 1500
-    assert s['max_impulsive_torque_ratio'] <= 1.02 and s['qp_failures'] == 0
+    print(f'1 kHz: ratio {s["max_impulsive_torque_ratio"]:.4f}, '
+          f'{s["post_impact_force_mean_N"]:.4f} N')
+    assert s['max_impulsive_torque_ratio'] <= BOUND_TOLERANCE and s['qp_failures'] == 0
     assert s['other_link_contact_steps'] == 0
 
 
@@ -375,6 +398,7 @@ def test_acceleration_interface_regulates_force_and_keeps_the_bounds(tmp_path_fa
     f_star = s['desired_force_N']
     print(f'acceleration interface: {s["post_impact_force_mean_N"]:.3f} N, whole-arm ratio '
           f'{s["max_impulsive_torque_ratio"]:.4f}')
-    assert abs(s['post_impact_force_mean_N'] - f_star) <= 0.05 * f_star
+    # results.md: 57.000 N, std 0.0000 N; 0.01 N as for the first command.
+    assert abs(s['post_impact_force_mean_N'] - f_star) <= 0.01
     assert s['contact_maintained'] is True
-    assert s['max_impulsive_torque_ratio'] <= 1.02 and s['qp_failures'] == 0
+    assert s['max_impulsive_torque_ratio'] <= BOUND_TOLERANCE and s['qp_failures'] == 0

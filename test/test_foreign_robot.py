@@ -22,6 +22,7 @@ from impact_qp.core.controller import ImpactController
 from impact_qp.core.errors import ConfigurationError
 from impact_qp.core.robot_model import RobotModel
 from impact_qp.core.robots import mount_warning, resolve_robot
+from impact_qp.summary import BOUND_TOLERANCE
 from sim_bridge.world import SimWorld, WorldConfig
 
 DESCRIPTION = dict(contact_frame=F.TOOL_FRAME, contact_offset=F.CONTACT_OFFSET,
@@ -133,13 +134,17 @@ def test_the_foreign_arm_hits_the_wall_and_holds_the_force(urdf, tmp_path):
     assert summary['impacts'][0]['tip_impact']
     assert summary['other_link_impacts'] == 0
     assert summary['qp_failures'] == 0
-    assert summary['max_impulsive_torque_ratio'] <= 1.02
-    assert abs(summary['post_impact_force_mean_N'] - 57.0) <= 0.02 * 57.0
+    print(f'foreign arm: ratio {summary["max_impulsive_torque_ratio"]:.4f}, '
+          f'{summary["post_impact_force_mean_N"]:.4f} N, first contact '
+          f'{summary["first_contact_velocity_mps"]:.4f} m/s (closed form '
+          f'{summary["closed_form_max_normal_velocity_controller_mps"]:.4f})')
+    assert summary['max_impulsive_torque_ratio'] <= BOUND_TOLERANCE
+    assert abs(summary['post_impact_force_mean_N'] - 57.0) <= 0.01
     # The first contact is the closed form of (19)-(20) from the controller's model, with the
     # robust default's c_max and bound.
     v = summary['first_contact_velocity_mps']
     v_max = summary['closed_form_max_normal_velocity_controller_mps']
-    assert abs(v - v_max) <= 0.02 * v_max
+    assert abs(v - v_max) <= 0.001 * v_max     # the docs' 0.1 %
     for log in ('sim_bridge.log', 'controller.log'):
         text = (out / 'logs' / log).read_text()
         assert 'is rotated in the world' not in text
