@@ -318,6 +318,7 @@ class _Monitor:
         rclpy.init(args=[])
         self.node = Node('impact_qp_experiment_monitor')
         self.sim_time = 0.0
+        self.bridge_mode = ''
         self.impacts = 0
         self.impact_messages = 0
         # Progress from the bridge's 10 Hz status rather than /clock: one more reader of a
@@ -332,6 +333,7 @@ class _Monitor:
         try:
             status = json.loads(msg.data)
             self.sim_time = float(status['time_s'])
+            self.bridge_mode = str(status.get('mode', ''))
             # every impact the bridge recorded (any link), whether or not its message came yet
             self.impacts = max(self.impacts, int(status.get('impact_count', 0)))
         except (ValueError, KeyError, TypeError, AttributeError):
@@ -426,16 +428,21 @@ def run_experiment(scenario: str, mode: str, out: str, *, record: bool = True,
         procs.start('controller', [py, '-m', 'impact_qp.nodes.controller'] +
                     _ros_args(params_yaml, {}))
         progress = Progress(f'{scenario}/{mode}', duration, quiet)
+        codes: Dict[str, Optional[int]] = {}      # exit codes of the nodes stopped so far
         while True:
             monitor.spin(0.05)
             bridge = procs.procs['sim_bridge']
+            if monitor.bridge_mode == 'stopped' and 'controller' not in codes:
+                # The bridge published its last state: the controller stops now, before its
+                # stale-state watchdog (1 s without a state) would command the fallback.
+                codes['controller'] = procs.stop('controller')
             if bridge.poll() is not None:
                 if bridge.returncode != 0:
                     raise ExperimentError(
                         f'sim_bridge exited with code {bridge.returncode} before the end:\n' +
                         procs.tail('sim_bridge'))
                 break
-            _check_alive(procs, [n for n in procs.procs if n != 'sim_bridge'])
+            _check_alive(procs, [n for n in procs.procs if n != 'sim_bridge' and n not in codes])
             elapsed = time.monotonic() - t_wall0
             if elapsed > timeout_s:
                 raise ExperimentError(
@@ -446,7 +453,7 @@ def run_experiment(scenario: str, mode: str, out: str, *, record: bool = True,
         monitor.spin(0.2)        # the bridge's last status and impact messages
         progress.close(duration, monitor.impacts)
         for name in ('controller', 'recorder'):
-            code = procs.stop(name)
+            code = codes[name] if name in codes else procs.stop(name)
             if code not in (None, 0, -signal.SIGINT):
                 raise ExperimentError(f'{name} exited with code {code} at shutdown:\n' +
                                       procs.tail(name))

@@ -18,6 +18,7 @@ from typing import Any, Callable, Deque, Dict, Mapping, Optional, Protocol, Sequ
 import numpy as np
 
 REPUBLISH_PERIOD_S = 0.05
+START_REPUBLISH_PERIOD_S = 1.0     # before the first command (see wait_first_command)
 SETTLE_S = 0.03
 # While waiting for commands on the fast path, services and parameters are served this often.
 SERVICE_POLL_PERIOD_S = 0.02
@@ -278,6 +279,7 @@ class LoopHost(Protocol):
     def control_step(self, safe: bool) -> None: ...
     def commanded(self) -> bool: ...        # a command has been accepted
     def subscribers_ready(self) -> bool: ...
+    def state_readers(self) -> int: ...     # subscriptions matched on /joint_states
     def get_logger(self): ...
 
 
@@ -341,22 +343,35 @@ class LockstepLoop:
                 continue
             waiter.wait(min(remaining, SERVICE_POLL_PERIOD_S))
 
-    def hold(self, stop: Callable[[], bool], timeout_s: float) -> bool:
-        """Republish every ~50 ms without stepping until ``stop()`` or the timeout (0 = none).
+    def hold(self, stop: Callable[[], bool], timeout_s: float,
+             period_s: float = REPUBLISH_PERIOD_S, on_new_reader: bool = False) -> bool:
+        """Republish every ``period_s`` without stepping until ``stop()`` or the timeout (0 =
+        none). With ``on_new_reader`` (the start), nothing goes out before the subscribers are
+        ready, then the state goes out once they are and again as soon as one more reader has
+        matched /joint_states.
 
         Returns True if ``stop()`` became true.
         """
         host = self.host
         start = time.monotonic()
         while host.running():
-            host.publish_state()
-            self.ledger.counters['republished'] += 1
+            ready = not on_new_reader or host.subscribers_ready()
+            if ready:
+                host.publish_state()
+                self.ledger.counters['republished'] += 1
             host.maybe_publish_status()
-            deadline = time.monotonic() + REPUBLISH_PERIOD_S
+            deadline = time.monotonic() + period_s
             if timeout_s > 0:
                 deadline = min(deadline, start + timeout_s)
-            if self.spin_until(deadline, stop):
-                return True
+            known = host.state_readers() if on_new_reader else -1
+
+            def stop_or_news():
+                return stop() or (on_new_reader and (
+                    host.state_readers() > known or (not ready and host.subscribers_ready())))
+            if self.spin_until(deadline, stop_or_news):
+                if stop():
+                    return True
+                continue            # ready, or a reader matched since: the state, for it
             if timeout_s > 0 and time.monotonic() - start >= timeout_s:
                 return False
         return False
@@ -399,7 +414,12 @@ class LockstepLoop:
         host, matcher = self.host, self.matcher
         host.mode = 'waiting_first_command'
         timeout = host.params['startup_timeout_s']
-        got = self.hold(lambda: matcher.answered and host.subscribers_ready(), timeout)
+        # The start state goes out once the subscribers are ready (with a handshake: the
+        # awaited reader and a controller's subscription matched), again when one more reader
+        # matches, and every START_REPUBLISH_PERIOD_S as the net for a lost copy: one copy at
+        # t = 0 in a run's bag rather than one per 50 ms of discovery.
+        got = self.hold(lambda: matcher.answered and host.subscribers_ready(), timeout,
+                        period_s=START_REPUBLISH_PERIOD_S, on_new_reader=True)
         if not got and host.running():
             host.get_logger().warning(
                 f'no command within startup_timeout_s={timeout:g} s: starting with the safe '

@@ -205,7 +205,13 @@ class SimBridgeNode(Node):
         return self.drive.command is not None
 
     def subscribers_ready(self) -> bool:
-        return self.outputs.subscribers_ready()
+        """The outputs' handshake done, the viewer's status inputs matched and, with a
+        handshake, a controller (a /joint_states reader besides the awaited node) in view."""
+        return (self.outputs.subscribers_ready() and self.viewer.inputs_matched() and
+                self.outputs.controller_in_view())
+
+    def state_readers(self) -> int:
+        return self.outputs.pub_joints.get_subscription_count()
 
     def publish_state(self) -> None:
         """The wrench, /joint_states, then /clock (all stamped with the sim time)."""

@@ -98,6 +98,14 @@ class BridgeOutputs:
                                           self.pub_impacts, self.pub_status),
                              self._need, self._subscriber)
 
+    def controller_in_view(self) -> bool:
+        """Without a handshake True; with one, a node other than ``wait_for_subscriber``
+        subscribes to /joint_states (the controller the first state is for)."""
+        if self._need <= 0 and not self._subscriber:
+            return True
+        infos = self._node.get_subscriptions_info_by_topic(self.pub_joints.topic_name)
+        return any(i.node_name != self._subscriber for i in infos)
+
     def _count(self, topic: str) -> None:
         """Messages published per topic once the subscribers were ready (for loss checks)."""
         if self._ready_seen or self.subscribers_ready():

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import posixpath
+import time
 from typing import Any, Dict, Mapping, Optional
 
 from rclpy.node import Node
@@ -43,6 +44,8 @@ from sim_bridge.scene import SceneReader
 ROBOT_DESCRIPTION_TOPIC = '/robot_description'
 MARKERS_DEPTH = 100
 STATUS_MAX_AGE_S = 0.1
+# Before the first step, wait at most this long for the controller's status publishers.
+STATUS_MATCH_WAIT_S = 3.0
 
 
 class ViewerOutputs:
@@ -67,6 +70,7 @@ class ViewerOutputs:
         self._step_raw: Optional[bytes] = None
         self._sub = None
         self._step_sub = None
+        self._first_match_ask = 0.0
         rate = float(params['marker_rate_hz'])
         if rate <= 0.0:
             return
@@ -125,6 +129,18 @@ class ViewerOutputs:
             if step is not None and step['t'] >= float(status.get('t', -1e300)):
                 status.update(step)
         return status
+
+    def inputs_matched(self) -> bool:
+        """With a handshake, the controller's status topics have their publisher, so that the
+        markers carry the predicted impulse from the first step on; True without a handshake,
+        without markers, or once STATUS_MATCH_WAIT_S have passed since the first call."""
+        if not self._handshake or self._sub is None or self.pub_markers is None:
+            return True
+        if self._sub.get_publisher_count() > 0 and self._step_sub.get_publisher_count() > 0:
+            return True
+        now = time.monotonic()
+        self._first_match_ask = self._first_match_ask or now
+        return now - self._first_match_ask > STATUS_MATCH_WAIT_S
 
     def _ready(self) -> bool:
         """Markers go out once every subscription in view is matched (with a handshake)."""

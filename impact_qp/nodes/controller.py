@@ -199,6 +199,7 @@ class ControllerNode(Node):
         self._answered_cmd = None                 # (tau, ddq) in model order
         self._forward_wall = -math.inf            # last state not older than the answered one
         self._wrench_seen = False
+        self._held_state: Optional[JointState] = None   # the state not answered yet (waiting)
         # Bumpless: pending after a start, a reset or a new time base (the core narrows its
         # torque bounds around the measured effort from the next step); the last command
         # published (finite, unlike the core's last step output may be).
@@ -387,6 +388,14 @@ class ControllerNode(Node):
                 now = time.monotonic()
             last = now
             got = self.intake.wait(service_period_s)
+            if not got and self._held_state is not None:
+                # A state that came before the outputs were matched or the first wrench came:
+                # answered as soon as they are, without waiting for the simulator's next copy.
+                held, self._held_state = self._held_state, None
+                wrench = take_latest(self.wrench_sub)
+                if wrench is not None:
+                    self.on_wrench(wrench)
+                self._answer(held)
             now = time.monotonic()
             if not got or now - last_poll >= service_period_s:
                 last_poll = now
@@ -457,6 +466,7 @@ class ControllerNode(Node):
                               (f' including {wait_for}' if wait_for else '') +
                               ' on every output topic before answering (min_subscribers, '
                               'wait_for_subscriber)')
+            self._held_state = msg    # answered once they are (the simulator sends it once)
             return
         self._outputs_ready = True           # matched once: never waits again
         if not self._wrench_seen:
@@ -465,7 +475,9 @@ class ControllerNode(Node):
             self.last_state_wall = now
             self.warn_limited('wrench_wait', f'waiting for the first wrench on {WRENCH_TOPIC} '
                               'before the first step')
+            self._held_state = msg
             return
+        self._held_state = None
         self.last_state_stamp = t
         self.last_state_wall = now
         if self.stale:
