@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: BSD-3-Clause
-"""Every arm, every scenario, on the first try: ``check-robot``, then ``experiment`` with its values.
+"""Every arm, every scenario, first try: `check-robot`, then `experiment` with its values.
 
 For ur3, ur5, ur10, panda (the registry) and a foreign URDF built like another lab's (y-up root,
 relative meshes, ``effort="0"``, a tool facing +x: ``test/foreign_urdf.py``), this runs
