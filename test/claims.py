@@ -22,6 +22,8 @@ import re
 import sys
 from pathlib import Path
 
+import yaml
+
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = [ROOT / 'README.md'] + sorted((ROOT / 'docs').glob('*.md'))
 GENERATED = {'parameters.md'}
@@ -29,7 +31,10 @@ GENERATED = {'parameters.md'}
 # A number worth a claim: a decimal, a percentage, a multiple, or a number with a unit.
 NUMBER = re.compile(r'(?<![\w.])\d+(?:\.\d+)?(?:e-?\d+)?(?:\s?(?:%|×|x\b|N\b|Nm\b|m/s\b|µs\b|'
                     r'ms\b|s\b|Hz\b|kHz\b))|(?<![\w.])\d+\.\d+(?![\w.])')
-COMMIT = re.compile(r'\b(?=[0-9a-f]*[a-f])(?=[0-9a-f]*[0-9])[0-9a-f]{7,40}\b')
+COMMIT = re.compile(r'\b(?=[0-9a-f]*[a-f])(?=[0-9a-f]*[0-9])[0-9a-f]{7,40}\b'
+                    r'|(?<=commit )[0-9a-f]{7,40}\b')
+# A version, not a figure: Python 3.12, Ubuntu 24.04.
+VERSION = re.compile(r'\b(?:Python|Ubuntu|Jazzy|ROS 2|numpy|version)\s+\d+(?:\.\d+)+')
 TEST_FILE = re.compile(r'\b(test_[a-z0-9_]+)\.py\b')
 INLINE_CODE = re.compile(r'`[^`]*`')
 COMMAND_WORDS = ('impact_qp', 'scripts/run.sh', 'bench/', 'python', 'ros2 ', 'pytest')
@@ -42,25 +47,152 @@ HELD_BY = {
     ('README.md', '0.81 of the'):
         'test_closed_loop.py::test_the_robust_default_keeps_bounds_over_20_wall_positions_at_'
         'its_own_speed',
+    ('experiment.md', 'within 1.003 × the bound'):
+        'test_robust.py::test_the_outcome_thresholds_are_the_documented_ones',
+    ('experiment.md', 'more than 1.003 × the impulsive-torque bound'):
+        'test_robust.py::test_the_outcome_thresholds_are_the_documented_ones',
+    ('experiment.md', 'the mean force of the last 0.5 s is more than 5 % off f*'):
+        'test_robust.py::test_the_outcome_thresholds_are_the_documented_ones',
+    ('experiment.md', '`post_impact_force_std_N` (last 0.5 s)'):
+        'test_robust.py::test_the_outcome_thresholds_are_the_documented_ones',
+    ('study.md', 'within 1.003 × the 200 Nm bound'):
+        'test_robust.py::test_the_outcome_thresholds_are_the_documented_ones',
+    ('study.md', '368 samples without failure are the fewest'):
+        'test_robust.py::test_a_certificate_needs_its_samples_without_failure',
+    ('study.md', 'keeps every impact within 0.3 % of its'):
+        'test_closed_loop.py::test_impact_aware_keeps_bounds_over_20_wall_positions_at_near_'
+        'maximal_speed',
+    ('study.md', 'P(ratio ≤ 1.05) with 95 % Clopper-Pearson'):
+        'test_study.py::test_statistics_of_rows',
+    ('study.md', 'P(|f − f*| ≤ 5 %) uses the mean force over the last 0.5 s'):
+        'test_robust.py::test_the_outcome_thresholds_are_the_documented_ones',
     ('results.md', 'within 0.3 % while going as fast'):
         'test_closed_loop.py::test_impact_aware_keeps_bounds_over_20_wall_positions_at_near_'
         'maximal_speed',
 }
 
 
+def _values(text):
+    """The numeric values written in a text."""
+    return {float(v) for v in re.findall(r'\d+(?:\.\d+)?(?:e-?\d+)?', text)}
+
+
+def declared(cells_of):
+    """Parameter name -> the values of some cells of its rows in docs/parameters.md."""
+    out = {}
+    for line in (ROOT / 'docs' / 'parameters.md').read_text().splitlines():
+        cells = [c.strip() for c in line.replace('\\|', ' ').strip().strip('|').split('|')]
+        if len(cells) >= 5 and re.fullmatch(r'`\w+`', cells[0]):
+            name = cells[0].strip('`')
+            out[name] = out.get(name, set()) | _values(' '.join(cells_of(cells)))
+    return out
+
+
+def configured():
+    """Parameter name -> the values config/*.yaml gives it."""
+    out = {}
+
+    def walk(node):
+        for key, value in (node.items() if isinstance(node, dict) else ()):
+            values = value if isinstance(value, list) else [value]
+            numeric = {float(v) for v in values
+                       if isinstance(v, (int, float)) and not isinstance(v, bool)}
+            out[key] = out.get(key, set()) | numeric
+            walk(value)
+
+    for path in sorted((ROOT / 'config').glob('*.yaml')):
+        walk(yaml.safe_load(path.read_text()))
+    return out
+
+
+DECLARED = declared(lambda cells: cells[3:5])     # default and range
+DEFAULTS = declared(lambda cells: cells[3:4])
+CONFIGURED = configured()
+# The set-up of a run written with the paper's symbols: the symbol (or the phrase) names the
+# parameters it stands for, and the value counts as a setting, not a claim, only if it is one
+# of those parameters' defaults (docs/parameters.md) or a value config/*.yaml gives them.
+SETTINGS = [
+    (r'(?<![\w̄])c\s*=\s*', ('restitution', 'restitution_max')),
+    (r'c̄\s*=?\s*', ('restitution_max',)),
+    (r'c_max\s*=\s*', ('uncertainty_restitution_max',)),
+    (r'μ\s*=\s*', ('friction', 'friction_mu')),
+    (r'δt\s*=\s*', ('impact_duration_s', 'impact_duration')),
+    (r'Δt\s*=\s*', ('impact_duration_s',)),
+    (r'f\*\s*=\s*', ('desired_force',)),
+    (r'\|δτ\|\s*≤\s*', ('impulsive_torque_max',)),
+]
+SETTING_PHRASES = [    # a value followed by what it sets: '200 Hz control', '1 kHz physics'
+    (r'(?=\s?k?Hz control)', ('control_rate_hz',)),
+    (r'(?=\s?k?Hz physics)', ('physics_rate_hz',)),
+]
+SCALE = {'ms': 1e-3, 'kHz': 1e3}
+
+
+def _is_setting(value, unit, params):
+    value = float(value) * SCALE.get(unit or '', 1.0)
+    return any(abs(value - v) <= 1e-9 * max(1.0, abs(v))
+               for p in params for v in DEFAULTS.get(p, set()) | CONFIGURED.get(p, set()))
+
+
+def _drop_settings(prose):
+    """The prose without the settings of SETTINGS and SETTING_PHRASES."""
+    def drop(params, keep_prefix):
+        def repl(match):
+            if not _is_setting(match.group('v'), match.group('u'), params):
+                return match.group(0)
+            return match.group('pre') + ' ' if keep_prefix else ' '
+        return repl
+    for symbol, params in SETTINGS:
+        prose = re.sub(f'(?P<pre>{symbol})(?P<v>\\d+(?:\\.\\d+)?)\\s?(?P<u>ms|Nm|N|s)?\\b',
+                       drop(params, True), prose)
+    for after, params in SETTING_PHRASES:
+        prose = re.sub(f'(?P<pre>)(?<![\\w.])(?P<v>\\d+(?:\\.\\d+)?)\\s?(?P<u>kHz|Hz){after}',
+                       drop(params, False), prose)
+    return prose
+
+
+# A parameter's default written after its name: `name` (0.05 m/s), `name` (default 0.08 m/s).
+DEFAULT_AFTER_NAME = re.compile(r'`(\w+)`\s*\((?:default\s+)?\**(\d+(?:\.\d+)?)')
+
+
+def _default_after_name(match):
+    name, value = match.group(1), float(match.group(2))
+    return ' ' if value in DEFAULTS.get(name, ()) else match.group(0)
+
+
+def not_declarations(block, found):
+    """The numbers of a block that are not a parameter's declared default or range.
+
+    A table row whose first cell is a parameter's name (`name`) repeats its declaration:
+    numbers equal to that parameter's default or range in docs/parameters.md (generated and
+    checked by test/test_docs.py) are left out; other numbers of the row still count.
+    """
+    first = re.match(r'\|\s*`(\w+)`\s*\|', block)
+    if not first or first.group(1) not in DECLARED:
+        return found
+    values = DECLARED[first.group(1)]
+    return [n for n in found if float(re.match(r'[\d.]+(?:e-?\d+)?', n).group(0)) not in values]
+
+
 def blocks(text):
-    """(heading, block text) of a markdown text, code blocks left out."""
-    heading, current, fenced = '', [], False
+    """(heading, block text) of a markdown text; a code block is one block starting with ```."""
+    heading, current, fenced, code = '', [], False, []
     for line in text.splitlines():
         if line.startswith('```'):
             fenced = not fenced
             if current:
                 yield heading, '\n'.join(current)
                 current = []
+            if not fenced:
+                yield heading, '```\n' + '\n'.join(code)
+            code = []
             continue
         if fenced:
+            code.append(line)
             continue
-        starts_item = line.startswith('|') or re.match(r'\s*(?:[-*]|\d+\.)\s', line)
+        # A table row starts and ends with a bar (a wrapped line may start with |δτ|).
+        row = line.startswith('|') and line.rstrip().endswith('|')
+        starts_item = row or re.match(r'\s*(?:[-*]|\d+\.)\s', line)
         if line.startswith('#'):
             if current:
                 yield heading, '\n'.join(current)
@@ -77,23 +209,38 @@ def blocks(text):
 
 def numbers(block):
     """The claim-like numbers of a block, inline code, links and image paths removed."""
-    prose = INLINE_CODE.sub(' ', block)
+    prose = DEFAULT_AFTER_NAME.sub(_default_after_name, block)
+    prose = INLINE_CODE.sub(' ', prose)
+    prose = _drop_settings(prose)
     prose = re.sub(r'\]\([^)]*\)', ']', prose)
     prose = COMMIT.sub(' ', prose)
+    prose = VERSION.sub(' ', prose)
     prose = re.sub(r'(?i)\b(?:eq(?:uation)?s?\.?|fig(?:ure)?s?\.?|section|issue|#)\s*[\d/, -]+',
                    ' ', prose)
     prose = re.sub(r'\(\d+\)(?:-\(\d+\))?', ' ', prose)     # equation numbers (19)-(20)
     return [m.group(0) for m in NUMBER.finditer(prose)]
 
 
-def names_a_run(block):
-    """True if the block names a commit and a command."""
-    code = ' '.join(INLINE_CODE.findall(block))
-    return bool(COMMIT.search(block)) and any(w in code or w in block for w in COMMAND_WORDS)
+def names_a_run(block, shown=''):
+    """True if the block names a commit and a command: an inline code span that starts with
+    one of COMMAND_WORDS (`impact_qp experiment ...`, not the module path `impact_qp.core`), or
+    for a paragraph, a line of the code block shown last before it in its section (``shown``:
+    "The runs were made at commit abc1234" under the command they ran)."""
+    commands = [c.strip('`').strip() for c in INLINE_CODE.findall(block)]
+    commands += [line.strip() for line in shown.splitlines()]
+    commands = [re.sub(r'^\S*\.venv/bin/', '', c) for c in commands]
+    return bool(COMMIT.search(block)) and any(
+        c.startswith(w) and (w.endswith((' ', '/')) or c[len(w):len(w) + 1] in ('', ' '))
+        for c in commands for w in COMMAND_WORDS)
+
+
+def is_paragraph(block):
+    """True for prose, not a list item or a table row."""
+    return not re.match(r'\s*(?:[-*]\s|\||\d+\.\s)', block)
 
 
 def cited_tests(block):
-    return sorted(set(TEST_FILE.findall(block)))
+    return sorted({f'{name}.py' for name in TEST_FILE.findall(block)})
 
 
 def classify():
@@ -102,12 +249,23 @@ def classify():
     for path in DOCS:
         name = path.name
         items = list(blocks(path.read_text()))
-        sections = {}
+        intro, last_paragraph, shown = {}, {}, {}
         for heading, block in items:
-            sections.setdefault(heading, []).append(block)
-        measured_sections = {h for h, bs in sections.items() if any(names_a_run(b) for b in bs)}
-        for heading, block in items:
-            found = numbers(block)
+            if block.startswith('```'):
+                shown[heading] = block[3:]
+                continue
+            if is_paragraph(block) and names_a_run(block, shown.get(heading, '')):
+                runs = True
+            else:
+                runs = names_a_run(block)
+            found = not_declarations(block, numbers(block))
+            # The run a block reports is named in it, in its section's first block, or in a
+            # prose paragraph before it in its section (the intro of a table or a list); a list
+            # item that names a run backs only itself.
+            intro.setdefault(heading, runs)
+            introduced = intro[heading] or last_paragraph.get(heading, False)
+            if is_paragraph(block) and runs:
+                last_paragraph[heading] = True
             if not found:
                 continue
             held = [t for (f, phrase), t in HELD_BY.items()
@@ -116,7 +274,7 @@ def classify():
                 backing, detail = 'generated', 'test_docs.py'
             elif cited_tests(block) or held:
                 backing, detail = 'tested', ', '.join(cited_tests(block) + held)
-            elif names_a_run(block) or heading in measured_sections:
+            elif runs or introduced:
                 backing, detail = 'measured', heading
             else:
                 backing, detail = 'unbacked', ''

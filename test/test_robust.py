@@ -9,8 +9,9 @@ from impact_qp.core.delay import DelayIdentifier
 from impact_qp.experiment import build_parameters
 from impact_qp.study.samples import direct_summary
 from impact_qp.study.stats import certificate, clopper_pearson, samples_to_certify
-from impact_qp.summary import (BOUND_TOLERANCE, OUTCOME_EXIT_CODES, exit_code, failures_of,
-                               judge)
+from impact_qp.core.config import ControllerConfig
+from impact_qp.summary import (BOUND_TOLERANCE, force_metrics, FORCE_TOLERANCE,
+                               OUTCOME_EXIT_CODES, exit_code, failures_of, judge)
 
 # The corner of config/uncertainty.yaml where an impact takes the most: every inertia error
 # at its top, the restitution at its top, a command one period late.
@@ -136,8 +137,25 @@ def test_every_failure_is_listed_and_the_first_is_the_outcome():
                                 post_impact_force_mean_N=None), 'feasibility') == []
 
 
+def test_the_outcome_thresholds_are_the_documented_ones():
+    """docs/experiment.md: within 1.003 x the bound, the mean force of the last 0.5 s within
+    5 % of f*."""
+    assert BOUND_TOLERANCE == 1.003 and FORCE_TOLERANCE == 0.05
+    cfg = ControllerConfig()
+    t = np.arange(0.0, 3.0, 0.001) + 0.001
+    summary = {}
+    force_metrics(summary, t, np.where(t > 2.5, cfg.desired_force, 0.0), cfg)
+    assert summary['post_impact_force_mean_N'] == pytest.approx(cfg.desired_force)
+    force_metrics(summary, t, np.where(t > 2.49, cfg.desired_force, 0.0), cfg)
+    assert summary['post_impact_force_mean_N'] == pytest.approx(cfg.desired_force)
+    force_metrics(summary, t, np.where(t > 2.51, cfg.desired_force, 0.0), cfg)
+    assert summary['post_impact_force_mean_N'] < cfg.desired_force
+
+
 def test_a_certificate_needs_its_samples_without_failure():
     n = samples_to_certify(0.99)
+    # docs/study.md: 368 samples are the fewest; 459 of 459 give a lower bound of 0.9920.
+    assert n == 368 and round(clopper_pearson(459, 459)[0], 4) == 0.9920
     assert clopper_pearson(n, n)[0] >= 0.99 > clopper_pearson(n - 1, n - 1)[0]
     stats = {'p_success': {'successes': n, 'n': n}, 'failed_samples': []}
     assert certificate(stats, 0.99)['certified']

@@ -113,6 +113,7 @@ def test_statistics_of_rows():
     s = mode_statistics(rows, ['x'], 'feasibility')
     assert s['samples'] == 5 and s['samples_ok'] == 4 and s['samples_failed'] == 1
     assert s['p_ratio_le_1']['successes'] == 2 and s['p_ratio_le_1.05']['successes'] == 3
+    assert s['p_ratio_le_1.003']['successes'] == 2     # docs/study.md: 1.0, 1.003 and 1.05
     assert s['p_ratio_le_1']['ci95'] == list(clopper_pearson(2, 4))
     assert s['p_qp_failure']['p'] == 0.25
     assert s['worst'] == {'sample': 3, 'safety_ratio': 1.2, 'parameters': {'x': 4.0}}
