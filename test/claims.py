@@ -10,7 +10,8 @@ code are commands, not claims). A block that states a number is backed when it:
   paragraph under the same heading that says "at commit abc1234" with a command in
   backticks): ``measured``;
 - is a generated table (docs/parameters.md, checked against the declarations by
-  test/test_docs.py): ``generated``;
+  test/test_docs.py), or a row of it copied without its node column into a node's doc:
+  ``generated``;
 - is registered in ``HELD_BY`` below: the test that asserts it, for claims whose block does not
   name the test.
 
@@ -105,6 +106,18 @@ def configured():
     return out
 
 
+def generated_rows():
+    """The rows of docs/parameters.md, and the same rows without the node column (the tables
+    of one node's parameters, `impact_qp params-table --node NAME`, copied into its doc)."""
+    rows = set()
+    for line in (ROOT / 'docs' / 'parameters.md').read_text().splitlines():
+        if line.startswith('| `'):
+            cells = line.split(' | ')
+            rows |= {line, ' | '.join([cells[0]] + cells[2:])}
+    return rows
+
+
+GENERATED_ROWS = generated_rows()
 DECLARED = declared(lambda cells: cells[3:5])     # default and range
 DEFAULTS = declared(lambda cells: cells[3:4])
 CONFIGURED = configured()
@@ -151,13 +164,62 @@ def _drop_settings(prose):
     return prose
 
 
-# A parameter's default written after its name: `name` (0.05 m/s), `name` (default 0.08 m/s).
-DEFAULT_AFTER_NAME = re.compile(r'`(\w+)`\s*\((?:default\s+)?\**(\d+(?:\.\d+)?)')
+# A parameter's default written after its name: `name` (0.05 m/s), `name` (default 0.08 m/s),
+# `name` = 0.01 m, `tip_mass` = 1 g, [`low`, `high`] = [0.08, 0.25]; the value (in SI units)
+# must be the parameter's default in docs/parameters.md.
+DEFAULT_AFTER_NAME = re.compile(r'`(\w+)`\s*(?:\(|=\s*)(?:default\s+)?\**(\d+(?:\.\d+)?)'
+                                r'(?:\s?(ms|g)\b)?')
+DEFAULTS_AFTER_NAMES = re.compile(r'\[`(\w+)`, `(\w+)`\]\s*=\s*\[(\d+(?:\.\d+)?), '
+                                  r'(\d+(?:\.\d+)?)\]')
+# A code constant written beside its value: 50 ms (`REPUBLISH_PERIOD_S`), `NAME`, 1e-9 N; the
+# value must be the constant's (a module-level NAME = number of the package).
+CONSTANT_AFTER_VALUE = re.compile(r'(\d+(?:\.\d+)?(?:e-?\d+)?)\s?(ms|µs|s|N|Nm|m|g|%)?\s*'
+                                  r'\(`([A-Z][A-Z0-9_]+)`\)')
+CONSTANT_BEFORE_VALUE = re.compile(r'`([A-Z][A-Z0-9_]+)`(?:,| =)\s*(\d+(?:\.\d+)?(?:e-?\d+)?)'
+                                   r'\s?(ms|µs|s|N|Nm|m|g)?\b')
+# The size of a modelled shape: a 2 × 2 × 0.1 m box.
+SIZE = re.compile(r'\d+(?:\.\d+)?(?: × \d+(?:\.\d+)?){2} m\b')
+SI = {'ms': 1e-3, 'µs': 1e-6, 'g': 1e-3, 'kHz': 1e3, '%': 1e-2}
+
+
+def constants():
+    """NAME -> value of the module-level numeric constants of the package's modules."""
+    out = {}
+    for path in sorted((ROOT / 'impact_qp').rglob('*.py')) + sorted(
+            (ROOT / 'sim_bridge').rglob('*.py')):
+        for name, value in re.findall(r'(?m)^([A-Z][A-Z0-9_]+)\s*=\s*(-?\d+(?:\.\d+)?(?:e-?\d+)?)'
+                                      r'\s*(?:#.*)?$', path.read_text()):
+            out.setdefault(name, set()).add(float(value))
+    return out
+
+
+CONSTANTS = constants()
+
+
+def _same(value, values):
+    return any(abs(value - v) <= 1e-9 * max(1.0, abs(v)) for v in values)
 
 
 def _default_after_name(match):
-    name, value = match.group(1), float(match.group(2))
-    return ' ' if value in DEFAULTS.get(name, ()) else match.group(0)
+    name, value = match.group(1), float(match.group(2)) * SI.get(match.group(3) or '', 1.0)
+    return ' ' if _same(value, DEFAULTS.get(name, ())) else match.group(0)
+
+
+def _defaults_after_names(match):
+    low, high = (float(v) for v in match.group(3, 4))
+    keep = _same(low, DEFAULTS.get(match.group(1), ())) and \
+        _same(high, DEFAULTS.get(match.group(2), ()))
+    return ' ' if keep else match.group(0)
+
+
+def _constant_before_value(match):
+    value = float(match.group(2)) * SI.get(match.group(3) or '', 1.0)
+    return ' ' if _same(value, CONSTANTS.get(match.group(1), ())) else match.group(0)
+
+
+def _constant_after_value(match):
+    value = float(match.group(1)) * SI.get(match.group(2) or '', 1.0)
+    return ' ' if _same(value, CONSTANTS.get(match.group(3), ())) else match.group(0)
 
 
 def not_declarations(block, found):
@@ -210,6 +272,10 @@ def blocks(text):
 def numbers(block):
     """The claim-like numbers of a block, inline code, links and image paths removed."""
     prose = DEFAULT_AFTER_NAME.sub(_default_after_name, block)
+    prose = DEFAULTS_AFTER_NAMES.sub(_defaults_after_names, prose)
+    prose = CONSTANT_AFTER_VALUE.sub(_constant_after_value, prose)
+    prose = CONSTANT_BEFORE_VALUE.sub(_constant_before_value, prose)
+    prose = SIZE.sub(' ', prose)
     prose = INLINE_CODE.sub(' ', prose)
     prose = _drop_settings(prose)
     prose = re.sub(r'\]\([^)]*\)', ']', prose)
@@ -270,7 +336,7 @@ def classify():
                 continue
             held = [t for (f, phrase), t in HELD_BY.items()
                     if f == name and phrase in ' '.join(block.split())]
-            if name in GENERATED:
+            if name in GENERATED or block in GENERATED_ROWS:
                 backing, detail = 'generated', 'test_docs.py'
             elif cited_tests(block) or held:
                 backing, detail = 'tested', ', '.join(cited_tests(block) + held)

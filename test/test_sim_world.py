@@ -78,6 +78,19 @@ def test_rebound_ratio_matches_restitution(world_no_gravity, speed):
     assert len(record['measured_joint_velocity_jump']) == world.dof
 
 
+def test_contact_coefficients_multiply_to_the_configured_ones():
+    """docs/sim_bridge.md: the wall's restitution and friction are 1.0, so each robot link's
+    times the wall's is the configured 0.8 and 0.7."""
+    with SimWorld(WorldConfig(restitution=0.8, friction=0.7)) as world:
+        p, cid = world._p, world._cid
+        wall = p.getDynamicsInfo(world.wall, -1, physicsClientId=cid)
+        assert wall[1] == 1.0 and wall[5] == 1.0       # lateral friction, restitution
+        for link in range(-1, p.getNumJoints(world.robot, physicsClientId=cid)):
+            info = p.getDynamicsInfo(world.robot, link, physicsClientId=cid)
+            assert info[1] * wall[1] == pytest.approx(0.7)
+            assert info[5] * wall[5] == pytest.approx(0.8)
+
+
 def test_threshold_above_speed_makes_impact_inelastic(world_no_gravity):
     """Below the restitution velocity threshold Bullet applies no restitution (documented)."""
     world = world_no_gravity
