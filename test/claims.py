@@ -35,10 +35,12 @@ NUMBER = re.compile(r'(?<![\w.])\d+(?:\.\d+)?(?:e-?\d+)?(?:\s?(?:%|×|x\b|N\b|Nm
 COMMIT = re.compile(r'\b(?=[0-9a-f]*[a-f])(?=[0-9a-f]*[0-9])[0-9a-f]{7,40}\b'
                     r'|(?<=commit )[0-9a-f]{7,40}\b')
 # A version, not a figure: Python 3.12, Ubuntu 24.04.
-VERSION = re.compile(r'\b(?:Python|Ubuntu|Jazzy|ROS 2|numpy|version)\s+\d+(?:\.\d+)+')
+VERSION = re.compile(r'\b(?:Python|Ubuntu|Jazzy|ROS 2|numpy|version)\s+\d+(?:\.\d+)+'
+                     r'(?:\s+or\s+\d+(?:\.\d+)+)?')
 TEST_FILE = re.compile(r'\b(test_[a-z0-9_]+)\.py\b')
 INLINE_CODE = re.compile(r'`[^`]*`')
-COMMAND_WORDS = ('impact_qp', 'scripts/run.sh', 'bench/', 'python', 'ros2 ', 'pytest')
+COMMAND_WORDS = ('impact_qp', 'bash scripts/run.sh', 'scripts/run.sh', 'bench/', 'python',
+                 'ros2 ', 'pytest')
 
 # Claims whose block does not name its test: (file, a phrase of the block) -> test node id.
 HELD_BY = {

@@ -247,6 +247,8 @@ def test_frame_times_slow_down_around_each_impact():
     assert slowed.sum() == pytest.approx(0.3 * 150, abs=2)
     assert (~slowed).sum() == pytest.approx(2.7 * 30, abs=2)
     assert np.allclose(np.diff(times[slowed]), 1 / 150)
+    # the defaults of docs/visualize.md: 30 fps, 5x slower from 0.1 s before to 0.2 s after
+    assert times[slowed].min() == pytest.approx(0.9, abs=1 / 150)
 
 
 def test_video_frames_show_the_arm_reach_the_wall(direct_bag, tmp_path):
