@@ -68,6 +68,9 @@ SINGULAR_TARGET = 0.1
 # pass closer than AXIS_LINE_TOL [m].
 AXIS_ANGLE_TOL = 1e-3
 AXIS_LINE_TOL = 1e-3
+# The controller's and the simulator's contact points (and tool axes) further apart at q0 than
+# this [m] (and the same number for the axes' unit vectors) fail: not the same arm.
+MODELS_GAP_MAX = 1e-4
 # Reach: distances tried along -n from the start contact point [m].
 REACH_STEP = 0.01
 REACH_RESOLUTION = 0.001
@@ -799,7 +802,7 @@ def _check_models(s: _Setup, world, data: Dict[str, Any]) -> Optional[Finding]:
     if world.joint_names != s.joint_names:
         return Finding('models', 'fail', f"the simulator's joints {world.joint_names} are "
                        f"not the controller's {s.joint_names}")
-    if dp > 1e-4 or da > 1e-4:
+    if dp > MODELS_GAP_MAX or da > MODELS_GAP_MAX:
         return Finding('models', 'fail', f"the simulator's contact point is {_mm(dp)} from "
                        f"the controller's at q0 (tool axes {da:.1e} apart): the two nodes "
                        'would not describe the same arm')

@@ -170,18 +170,18 @@ def _drop_settings(prose):
 # `name` = 0.01 m, `tip_mass` = 1 g, [`low`, `high`] = [0.08, 0.25]; the value (in SI units)
 # must be the parameter's default in docs/parameters.md.
 DEFAULT_AFTER_NAME = re.compile(r'`(\w+)`\s*(?:\(|=\s*)(?:default\s+)?\**(\d+(?:\.\d+)?)'
-                                r'(?:\s?(ms|g)\b)?')
+                                r'(?:\s?(ms|mm|g)\b)?')
 DEFAULTS_AFTER_NAMES = re.compile(r'\[`(\w+)`, `(\w+)`\]\s*=\s*\[(\d+(?:\.\d+)?), '
                                   r'(\d+(?:\.\d+)?)\]')
 # A code constant written beside its value: 50 ms (`REPUBLISH_PERIOD_S`), `NAME`, 1e-9 N; the
 # value must be the constant's (a module-level NAME = number of the package).
-CONSTANT_AFTER_VALUE = re.compile(r'(\d+(?:\.\d+)?(?:e-?\d+)?)\s?(ms|µs|s|N|Nm|m|g|%)?\s*'
-                                  r'\(`([A-Z][A-Z0-9_]+)`\)')
+CONSTANT_AFTER_VALUE = re.compile(r'(\d+(?:\.\d+)?(?:e-?\d+)?)\s?(ms|µs|s|N|Nm|mm|m|g|%)?\s*'
+                                  r'\(`([A-Z][A-Z0-9_]+)`[,)]')
 CONSTANT_BEFORE_VALUE = re.compile(r'`([A-Z][A-Z0-9_]+)`(?:,| =)\s*(\d+(?:\.\d+)?(?:e-?\d+)?)'
                                    r'\s?(ms|µs|s|N|Nm|m|g)?\b')
-# The size of a modelled shape: a 2 × 2 × 0.1 m box.
-SIZE = re.compile(r'\d+(?:\.\d+)?(?: × \d+(?:\.\d+)?){2} m\b')
-SI = {'ms': 1e-3, 'µs': 1e-6, 'g': 1e-3, 'kHz': 1e3, '%': 1e-2}
+# The size of a modelled shape or a matrix: a 2 × 2 × 0.1 m box, the 6 x n Jacobian.
+SIZE = re.compile(r'\d+(?:\.\d+)?(?: × \d+(?:\.\d+)?){2} m\b|\b\d+ [x×] [a-z]\b')
+SI = {'ms': 1e-3, 'mm': 1e-3, 'µs': 1e-6, 'g': 1e-3, 'kHz': 1e3, '%': 1e-2}
 
 
 def constants():
