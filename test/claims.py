@@ -69,6 +69,8 @@ HELD_BY = {
         'test_study.py::test_statistics_of_rows',
     ('study.md', 'P(|f − f*| ≤ 5 %) uses the mean force over the last 0.5 s'):
         'test_robust.py::test_the_outcome_thresholds_are_the_documented_ones',
+    ('study.md', 'The default set (`config/uncertainty.yaml`): wall distance'):
+        'test_claims.py::test_the_default_set_is_the_one_study_md_states',
     ('results.md', 'within 0.3 % while going as fast'):
         'test_closed_loop.py::test_impact_aware_keeps_bounds_over_20_wall_positions_at_near_'
         'maximal_speed',
@@ -317,7 +319,7 @@ def classify():
     for path in DOCS:
         name = path.name
         items = list(blocks(path.read_text()))
-        intro, last_paragraph, shown = {}, {}, {}
+        last_paragraph, shown = {}, {}
         for heading, block in items:
             if block.startswith('```'):
                 shown[heading] = block[3:]
@@ -327,13 +329,14 @@ def classify():
             else:
                 runs = names_a_run(block)
             found = not_declarations(block, numbers(block))
-            # The run a block reports is named in it, in its section's first block, or in a
-            # prose paragraph before it in its section (the intro of a table or a list); a list
-            # item that names a run backs only itself.
-            intro.setdefault(heading, runs)
-            introduced = intro[heading] or last_paragraph.get(heading, False)
-            if is_paragraph(block) and runs:
-                last_paragraph[heading] = True
+            # The run a block reports is named in it or in a prose paragraph before it in its
+            # section (the intro of a table or a list); a list item that names a run backs only
+            # itself, and a paragraph that opens with a bold title (**Soak.**) starts a new
+            # part of the section, backed only by what it names itself.
+            introduced = last_paragraph.get(heading, False)
+            if is_paragraph(block):
+                titled = block.startswith('**')
+                last_paragraph[heading] = runs or (introduced and not titled)
             if not found:
                 continue
             held = [t for (f, phrase), t in HELD_BY.items()
