@@ -35,7 +35,7 @@ NUMBER = re.compile(r'(?<![\w.])\d+(?:\.\d+)?(?:e-?\d+)?(?:\s?(?:%|×|x\b|N\b|Nm
 COMMIT = re.compile(r'\b(?=[0-9a-f]*[a-f])(?=[0-9a-f]*[0-9])[0-9a-f]{7,40}\b'
                     r'|(?<=commit )[0-9a-f]{7,40}\b')
 # A version, not a figure: Python 3.12, Ubuntu 24.04.
-VERSION = re.compile(r'\b(?:Python|Ubuntu|Jazzy|ROS 2|numpy|version)\s+\d+(?:\.\d+)+'
+VERSION = re.compile(r'\b(?:Python|Ubuntu|Jazzy|ROS 2|Fast DDS|numpy|version)\s+\d+(?:\.\d+)+'
                      r'(?:\s+or\s+\d+(?:\.\d+)+)?')
 TEST_FILE = re.compile(r'\b(test_[a-z0-9_]+)\.py\b')
 INLINE_CODE = re.compile(r'`[^`]*`')
@@ -187,10 +187,11 @@ SI = {'ms': 1e-3, 'mm': 1e-3, 'µs': 1e-6, 'g': 1e-3, 'kHz': 1e3, '%': 1e-2}
 
 
 def constants():
-    """NAME -> value of the module-level numeric constants of the package's modules."""
+    """NAME -> value of the module-level numeric constants of the package's modules and of the
+    tests (a test's constant is the bound it holds)."""
     out = {}
     for path in sorted((ROOT / 'impact_qp').rglob('*.py')) + sorted(
-            (ROOT / 'sim_bridge').rglob('*.py')):
+            (ROOT / 'sim_bridge').rglob('*.py')) + sorted((ROOT / 'test').glob('test_*.py')):
         for name, value in re.findall(r'(?m)^([A-Z][A-Z0-9_]+)\s*=\s*(-?\d+(?:\.\d+)?(?:e-?\d+)?)'
                                       r'\s*(?:#.*)?$', path.read_text()):
             out.setdefault(name, set()).add(float(value))
