@@ -71,6 +71,8 @@ HELD_BY = {
         'test_robust.py::test_the_outcome_thresholds_are_the_documented_ones',
     ('study.md', 'The default set (`config/uncertainty.yaml`): wall distance'):
         'test_claims.py::test_the_default_set_is_the_one_study_md_states',
+    ('visualize.md', '| `--slow-before`, `--slow-after` | 0.1, 0.2 |'):
+        'test_viz.py::test_frame_times_slow_down_around_each_impact',
     ('results.md', 'within 0.3 % while going as fast'):
         'test_closed_loop.py::test_impact_aware_keeps_bounds_over_20_wall_positions_at_near_'
         'maximal_speed',
@@ -230,14 +232,15 @@ def _constant_after_value(match):
 def not_declarations(block, found):
     """The numbers of a block that are not a parameter's declared default or range.
 
-    A table row whose first cell is a parameter's name (`name`) repeats its declaration:
+    A table row whose first cell is a parameter's name (`name`, or names) repeats its declaration:
     numbers equal to that parameter's default or range in docs/parameters.md (generated and
     checked by test/test_docs.py) are left out; other numbers of the row still count.
     """
-    first = re.match(r'\|\s*`(\w+)`\s*\|', block)
-    if not first or first.group(1) not in DECLARED:
+    first = re.match(r'\|\s*((?:`\w+`,?\s*)+)\|', block)
+    names = re.findall(r'`(\w+)`', first.group(1)) if first else []
+    if not names or any(n not in DECLARED for n in names):
         return found
-    values = DECLARED[first.group(1)]
+    values = set().union(*(DECLARED[n] for n in names))
     return [n for n in found if float(re.match(r'[\d.]+(?:e-?\d+)?', n).group(0)) not in values]
 
 
