@@ -36,7 +36,10 @@ COMMIT = re.compile(r'\b(?=[0-9a-f]*[a-f])(?=[0-9a-f]*[0-9])[0-9a-f]{7,40}\b'
                     r'|(?<=commit )[0-9a-f]{7,40}\b')
 # A version, not a figure: Python 3.12, Ubuntu 24.04.
 VERSION = re.compile(r'\b(?:Python|Ubuntu|Jazzy|ROS 2|Fast DDS|numpy|version)\s+\d+(?:\.\d+)+'
-                     r'(?:\s+or\s+\d+(?:\.\d+)+)?')
+                     r'(?:(?:\s+or\s+|-)\d+(?:\.\d+)+)?')
+# A goal, not a result: in a block (or under a heading) that speaks of goals, a number after ≤
+# or "at most", or right before "goal" (the 1.5× goal).
+GOAL = re.compile(r'(?:≤|\bat most)\s*\**\d+(?:\.\d+)?|\d+(?:\.\d+)?\s?×?(?= goal\b)')
 TEST_FILE = re.compile(r'\b(test_[a-z0-9_]+)\.py\b')
 INLINE_CODE = re.compile(r'`[^`]*`')
 COMMAND_WORDS = ('impact_qp', 'bash scripts/run.sh', 'scripts/run.sh', 'bench/', 'python',
@@ -145,6 +148,15 @@ SETTING_PHRASES = [    # a value followed by what it sets: '200 Hz control', '1 
     (r'(?=\s?k?Hz physics)', ('physics_rate_hz',)),
 ]
 SCALE = {'ms': 1e-3, 'kHz': 1e3}
+
+
+# A rate equal to the control or physics rate of a config (200 Hz, 1 kHz) is that setting.
+RATE = re.compile(r'(?<![\w.])(\d+(?:\.\d+)?)\s?(kHz|Hz)\b')
+RATES = ('control_rate_hz', 'physics_rate_hz')
+
+
+def _rate(match):
+    return ' ' if _is_setting(match.group(1), match.group(2), RATES) else match.group(0)
 
 
 def _is_setting(value, unit, params):
@@ -277,7 +289,7 @@ def blocks(text):
         yield heading, '\n'.join(current)
 
 
-def numbers(block):
+def numbers(block, heading=''):
     """The claim-like numbers of a block, inline code, links and image paths removed."""
     prose = DEFAULT_AFTER_NAME.sub(_default_after_name, block)
     prose = DEFAULTS_AFTER_NAMES.sub(_defaults_after_names, prose)
@@ -289,6 +301,9 @@ def numbers(block):
     prose = re.sub(r'\]\([^)]*\)', ']', prose)
     prose = COMMIT.sub(' ', prose)
     prose = VERSION.sub(' ', prose)
+    if re.search(r'\bgoals?\b', prose + ' ' + heading):
+        prose = GOAL.sub(' ', prose)
+    prose = RATE.sub(_rate, prose)
     prose = re.sub(r'(?i)\b(?:eq(?:uation)?s?\.?|fig(?:ure)?s?\.?|section|issue|#)\s*[\d/, -]+',
                    ' ', prose)
     prose = re.sub(r'\(\d+\)(?:-\(\d+\))?', ' ', prose)     # equation numbers (19)-(20)
@@ -302,7 +317,10 @@ def names_a_run(block, shown=''):
     "The runs were made at commit abc1234" under the command they ran)."""
     commands = [c.strip('`').strip() for c in INLINE_CODE.findall(block)]
     commands += [line.strip() for line in shown.splitlines()]
-    commands = [re.sub(r'^\S*\.venv/bin/', '', c) for c in commands]
+    # environment assignments before a command (PYTHONPATH=<...>, PYTHON=python3.12) and the
+    # checkout's .venv/bin/ are not part of its name
+    commands = [re.sub(r'^(?:\w+=(?:<[^>]*>|\S+)\s+)*(?:\S*\.venv/bin/)?', '', c)
+                for c in commands]
     return bool(COMMIT.search(block)) and any(
         c.startswith(w) and (w.endswith((' ', '/')) or c[len(w):len(w) + 1] in ('', ' '))
         for c in commands for w in COMMAND_WORDS)
@@ -332,7 +350,7 @@ def classify():
                 runs = True
             else:
                 runs = names_a_run(block)
-            found = not_declarations(block, numbers(block))
+            found = not_declarations(block, numbers(block, heading))
             # The run a block reports is named in it or in a prose paragraph before it in its
             # section (the intro of a table or a list); a list item that names a run backs only
             # itself, and a paragraph that opens with a bold title (**Soak.**) starts a new
