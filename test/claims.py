@@ -1,22 +1,51 @@
 # SPDX-License-Identifier: BSD-3-Clause
 """Every number that README.md and docs/*.md state, and what backs it.
 
-The docs are cut into blocks (a paragraph, a list item, a table row; code blocks and inline
-code are commands, not claims). A block that states a number is backed when it:
+The docs are cut into blocks: a paragraph, a list item, a table row (a line that starts and
+ends with a bar; a wrapped line that starts with |δτ| is prose), a fenced code block. Code
+blocks and inline code are commands, not claims. A block that states a number is backed when
+it:
 
 - cites a test (``test/test_x.py`` or ``test_x.py``, a file that exists), whose assertions hold
   the number: ``tested``;
-- names the command and the commit of the run it reports, itself or in its section (the
-  paragraph under the same heading that says "at commit abc1234" with a command in
-  backticks): ``measured``;
+- is registered in ``HELD_BY`` below: the test that asserts it, for claims whose block does not
+  name the test: ``tested``;
+- names the run it reports: a commit ("at commit abc1234"; a hash of digits only counts after
+  the word commit) and a command, an inline code span that starts with one of COMMAND_WORDS
+  (``impact_qp experiment ...``, not the module path ``impact_qp.core``; environment
+  assignments and ``.venv/bin/`` before it are skipped) or, for a paragraph, a line of the
+  code block shown last before it in its section ("The runs were made at commit abc1234"
+  under the command they ran): ``measured``. A block is also measured when a prose
+  paragraph before it in its section names a run (the intro of a table or a list),
+  up to the next paragraph that opens with a bold title (**Soak.** starts a new part of the
+  section, backed only by the run it names itself); a list item that names a run backs only
+  itself;
 - is a generated table (docs/parameters.md, checked against the declarations by
   test/test_docs.py), or a row of it copied without its node column into a node's doc:
-  ``generated``;
-- is registered in ``HELD_BY`` below: the test that asserts it, for claims whose block does not
-  name the test.
+  ``generated``.
+
+Numbers that are definitions, not claims, are not counted (each rule narrow, and checked
+against the source it names, so a stale value is counted again):
+
+- a parameter's declared default or range repeated in a table row whose first cell names the
+  parameter (docs/parameters.md, generated from the declarations);
+- a parameter's default written after its name: `name` (0.05 m/s), `name` (default 0.08),
+  `name` = 5 ms, [`low`, `high`] = [0.08, 0.25];
+- the paper's symbols set to a configured value (c = 0.8, μ = 0.7, δt = 5 ms, f* = 57 N,
+  |δτ| ≤ 200 Nm, c_max = 0.9), and a rate equal to a configured control or physics rate
+  (200 Hz control, 1 kHz physics): the value must be the default of the parameter the symbol
+  stands for, or a value config/*.yaml gives it;
+- a code constant beside its value, 50 ms (`REPUBLISH_PERIOD_S`) or `CONTACT_FORCE_EPS`,
+  1e-9 N: a module-level constant of impact_qp/, sim_bridge/ or a test with that value;
+- a goal, in a block or under a heading that speaks of goals: a number after ≤ or "at most",
+  or before "goal";
+- versions (Python 3.11 or 3.12, Ubuntu 24.04, Fast DDS 2.14), commit hashes, equation,
+  figure, section and issue numbers, the size of a modelled shape (a 2 × 2 × 0.1 m box) or of
+  a matrix (the 6 x n Jacobian).
 
 ``python test/claims.py`` prints every numeric block with its backing and the unbacked ones
-last; test/test_claims.py checks that every cited and registered test exists.
+last; test/test_claims.py checks that every cited and registered test exists and that no
+block is unbacked.
 """
 
 import re
@@ -143,16 +172,11 @@ SETTINGS = [
     (r'f\*\s*=\s*', ('desired_force',)),
     (r'\|δτ\|\s*≤\s*', ('impulsive_torque_max',)),
 ]
-SETTING_PHRASES = [    # a value followed by what it sets: '200 Hz control', '1 kHz physics'
-    (r'(?=\s?k?Hz control)', ('control_rate_hz',)),
-    (r'(?=\s?k?Hz physics)', ('physics_rate_hz',)),
-]
-SCALE = {'ms': 1e-3, 'kHz': 1e3}
-
-
-# A rate equal to the control or physics rate of a config (200 Hz, 1 kHz) is that setting.
+# A rate equal to the control or physics rate of a config (200 Hz control, 1 kHz physics) is
+# that setting.
 RATE = re.compile(r'(?<![\w.])(\d+(?:\.\d+)?)\s?(kHz|Hz)\b')
 RATES = ('control_rate_hz', 'physics_rate_hz')
+SI = {'ms': 1e-3, 'mm': 1e-3, 'µs': 1e-6, 'g': 1e-3, 'kHz': 1e3, '%': 1e-2}
 
 
 def _rate(match):
@@ -160,25 +184,22 @@ def _rate(match):
 
 
 def _is_setting(value, unit, params):
-    value = float(value) * SCALE.get(unit or '', 1.0)
+    value = float(value) * SI.get(unit or '', 1.0)
     return any(abs(value - v) <= 1e-9 * max(1.0, abs(v))
                for p in params for v in DEFAULTS.get(p, set()) | CONFIGURED.get(p, set()))
 
 
 def _drop_settings(prose):
-    """The prose without the settings of SETTINGS and SETTING_PHRASES."""
-    def drop(params, keep_prefix):
+    """The prose without the settings of SETTINGS."""
+    def drop(params):
         def repl(match):
             if not _is_setting(match.group('v'), match.group('u'), params):
                 return match.group(0)
-            return match.group('pre') + ' ' if keep_prefix else ' '
+            return match.group('pre') + ' '
         return repl
     for symbol, params in SETTINGS:
         prose = re.sub(f'(?P<pre>{symbol})(?P<v>\\d+(?:\\.\\d+)?)\\s?(?P<u>ms|Nm|N|s)?\\b',
-                       drop(params, True), prose)
-    for after, params in SETTING_PHRASES:
-        prose = re.sub(f'(?P<pre>)(?<![\\w.])(?P<v>\\d+(?:\\.\\d+)?)\\s?(?P<u>kHz|Hz){after}',
-                       drop(params, False), prose)
+                       drop(params), prose)
     return prose
 
 
@@ -197,7 +218,6 @@ CONSTANT_BEFORE_VALUE = re.compile(r'`([A-Z][A-Z0-9_]+)`(?:,| =)\s*(\d+(?:\.\d+)
                                    r'\s?(ms|µs|s|N|Nm|m|g)?\b')
 # The size of a modelled shape or a matrix: a 2 × 2 × 0.1 m box, the 6 x n Jacobian.
 SIZE = re.compile(r'\d+(?:\.\d+)?(?: × \d+(?:\.\d+)?){2} m\b|\b\d+ [x×] [a-z]\b')
-SI = {'ms': 1e-3, 'mm': 1e-3, 'µs': 1e-6, 'g': 1e-3, 'kHz': 1e3, '%': 1e-2}
 
 
 def constants():
@@ -244,9 +264,9 @@ def _constant_after_value(match):
 def not_declarations(block, found):
     """The numbers of a block that are not a parameter's declared default or range.
 
-    A table row whose first cell is a parameter's name (`name`, or names) repeats its declaration:
-    numbers equal to that parameter's default or range in docs/parameters.md (generated and
-    checked by test/test_docs.py) are left out; other numbers of the row still count.
+    A table row whose first cell is a parameter's name (`name`, or names) repeats its
+    declaration: numbers equal to that parameter's default or range in docs/parameters.md
+    (generated and checked by test/test_docs.py) are left out; other numbers still count.
     """
     first = re.match(r'\|\s*((?:`\w+`,?\s*)+)\|', block)
     names = re.findall(r'`(\w+)`', first.group(1)) if first else []
