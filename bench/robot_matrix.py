@@ -3,8 +3,9 @@
 
 For ur3, ur5, ur10, panda (the registry) and a foreign URDF built like another lab's (y-up root,
 relative meshes, ``effort="0"``, a tool facing +x: ``test/foreign_urdf.py``), this runs
-``impact_qp check-robot`` and then the three scenarios through ROS with exactly the values the
-check printed (``--contact-offset auto``), and prints one row per run. A run passes when its
+``impact_qp check-robot --scenario S`` and then scenario S through ROS with exactly the values
+the check printed (``--contact-offset auto`` and any ``-p`` it asks for), and prints one row
+per run. A run passes when its
 outcome is ``ok`` (exit 0), the tip struck first, no other link touched the wall, the whole
 arm stayed within ``BOUND_TOLERANCE`` × the bound and, for stabilization, the force over the
 last 0.5 s is f* within 2 %. Exits 1 if any run fails.
@@ -14,6 +15,7 @@ last 0.5 s is f* within 2 %. Exits 1 if any run fails.
 
 import argparse
 import json
+import re
 import subprocess
 import sys
 import tempfile
@@ -80,17 +82,21 @@ def main(argv=None):
     for robot in args.robots:
         robot_args = (foreign_arguments(tmp / 'lab_arm') if robot == 'foreign' else
                       ['--robot', robot, '--contact-offset', 'auto'])
-        check = cli('check-robot', *robot_args)
-        (out / f'{robot}_check.txt').write_text(check.stdout + check.stderr)
         for scenario in SCENARIOS:
+            check = cli('check-robot', '--scenario', scenario, *robot_args, '--duration',
+                        str(DURATION_S))
+            (out / f'{robot}_{scenario}_check.txt').write_text(check.stdout + check.stderr)
+            # The values the check printed: the options above, and a -p it asks for.
+            asked = re.findall(r'-p (\S+:=\S+)', ' '.join(check.stdout.split()))
+            extra = [a for p in asked for a in ('-p', p)]
             run_dir = out / f'{robot}_{scenario}'
-            run = cli('experiment', '--scenario', scenario, *robot_args, '--seed',
+            run = cli('experiment', '--scenario', scenario, *robot_args, *extra, '--seed',
                       str(args.seed), '--duration', str(DURATION_S), '--out', str(run_dir),
                       '--no-plots', '--no-video', '--quiet')
             path = run_dir / 'summary.json'
             s = json.loads(path.read_text()) if path.exists() else {}
             passed, failed = judge(s, scenario) if s else (False, ['no summary'])
-            passed = passed and run.returncode == 0 and check.returncode == 0
+            passed = passed and run.returncode == 0
             failures += not passed
             force = (f'{s["post_impact_force_mean_N"]:.3f}'
                      if scenario == 'stabilization' and s.get('post_impact_force_mean_N')
@@ -99,12 +105,13 @@ def main(argv=None):
                         s.get('closed_form_max_normal_velocity_controller_mps'))
             contact = f'{v:.4f} ({v_max:.4f})' if v is not None and v_max is not None else '-'
             ratio = s.get('max_impulsive_torque_ratio')
-            row = (f'| {robot} | exit {check.returncode} | {scenario} | {s.get("outcome")} '
+            said = f'exit {check.returncode}' + (f', {" ".join(extra)}' if extra else '')
+            row = (f'| {robot} | {said} | {scenario} | {s.get("outcome")} '
                    f'(exit {run.returncode}) | {contact} | '
                    f'{ratio:.4f} | {force} | {s.get("qp_failures")} | '
                    f'{"yes" if passed else "no: " + ", ".join(failed)} |'
                    if ratio is not None else
-                   f'| {robot} | exit {check.returncode} | {scenario} | exit {run.returncode} '
+                   f'| {robot} | {said} | {scenario} | exit {run.returncode} '
                    f'| - | - | - | - | no: {", ".join(failed)} |')
             print(row, flush=True)
             rows.append(row)

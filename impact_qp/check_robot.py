@@ -43,11 +43,15 @@ from impact_qp.core.robots import (DEFAULT_GRAVITY, STANDARD_GRAVITY, RobotSpec,
 # Exit codes of a failed check (checked in this order; the first failure gives the code).
 # 3-9 are the outcomes of a run (impact_qp.summary.OUTCOME_EXIT_CODES).
 CHECK_EXIT_CODES = {'models': 10, 'limits': 11, 'tool_axis': 12, 'contact_offset': 13,
-                    'leading_links': 14, 'reach': 15, 'singularity': 16}
+                    'leading_links': 14, 'reach': 15, 'singularity': 16, 'impulse_start': 17}
 CHECK_TITLES = {'models': 'models', 'limits': 'limits', 'tool_axis': 'tool axis',
                 'gravity': 'gravity', 'contact_offset': 'contact offset',
                 'leading_links': 'leading links', 'reach': 'reach',
-                'singularity': 'singularity'}
+                'singularity': 'singularity', 'impulse_start': 'impulse start'}
+# max-impulse: the dry run lasts the run's duration_s, or this long where none is set [s].
+IMPULSE_PROBE_S = 3.0
+# ... and where the tip does not touch the wall, again with w_impulse times these.
+IMPULSE_WEIGHT_FACTORS = (3.0, 10.0, 30.0)
 # --contact-offset auto: the contact point this far ahead of the foremost point of the tool's
 # collision geometry along the tool axis, rounded up to the millimetre [m]. The registered arms'
 # offsets are this value (the UR's flange face is at tool0, the Panda's fingertips 9.5 mm past
@@ -827,6 +831,50 @@ def _simulated_world(s: _Setup):
         return None, str(exc)
 
 
+def _check_impulse_start(s: _Setup, ctl: Mapping[str, Any],
+                         data: Dict[str, Any]) -> Optional[Finding]:
+    """max-impulse only: (24) alone drives the approach, and on a light arm its push can
+    lose to the posture task, so that the arm never leaves q0. A dry run of the direct loop
+    (this controller and simulator in one process, no ROS) at the farthest wall of the run;
+    where the tip does not touch the wall, the same with ``w_impulse`` times
+    IMPULSE_WEIGHT_FACTORS, and the first that does is the value to set."""
+    if s.task_set != 'max-impulse':
+        return None
+    from impact_qp.direct import run_direct
+    from sim_bridge.params import world_config
+    values = dict(s.bridge)
+    values['q0'] = [float(v) for v in s.q0]
+    values['wall_distance'] = float(max(s.distances))
+    if s.tau_max is not None:
+        values['torque_limit'] = [float(v) for v in s.tau_max]
+    duration = float(values.get('duration_s') or 0.0) or IMPULSE_PROBE_S
+    cfg = _controller_config(ctl)
+    w0 = float(cfg.w_impulse)
+
+    def strikes(weight: float) -> Tuple[bool, float]:
+        cfg.update({'w_impulse': weight})
+        run = run_direct(cfg, duration, world_config=world_config(values))
+        v = float(np.max(np.abs(run.normal_velocity))) if len(run.normal_velocity) else 0.0
+        return bool(run.impacts) and bool(run.impacts[0]['tip_impact']), v
+    hit, v_peak = strikes(w0)
+    data['impulse_start'] = {'w_impulse': w0, 'strikes': hit, 'peak_speed_mps': v_peak}
+    where = f'the wall at {_num(max(s.distances), 3)} m, {_num(duration, 2)} s'
+    if hit:
+        return Finding('impulse_start', 'ok', f'a dry run (direct loop, {where}) strikes the '
+                       f'wall with the tip first at w_impulse {_num(w0)}')
+    for factor in IMPULSE_WEIGHT_FACTORS:
+        ok, _ = strikes(w0 * factor)
+        if ok:
+            data['impulse_start']['suggested_w_impulse'] = w0 * factor
+            return Finding('impulse_start', 'fail', f'a dry run (direct loop, {where}) never '
+                           f'touches the wall: the push of (24) at w_impulse {_num(w0)} loses to '
+                           f'the posture task (peak speed {_num(v_peak, 3)} m/s); with '
+                           f'-p w_impulse:={_num(w0 * factor)} it strikes')
+    return Finding('impulse_start', 'fail', f'a dry run (direct loop, {where}) never touches '
+                   f'the wall, up to w_impulse {_num(w0 * IMPULSE_WEIGHT_FACTORS[-1])}: check '
+                   'the reach and the posture (kp_posture)')
+
+
 def check_robot(ctl: Mapping[str, Any], brg: Mapping[str, Any],
                 run: bool = False) -> RobotCheck:
     """Every check on one robot description: ``ctl`` and ``brg`` are the two nodes'
@@ -869,6 +917,10 @@ def check_robot(ctl: Mapping[str, Any], brg: Mapping[str, Any],
     finally:
         if world is not None:
             world.close()
+    if all(f.status != 'fail' for f in findings):     # a dry run of a run that can start
+        impulse = _check_impulse_start(s, ctl, data)
+        if impulse is not None:
+            findings.append(impulse)
     if offset.status == 'ok' and axis_ok:
         auto = s.spec.contact_offset        # the given offset is good: keep it
     values = {'--contact-frame': s.spec.contact_frame,
@@ -883,4 +935,7 @@ def check_robot(ctl: Mapping[str, Any], brg: Mapping[str, Any],
     values['--q0'] = _vec(q_nearby if singular.status == 'fail' else s.q0, 7)
     if d_max is not None:
         values['--wall-distance'] = f'(at most {_num(d_max, 3)})'
+    suggested = data.get('impulse_start', {}).get('suggested_w_impulse')
+    if suggested is not None:
+        values['-p'] = f'w_impulse:={_num(suggested)}'
     return RobotCheck(robot=s.spec.name, findings=findings, values=values, data=data)

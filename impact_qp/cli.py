@@ -167,7 +167,7 @@ def cmd_check_robot(args) -> int:
                               bridge=parse_overrides(args.bridge_param), robot=args.robot,
                               allow_unknown=args.allow_unknown,
                               robot_description=_robot_description(args), q0=args.q0,
-                              wall_distance=args.wall_distance)
+                              wall_distance=args.wall_distance, duration=args.duration)
     result = check_robot(params[CONTROLLER], params[BRIDGE])
     for line in result.lines():
         print(line)
@@ -288,13 +288,15 @@ def build_parser() -> argparse.ArgumentParser:
                    '(impact_qp check-robot, printed first) predicts a failed run')
     p.set_defaults(func=cmd_experiment)
     p = add('check-robot', help='check a robot description before a run: every value to set, '
-            'exit 10-16 when a run would fail')
+            'exit 10-17 when a run would fail')
     p.add_argument('--scenario', default='stabilization',
                    choices=['feasibility', 'stabilization', 'max-impulse'])
     p.add_argument('--mode', default='impact-aware', choices=['generic', 'impact-aware'])
     _add_robot_options(p)
     p.add_argument('--wall-distance', type=float, help='fixed wall distance [m] (default: the '
                    "scenario's range, wall_distance_min to wall_distance_max)")
+    p.add_argument('--duration', type=float, default=3.0, help="the run's simulated time [s] "
+                   "(max-impulse: the dry run's)")
     _add_param_options(p)
     p.set_defaults(func=cmd_check_robot)
     p = add('sweep', help='run a scenario over N wall positions (Monte Carlo)')

@@ -304,3 +304,21 @@ def test_an_experiment_stops_before_any_process_unless_forced(tmp_path, monkeypa
         experiment.run_experiment('stabilization', 'impact-aware', str(tmp_path), robot='ur5',
                                   wall_distance=0.6, force=True)
     assert '--force: running although' in capsys.readouterr().out
+
+
+def test_a_light_arm_whose_impulse_task_cannot_start_gets_the_weight_that_does():
+    """max-impulse on the UR3: at w_impulse 1 the push of (24) loses to the posture task and
+    the dry run never reaches the wall (the run ends no_impact); the check names the weight
+    with which it strikes, and passes with it."""
+    ctl = dict(robot='ur3', task_set='max-impulse', approach_tasks=[
+        'orientation', 'plane', 'impulse', 'posture'])
+    brg = dict(robot='ur3', wall_distance=0.188, duration_s=4.0)
+    result = check_robot(ctl, brg)
+    found = _only_failure(result, 'impulse_start')
+    assert 'loses to the posture task' in found.text and 'w_impulse:=' in found.text
+    suggested = result.data['impulse_start']['suggested_w_impulse']
+    assert suggested > 1.0 and result.values['-p'] == f'w_impulse:={suggested:g}'
+    assert result.data['impulse_start']['peak_speed_mps'] < 0.05
+    again = check_robot(dict(ctl, w_impulse=suggested), brg)
+    assert again.exit_code == 0, again.lines()
+    assert _finding(again, 'impulse_start').status == 'ok'
