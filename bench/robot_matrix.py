@@ -88,7 +88,7 @@ def main(argv=None):
             (out / f'{robot}_{scenario}_check.txt').write_text(check.stdout + check.stderr)
             # The values the check printed: the options above, and a -p it asks for.
             asked = re.findall(r'-p (\S+:=\S+)', ' '.join(check.stdout.split()))
-            extra = [a for p in asked for a in ('-p', p)]
+            extra = [a for p in dict.fromkeys(asked) for a in ('-p', p)]
             run_dir = out / f'{robot}_{scenario}'
             run = cli('experiment', '--scenario', scenario, *robot_args, *extra, '--seed',
                       str(args.seed), '--duration', str(DURATION_S), '--out', str(run_dir),
