@@ -34,6 +34,7 @@ class DirectRun:
     controller: ImpactController
     detected: List[float] = dataclasses.field(default_factory=list)   # impact detections [s]
     world_stats: Dict[str, object] = dataclasses.field(default_factory=dict)
+    q: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))  # per step
 
 
 def run_direct(config: ControllerConfig, duration: float = 3.0, physics_rate: float = 1000.0,
@@ -63,13 +64,14 @@ def run_direct(config: ControllerConfig, duration: float = 3.0, physics_rate: fl
         ratio = int(round(physics_rate / config.control_rate_hz))
         n = ctl.normal
         steps = int(round(duration * config.control_rate_hz))
-        rows: Dict[str, list] = {k: [] for k in ('t', 'v', 'f', 'fqp', 'tau', 'pdtau')}
+        rows: Dict[str, list] = {k: [] for k in ('t', 'v', 'f', 'fqp', 'tau', 'pdtau', 'q')}
         status, phase, impacts, detected = [], [], [], []
         for _ in range(steps):
             q, dq = world.state()
             force, _torque = world.contact_wrench()
             out: StepOutput = ctl.step(world.time, q, dq, force)
             rows['t'].append(world.time)
+            rows['q'].append(q)
             rows['v'].append(out.normal_velocity)
             rows['f'].append(float(n @ force))
             rows['fqp'].append(float(n @ out.f_qp))
@@ -86,6 +88,6 @@ def run_direct(config: ControllerConfig, duration: float = 3.0, physics_rate: fl
                          tau=np.array(rows['tau']), predicted_dtau=np.array(rows['pdtau']),
                          status=status, phase=phase, impacts=impacts,
                          wall_distance=world.wall_distance, controller=ctl, detected=detected,
-                         world_stats=world.stats_dict())
+                         world_stats=world.stats_dict(), q=np.array(rows['q']))
     finally:
         world.close()

@@ -47,3 +47,27 @@ def test_each_arm_strikes_within_its_bounds_and_holds_the_force(robot, wall_dist
     assert abs(last.mean() - cfg.desired_force) <= FORCE_ERROR * cfg.desired_force, \
         last.mean()
     assert last.min() > 0.5 * cfg.desired_force       # contact kept
+
+
+# A UR5 start with wrist 2 at 0 (test_check_robot.SINGULAR_Q0): wrist 1 and wrist 3 parallel to
+# the shoulder and elbow, the contact Jacobian singular; check-robot fails it (exit 16).
+SINGULAR_Q0 = (-np.pi / 2, -1.9, 2.0, -0.1, 0.0, 0.0)
+# robots.md: from a singular start the joints whose axes are in line stay within this much of
+# q0 [rad] (measured 0.058 rad for wrist 1 and 0.024 rad for wrist 3, robust default).
+ALIGNED_DRIFT_MAX = 0.1
+
+
+def test_joints_in_line_stay_put_from_a_singular_start():
+    """The run the check refuses, made anyway (the direct loop has no check): the joints whose
+    axes are in line do not counter-rotate, the task is done and the bound holds."""
+    cfg = _config('stabilization', 'ur5')
+    run = run_direct(cfg, 3.0, world_options=dict(q0=SINGULAR_Q0, seed=0))
+    names = run.controller.model.joint_names
+    drift = np.abs(run.q - run.q[0]).max(axis=0)
+    aligned = {j: float(drift[names.index(j)]) for j in ('wrist_1_joint', 'wrist_3_joint')}
+    print(f'drift from q0 [rad]: {dict(zip(names, np.round(drift, 3)))}')
+    assert max(aligned.values()) <= ALIGNED_DRIFT_MAX, aligned
+    assert run.impacts and run.impacts[0]['tip_impact']
+    assert run.controller.counters['qp_failures'] == 0
+    last = run.normal_force[run.t >= run.t[-1] - 0.5]
+    assert abs(last.mean() - cfg.desired_force) <= FORCE_ERROR * cfg.desired_force
