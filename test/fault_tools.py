@@ -137,6 +137,8 @@ def stops(module: str, count: int, report: str, args) -> int:
             os.setpgrp()
             os.dup2(log.fileno(), 1)
             os.dup2(log.fileno(), 2)
+            import faulthandler     # a child that hangs dumps its threads' stacks on SIGUSR1
+            faulthandler.register(signal.SIGUSR1, all_threads=True)
             code = 1
             try:
                 code = main(['node'] + [a.replace('{i}', str(i)) for a in args])
@@ -157,13 +159,17 @@ def stops(module: str, count: int, report: str, args) -> int:
                 break
             time.sleep(0.01)
         else:
+            os.kill(pid, signal.SIGUSR1)      # where it hangs, into its log
+            time.sleep(1.0)
             os.kill(pid, signal.SIGKILL)
             _, status = os.waitpid(pid, 0)
         log.seek(0)
         text = log.read().decode(errors='replace')
+        hung = os.waitstatus_to_exitcode(status) == -signal.SIGKILL
         results.append({'signal': int(sig), 'exit': os.waitstatus_to_exitcode(status),
                         'traceback': 'Traceback' in text,
-                        'tail': text[-600:] if 'Traceback' in text else ''})
+                        'tail': text[-4000:] if hung else
+                        text[-600:] if 'Traceback' in text else ''})
     with open(report, 'w') as out:
         json.dump(results, out)
     return 0
