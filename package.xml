@@ -38,6 +38,8 @@
   <exec_depend>python3-mcap-pip</exec_depend>
   <exec_depend>python3-distributed-pip</exec_depend>
   <exec_depend>python3-imageio-ffmpeg-pip</exec_depend>
+  <!-- numba compiles the controller step (impact_qp/core/jit.py); it needs the numpy above. -->
+  <exec_depend>python3-numba-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-rosbags-pip</test_depend>

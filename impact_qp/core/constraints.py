@@ -23,6 +23,7 @@ import numpy as np
 
 from impact_qp.core.errors import ConfigurationError
 from impact_qp.core.impact_model import impulsive_torque_matrix_eq19, unit_normal
+from impact_qp.core.jit import kernel
 from impact_qp.core.layout import INF, Layout
 from impact_qp.core.robot_model import DynamicsState, JointLimits
 
@@ -105,10 +106,28 @@ def joint_position_limits_eq7(layout: Layout, st: DynamicsState, lim: JointLimit
     if out is None:
         out = Rows.new('eq7_joint_position', layout.constant(
             ('eq7', dt), lambda: layout.block_rows(layout.n, ddq=layout.eye * dt ** 2)))
-    base = st.dq * dt
-    base += st.q
-    np.subtract(lim.bounds('position'), base, out=out.lu)
+    position_bounds_ahead(st.q, st.dq, float(dt), lim.bounds('position'), out.lu)
     return out
+
+
+@kernel
+def position_bounds_ahead(q, dq, horizon, bounds, lu):
+    """lu = bounds − (q + q̇ h) for the [lower; upper] pair ``bounds``: the bounds on what the
+    remaining terms of a position prediction q + q̇ h + ... may add ((7) with h = Δt, the
+    corrected (16) with h = 2Δt)."""
+    for j in range(q.shape[0]):
+        base = dq[j] * horizon + q[j]
+        lu[0, j] = bounds[0, j] - base
+        lu[1, j] = bounds[1, j] - base
+
+
+@kernel
+def bounds_less(bounds, shift, lu):
+    """lu = bounds − shift for the [lower; upper] pair ``bounds`` ((8), (17): the velocity
+    bounds less q̇; (21): the torque bounds less N)."""
+    for j in range(shift.shape[0]):
+        lu[0, j] = bounds[0, j] - shift[j]
+        lu[1, j] = bounds[1, j] - shift[j]
 
 
 def joint_velocity_limits_eq8(layout: Layout, st: DynamicsState, lim: JointLimits,
@@ -117,7 +136,7 @@ def joint_velocity_limits_eq8(layout: Layout, st: DynamicsState, lim: JointLimit
     if out is None:
         out = Rows.new('eq8_joint_velocity', layout.constant(
             ('eq8', dt), lambda: layout.block_rows(layout.n, ddq=layout.eye * dt)))
-    np.subtract(lim.bounds('velocity'), st.dq, out=out.lu)
+    bounds_less(lim.bounds('velocity'), st.dq, out.lu)
     return out
 
 
@@ -129,11 +148,21 @@ def torque_limits_eq9(layout: Layout, st: DynamicsState, lim: JointLimits,
     """
     if out is None:
         out = Rows.new('eq9_torque', layout.zeros(layout.n))
-    out.C[:, layout.ddq] = st.M
-    shift = st.J.T @ np.asarray(f_ext, dtype=float)
-    shift -= st.N
-    np.add(lim.bounds('torque'), shift, out=out.lu)
+    torque_rows_eq9(st.M, st.N, st.J, np.asarray(f_ext, dtype=float), lim.bounds('torque'),
+                    out.C[:, layout.ddq], out.lu)
     return out
+
+
+@kernel
+def torque_rows_eq9(M, N, J, f, bounds, C, lu):
+    """(9) into C (its q̈ block) = M and lu = bounds + Jᵀ f − N."""
+    n = N.shape[0]
+    for j in range(n):
+        for k in range(n):
+            C[j, k] = M[j, k]
+        shift = J[0, j] * f[0] + J[1, j] * f[1] + J[2, j] * f[2] - N[j]
+        lu[0, j] = bounds[0, j] + shift
+        lu[1, j] = bounds[1, j] + shift
 
 
 def torque_limits_eq21(layout: Layout, st: DynamicsState, lim: JointLimits,
@@ -141,13 +170,21 @@ def torque_limits_eq21(layout: Layout, st: DynamicsState, lim: JointLimits,
     """(21): τ_min ≤ M q̈ + N − Jᵀ K λ ≤ τ_max, coupling the contact force f_QP = K λ."""
     if out is None:
         out = Rows.new('eq21_torque_with_contact_force', layout.zeros(layout.n))
-    C = out.C
-    C[:, layout.ddq] = st.M
-    lam = C[:, layout.lam]
-    np.matmul(st.J.T, K, out=lam)
-    np.negative(lam, out=lam)
-    np.subtract(lim.bounds('torque'), st.N, out=out.lu)
+    torque_rows_eq21(st.M, st.N, st.J, K, lim.bounds('torque'), out.C[:, layout.ddq],
+                     out.C[:, layout.lam], out.lu)
     return out
+
+
+@kernel
+def torque_rows_eq21(M, N, J, K, bounds, C_ddq, C_lam, lu):
+    """(21) into C's q̈ block = M, its λ block = −Jᵀ K, and lu = bounds − N."""
+    n = N.shape[0]
+    for j in range(n):
+        for k in range(n):
+            C_ddq[j, k] = M[j, k]
+        for k in range(K.shape[1]):
+            C_lam[j, k] = -(J[0, j] * K[0, k] + J[1, j] * K[1, k] + J[2, j] * K[2, k])
+    bounds_less(bounds, N, lu)
 
 
 def tangent_basis(n):
@@ -200,9 +237,20 @@ def jump_prediction_eq22(layout: Layout, st: DynamicsState, B: np.ndarray, dt: f
         A = layout.constant('eq22_identity',
                             lambda: layout.block_rows(layout.n, dq_jump=layout.eye)).copy()
         out = Equality('eq22_jump_prediction', A, np.empty(layout.n))
-    np.multiply(B, -dt, out=out.A[:, layout.ddq])
-    np.matmul(B, st.dq, out=out.b)
+    jump_rows_eq22(B, st.dq, float(dt), out.A[:, layout.ddq], out.b)
     return out
+
+
+@kernel
+def jump_rows_eq22(B, dq, dt, A, b):
+    """(22) into A (its q̈ block) = −Δt B and b = B q̇."""
+    n = dq.shape[0]
+    for j in range(n):
+        acc = 0.0
+        for k in range(n):
+            A[j, k] = B[j, k] * -dt
+            acc += B[j, k] * dq[k]
+        b[j] = acc
 
 
 def position_limits_under_jump_eq16(layout: Layout, st: DynamicsState, lim: JointLimits,
@@ -230,9 +278,7 @@ def position_limits_under_jump_eq16(layout: Layout, st: DynamicsState, lim: Join
         out = Rows.new('eq16_position_under_jump', layout.constant(
             ('eq16', dt), lambda: layout.block_rows(layout.n, ddq=eye * dt ** 2,
                                                     dq_jump=eye * dt)))
-    base = st.dq * (2.0 * dt)
-    base += st.q
-    np.subtract(lim.bounds('position'), base, out=out.lu)
+    position_bounds_ahead(st.q, st.dq, 2.0 * dt, lim.bounds('position'), out.lu)
     return out
 
 
@@ -252,7 +298,7 @@ def velocity_limits_under_jump_eq17(layout: Layout, st: DynamicsState, lim: Join
             C = layout.constant(('eq17', dt), lambda: layout.block_rows(layout.n, ddq=eye * dt,
                                                                         dq_jump=eye))
         out = Rows.new('eq17_velocity_under_jump' + ('_literal' if literal else ''), C)
-    np.subtract(lim.bounds('velocity'), st.dq, out=out.lu)
+    bounds_less(lim.bounds('velocity'), st.dq, out.lu)
     return out
 
 
@@ -273,11 +319,22 @@ def impulsive_torque_limits_eq20(layout: Layout, st: DynamicsState, n, c_max: fl
         T = impulsive_torque_matrix_eq19(st.J, st.M_inv, n, c_max, delta_t, jump_model, G)
     if out is None:
         out = Rows.new('eq20_impulsive_torque', layout.zeros(layout.n))
-    np.multiply(T, dt, out=out.C[:, layout.ddq])
-    bias = T @ st.dq
-    np.subtract(dtau_min, bias, out=out.lb)
-    np.subtract(dtau_max, bias, out=out.ub)
+    impulsive_torque_rows_eq20(T, st.dq, float(dt), dtau_min, dtau_max, out.C[:, layout.ddq],
+                               out.lb, out.ub)
     return out
+
+
+@kernel
+def impulsive_torque_rows_eq20(T, dq, dt, dtau_min, dtau_max, C, lb, ub):
+    """(20) into C (its q̈ block) = Δt T, lb = δτ_min − T q̇ and ub = δτ_max − T q̇."""
+    n = dq.shape[0]
+    for j in range(n):
+        bias = 0.0
+        for k in range(n):
+            C[j, k] = T[j, k] * dt
+            bias += T[j, k] * dq[k]
+        lb[j] = dtau_min[j] - bias
+        ub[j] = dtau_max[j] - bias
 
 
 DELAYED = 'impact_after_delay'    # name of the robust form's delay rows
@@ -305,23 +362,31 @@ def impact_limits_after_delay(layout: Layout, st_d: DynamicsState, lim: JointLim
     n = layout.n
     if out is None:
         out = Rows.new(DELAYED, layout.zeros(3 * n))
-    C = out.C
-    ddq = layout.ddq
-    eye = layout.eye
-    IB = B + eye
-    np.multiply(IB, dt * dt, out=C[:n, ddq])            # (16): Δt² (I + B)
-    np.multiply(IB, dt, out=C[n:2 * n, ddq])            # (17): Δt (I + B)
-    np.multiply(T, dt, out=C[2 * n:, ddq])              # (20): Δt T
-    jump = B @ st_d.dq
-    base16 = st_d.q + (2.0 * dt) * st_d.dq + dt * jump
-    base17 = st_d.dq + jump
-    base20 = T @ st_d.dq
-    lu = out.lu
-    lu[:, :n] = lim.bounds('position') - base16
-    lu[:, n:2 * n] = lim.bounds('velocity') - base17
-    lu[0, 2 * n:] = dtau_min - base20
-    lu[1, 2 * n:] = dtau_max - base20
+    delayed_impact_rows(st_d.q, st_d.dq, B, T, float(dt), lim.bounds('position'),
+                        lim.bounds('velocity'), dtau_min, dtau_max, out.C[:, layout.ddq],
+                        out.lu)
     return out
+
+
+@kernel
+def delayed_impact_rows(q, dq, B, T, dt, position, velocity, dtau_min, dtau_max, C, lu):
+    """The 3n rows of :func:`impact_limits_after_delay` into C (its q̈ block) and lu."""
+    n = dq.shape[0]
+    for j in range(n):
+        jump = 0.0
+        base20 = 0.0
+        for k in range(n):
+            ib = B[j, k] + (1.0 if j == k else 0.0)
+            C[j, k] = ib * (dt * dt)                    # (16): Δt² (I + B)
+            C[n + j, k] = ib * dt                       # (17): Δt (I + B)
+            C[2 * n + j, k] = T[j, k] * dt              # (20): Δt T
+            jump += B[j, k] * dq[k]
+            base20 += T[j, k] * dq[k]
+        base16 = q[j] + (2.0 * dt) * dq[j] + dt * jump
+        base17 = dq[j] + jump
+        lu[0, j], lu[1, j] = position[0, j] - base16, position[1, j] - base16
+        lu[0, n + j], lu[1, n + j] = velocity[0, j] - base17, velocity[1, j] - base17
+        lu[0, 2 * n + j], lu[1, 2 * n + j] = dtau_min[j] - base20, dtau_max[j] - base20
 
 
 def impact_limits_after_delay_inactive(layout: Layout, out: Optional[Rows] = None) -> Rows:
@@ -400,24 +465,35 @@ def link_clearance_velocity_damper(layout: Layout, s: np.ndarray, s_rows: np.nda
     m = s.shape[0]
     if out is None:
         out = Rows.new(CLEARANCE, layout.zeros(m))
-    d = s_ref - s
-    if ref_rows is None:
-        rel_rows = -s_rows
-        rel_drift = -s_drift
-    else:
-        rel_rows = ref_rows[None, :] - s_rows
-        rel_drift = ref_drift - s_drift
-    # lb = −(d − d_s)/T_c − ḋ − Δt d̈(q̈ = 0), written in place
-    lb = out.lb
-    np.subtract(margin, d, out=lb)
-    lb /= time_constant
-    lb -= rel_rows @ dq
-    rel_drift *= dt
-    lb -= rel_drift
-    lb[~(active & (d < influence))] = -INF
-    np.multiply(rel_rows, dt, out=out.C[:, layout.ddq])
-    out.ub[...] = INF
+    moving = ref_rows is not None
+    velocity_damper_rows(s, s_rows, s_drift, dq, float(s_ref), ref_rows if moving else dq,
+                         float(ref_drift), moving, margin, float(time_constant),
+                         float(influence), float(dt), active, out.C[:, layout.ddq], out.lb,
+                         out.ub)
     return out
+
+
+@kernel
+def velocity_damper_rows(s, s_rows, s_drift, dq, s_ref, ref_rows, ref_drift, moving_ref,
+                         margin, time_constant, influence, dt, active, C, lb, ub):
+    """The rows of :func:`link_clearance_velocity_damper` into C (its q̈ block), lb and ub:
+    with the relative rows r_i = ref_rows − s_rows_i (−s_rows_i for a fixed reference),
+    C_i = Δt r_i and lb_i = (d_s,i − d_i)/T_c − r_i q̇ − Δt (ref_drift − s_drift_i), −inf where
+    the row does not apply; ub = +inf."""
+    m, n = s_rows.shape
+    for i in range(m):
+        gap = s_ref - s[i]
+        rate = 0.0
+        for j in range(n):
+            r = ref_rows[j] - s_rows[i, j] if moving_ref else -s_rows[i, j]
+            rate += r * dq[j]
+            C[i, j] = r * dt
+        rel_drift = ref_drift - s_drift[i] if moving_ref else -s_drift[i]
+        if active[i] and gap < influence:
+            lb[i] = (margin[i] - gap) / time_constant - rate - rel_drift * dt
+        else:
+            lb[i] = -INF
+        ub[i] = INF
 
 
 def link_clearance_inactive(layout: Layout, m: int, out: Optional[Rows] = None) -> Rows:

@@ -28,6 +28,7 @@ from typing import Optional, Tuple
 import numpy as np
 
 from impact_qp.core.errors import ConfigurationError
+from impact_qp.core.jit import kernel
 
 JUMP_MODELS = ('paper', 'frictionless', 'sticking')
 
@@ -71,19 +72,41 @@ def average_impulsive_force_eq5(M_eq: np.ndarray, dp_dot: np.ndarray,
 
 def equivalent_mass_eq6(J: np.ndarray, M_inv: np.ndarray) -> np.ndarray:
     """(6): M_eq = (J M⁻¹ Jᵀ)⁻¹, the operational-space inertia at the contact point [kg]."""
-    return _inverse3(J @ M_inv @ J.T)
+    out = np.empty((3, 3))
+    _check_inverse(equivalent_mass_into(J, M_inv, out))
+    return out
 
 
-def _inverse3(A: np.ndarray) -> np.ndarray:
-    """Inverse of a 3×3 matrix by its adjugate (numpy's inv costs ~15 µs at this size)."""
-    (a, b, c), (d, e, f), (g, h, i) = A.tolist()
-    co = [e * i - f * h, c * h - b * i, b * f - c * e,
-          f * g - d * i, a * i - c * g, c * d - a * f,
-          d * h - e * g, b * g - a * h, a * e - b * d]
-    det = a * co[0] + b * co[3] + c * co[6]
-    if abs(det) < 1e-300:
+def _check_inverse(ok: bool) -> None:
+    if not ok:
         raise np.linalg.LinAlgError('singular 3x3 matrix (contact Jacobian rank-deficient)')
-    return np.array(co).reshape(3, 3) / det
+
+
+@kernel
+def equivalent_mass_into(J, M_inv, out):
+    """(6) into ``out``: J M⁻¹ Jᵀ, then its inverse by the adjugate in place; False where it is
+    singular."""
+    n = M_inv.shape[0]
+    for r in range(3):
+        for c in range(3):
+            acc = 0.0
+            for k in range(n):
+                row = 0.0
+                for j in range(n):
+                    row += J[r, j] * M_inv[j, k]
+                acc += row * J[c, k]
+            out[r, c] = acc
+    a, b, c = out[0, 0], out[0, 1], out[0, 2]
+    d, e, f = out[1, 0], out[1, 1], out[1, 2]
+    g, h, i = out[2, 0], out[2, 1], out[2, 2]
+    c0, c3, c6 = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * c0 + b * c3 + c * c6
+    if abs(det) < 1e-300:
+        return False
+    out[0, 0], out[0, 1], out[0, 2] = c0 / det, (c * h - b * i) / det, (b * f - c * e) / det
+    out[1, 0], out[1, 1], out[1, 2] = c3 / det, (a * i - c * g) / det, (c * d - a * f) / det
+    out[2, 0], out[2, 1], out[2, 2] = c6 / det, (b * g - a * h) / det, (a * e - b * d) / det
+    return True
 
 
 def weighted_pseudo_inverse_eq19(J: np.ndarray, M_inv: np.ndarray) -> np.ndarray:
@@ -91,20 +114,50 @@ def weighted_pseudo_inverse_eq19(J: np.ndarray, M_inv: np.ndarray) -> np.ndarray
     return J.T @ equivalent_mass_eq6(J, M_inv)
 
 
+def jump_model_code(model: str) -> int:
+    """The index of a jump model in :data:`JUMP_MODELS` (what the kernels take), or raise."""
+    if model not in JUMP_MODELS:
+        raise ConfigurationError(f'jump model {model!r} unknown; choose one of {JUMP_MODELS}')
+    return JUMP_MODELS.index(model)
+
+
 def impulse_map(J: np.ndarray, M_inv: np.ndarray, n: np.ndarray, c: float,
                 model: str = 'paper') -> np.ndarray:
     """G (3×3) with contact impulse Π = G ṗ⁻ [N s], for the chosen jump model."""
-    if model not in JUMP_MODELS:
-        raise ConfigurationError(f'jump model {model!r} unknown; choose one of {JUMP_MODELS}')
-    n = unit_normal(n)
-    P = n[:, None] * n
-    if model == 'frictionless':
-        inv_lambda_nn = float(n @ J @ M_inv @ J.T @ n)
-        return -(1.0 + c) * P / inv_lambda_nn
-    M_eq = equivalent_mass_eq6(J, M_inv)
-    if model == 'paper':
-        return -(1.0 + c) * M_eq @ P
-    return -M_eq @ (c * P + np.eye(3))      # (1 + c) P + (I − P)
+    code = jump_model_code(model)
+    out = np.empty((3, 3))
+    _check_inverse(impulse_map_into(J, M_inv, unit_normal(n), float(c), code, out))
+    return out
+
+
+@kernel
+def impulse_map_into(J, M_inv, n, c, model, out):
+    """:func:`impulse_map` into ``out`` for the model of index ``model`` in
+    :data:`JUMP_MODELS`: paper −(1 + c) M_eq P_n, frictionless −(1 + c) P_n / (nᵀ J M⁻¹ Jᵀ n),
+    sticking −M_eq (c P_n + I); False where M_eq does not exist."""
+    if model == 1:
+        inv_lambda_nn = 0.0                 # (Jᵀ n)ᵀ M⁻¹ (Jᵀ n)
+        for j in range(M_inv.shape[0]):
+            vj = n[0] * J[0, j] + n[1] * J[1, j] + n[2] * J[2, j]
+            for k in range(M_inv.shape[0]):
+                inv_lambda_nn += vj * M_inv[j, k] * (n[0] * J[0, k] + n[1] * J[1, k]
+                                                     + n[2] * J[2, k])
+        for r in range(3):
+            for col in range(3):
+                out[r, col] = -(1.0 + c) * (n[r] * n[col]) / inv_lambda_nn
+        return True
+    if not equivalent_mass_into(J, M_inv, out):       # M_eq, then G row by row
+        return False
+    for r in range(3):
+        m0, m1, m2 = out[r, 0], out[r, 1], out[r, 2]
+        mn = m0 * n[0] + m1 * n[1] + m2 * n[2]          # (M_eq n)_r
+        if model == 0:
+            out[r, 0], out[r, 1], out[r, 2] = (-(1.0 + c) * mn * n[0], -(1.0 + c) * mn * n[1],
+                                               -(1.0 + c) * mn * n[2])
+        else:
+            out[r, 0], out[r, 1], out[r, 2] = (-(c * mn * n[0] + m0), -(c * mn * n[1] + m1),
+                                               -(c * mn * n[2] + m2))
+    return True
 
 
 def jump_matrix_eq22(J: np.ndarray, M_inv: np.ndarray, n: np.ndarray, c_max: float,
@@ -118,10 +171,62 @@ def jump_matrix_eq22(J: np.ndarray, M_inv: np.ndarray, n: np.ndarray, c_max: flo
     impulse map, shared with (19)).
     """
     if JtGJ is None:
-        if G is None:
-            G = impulse_map(J, M_inv, n, c_max, model)
-        JtGJ = J.T @ G @ J
-    return M_inv @ JtGJ
+        JtGJ = _joint_impulse_map(J, M_inv, n, c_max, model, G)
+    out = np.empty_like(JtGJ)
+    jump_matrix_into(M_inv, JtGJ, out)
+    return out
+
+
+def _joint_impulse_map(J, M_inv, n, c, model, G):
+    if G is None:
+        G = impulse_map(J, M_inv, n, c, model)
+    out = np.empty((J.shape[1], J.shape[1]))
+    joint_impulse_map_into(J, G, out)
+    return out
+
+
+@kernel
+def joint_impulse_map_into(J, G, out):
+    """Jᵀ G J into ``out``: the joint-space impulse map, shared by (19)/(20) and (22)."""
+    out[:, :] = 0.0
+    for r in range(3):
+        for k in range(J.shape[1]):
+            gk = G[r, 0] * J[0, k] + G[r, 1] * J[1, k] + G[r, 2] * J[2, k]     # (G J)_rk
+            for j in range(J.shape[1]):
+                out[j, k] += J[r, j] * gk
+
+
+@kernel
+def jump_matrix_into(M_inv, JtGJ, out):
+    """B = M⁻¹ Jᵀ G J of (22) into ``out``."""
+    n = M_inv.shape[0]
+    for j in range(n):
+        for k in range(n):
+            acc = 0.0
+            for i in range(n):
+                acc += M_inv[j, i] * JtGJ[i, k]
+            out[j, k] = acc
+
+
+@kernel
+def impulsive_torque_matrix_into(JtGJ, delta_t, out):
+    """T = Jᵀ G J / δt of (19) into ``out``."""
+    n = JtGJ.shape[0]
+    for j in range(n):
+        for k in range(n):
+            out[j, k] = JtGJ[j, k] / delta_t
+
+
+@kernel
+def impact_matrices_into(J, M_inv, n, c, delta_t, model, G, JtGJ, B, T):
+    """G of :func:`impulse_map`, Jᵀ G J, B of (22) and T of (19) at one state, into the
+    outputs; False where M_eq does not exist."""
+    if not impulse_map_into(J, M_inv, n, c, model, G):
+        return False
+    joint_impulse_map_into(J, G, JtGJ)
+    jump_matrix_into(M_inv, JtGJ, B)
+    impulsive_torque_matrix_into(JtGJ, delta_t, T)
+    return True
 
 
 def joint_velocity_jump_eq22(J: np.ndarray, M_inv: np.ndarray, n: np.ndarray, c_max: float,
@@ -139,13 +244,18 @@ def impulsive_torque_matrix_eq19(J: np.ndarray, M_inv: np.ndarray, n: np.ndarray
     ``G`` may pass a precomputed :func:`impulse_map` for the same arguments, ``JtGJ`` the
     product Jᵀ G J.
     """
+    check_impact_duration(delta_t)
+    if JtGJ is None:
+        JtGJ = _joint_impulse_map(J, M_inv, n, c, model, G)
+    out = np.empty_like(JtGJ)
+    impulsive_torque_matrix_into(JtGJ, float(delta_t), out)
+    return out
+
+
+def check_impact_duration(delta_t: float) -> None:
+    """Raise ConfigurationError unless δt > 0."""
     if delta_t <= 0:
         raise ConfigurationError(f'impact duration delta_t must be > 0 s, got {delta_t}')
-    if JtGJ is None:
-        if G is None:
-            G = impulse_map(J, M_inv, n, c, model)
-        JtGJ = J.T @ G @ J
-    return JtGJ / delta_t
 
 
 def impulsive_torque_eq19(J: np.ndarray, M_inv: np.ndarray, n: np.ndarray, c: float,

@@ -15,12 +15,14 @@ meshes and for spheres and cylinders up to the sampling stated there.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import List, Optional, Tuple
 
 import numpy as np
 import pinocchio as pin
 
 from impact_qp.core.errors import ConfigurationError
+from impact_qp.core.jit import kernel
 
 _CYLINDER_SAMPLES = 24     # points on each rim of a cylinder
 
@@ -164,9 +166,9 @@ class LinkGeometry:
         return [b.name for b in self.bodies]
 
     def _prepare(self, model: pin.Model) -> None:
-        """Once: which joints move each body (its Jacobian's columns), and the bodies' points
+        """Once: which joints move each body (its Jacobian's columns), the bodies' points
         padded to one (bodies × points × 3) array (a body's first point repeats; a repeat
-        never wins the support search over the point it copies)."""
+        never wins the support search over the point it copies), and the outputs."""
         self._joints = [b.joint for b in self.bodies]
         self._masks = np.array([[1.0 if k in set(model.supports[j]) else 0.0
                                  for k in range(1, model.njoints)] for j in self._joints])
@@ -178,55 +180,81 @@ class LinkGeometry:
             k = len(body.points)
             self._points[i, :k], self._radius[i, :k] = body.points, body.radius
             self._points[i, k:], self._radius[i, k:] = body.points[0], body.radius[0]
-        self._rows = np.arange(m)
-        self._has_radius = bool(np.any(self._radius != 0.0))
-        self._line = np.empty((m, 6))
+        self._placements = np.empty((m, 4, 4))
+        self._d, self._motion = np.empty(3), np.empty(12)
+        self._support = Support(names=self.names, advance=np.empty(m),
+                                rows=np.empty((m, model.nv)), drift=np.empty(m))
 
     def support(self, model: pin.Model, data: pin.Data, n: np.ndarray, q: np.ndarray,
                 dq: np.ndarray) -> Support:
         """Support points along −n at (q, q̇), from ``data`` as :meth:`RobotModel.update` (one
         computeAllTerms) left it at (q, q̇): the joint placements, the world-frame joint
         Jacobians ``data.J`` and their time variation ``data.dJ`` (computeAllTerms fills both,
-        equal to computeJointJacobiansTimeVariation's to the last bit)."""
+        equal to computeJointJacobiansTimeVariation's to the last bit).
+
+        The arrays of the :class:`Support` returned are the same every call, overwritten by
+        the next one (copy them to keep them)."""
         if self._masks is None:
             self._prepare(model)
-        d = -np.asarray(n, dtype=float)
-        cross_d = (d @ _SKEW).reshape(3, 3)       # x @ cross_d = x × d, row-wise
-        # World-frame joint Jacobians J and J̇ (spatial, at the world origin): a body's
-        # (v₀, ω) = J q̇ and, at q̈ = 0, (a₀, α) = J̇ q̇, over the joints that move it.
-        placements = np.array([data.oMi[j].homogeneous for j in self._joints])
-        R, t = placements[:, :3, :3], placements[:, :3, 3]
-        local_dir = d @ R                                   # Rᵀ d per body (bodies × 3)
-        reach = np.matmul(self._points, local_dir[:, :, None])[:, :, 0]
-        if self._has_radius:
-            reach += self._radius
-        k = reach.argmax(axis=1)
-        p_local = self._points[self._rows, k]
-        advance = t @ d + reach[self._rows, k]
-        P = np.matmul(R, p_local[:, :, None])[:, :, 0] + t   # support points, world
-        motion = (self._masks * dq) @ np.concatenate((data.J, data.dJ)).T
-        # ṡ = dᵀṗ with ṗ = v₀ + ω × P, so dᵀṗ = [d; P × d]ᵀ (v₀, ω): one row per body on the
-        # joints that move it.
-        line = self._line
-        line[:, :3] = d
-        np.matmul(P, cross_d, out=line[:, 3:])
-        rows = line @ data.J
-        rows *= self._masks
-        # s̈ at q̈ = 0: dᵀp̈ with p̈ = a₀ + α × P + ω × ṗ, i.e. [d; P × d]ᵀ (a₀, α) + ṗᵀ (d × ω)
-        w = motion[:, 3:6]
-        p_dot = motion[:, :3] + _cross(w, P)
-        drift = (line * motion[:, 6:]).sum(axis=1) - (p_dot * (w @ cross_d)).sum(axis=1)
-        return Support(names=self.names, advance=advance, rows=rows, drift=drift)
+        oMi, H = data.oMi, self._placements
+        for i, j in enumerate(self._joints):
+            H[i] = oMi[j].homogeneous
+        d = self._d
+        np.negative(n, out=d)
+        out = self._support
+        support_points(self._points, self._radius, self._masks, H, data.J, data.dJ, d,
+                       np.asarray(dq, dtype=float), self._motion, out.advance, out.rows,
+                       out.drift)
+        return out
 
 
-# [a]× flattened row-major, as a linear map of a: (a @ _SKEW).reshape(3, 3) @ b = a × b
-_SKEW = np.zeros((3, 9))
-for _i, _j, _k, _sign in ((0, 2, 1, 1.0), (0, 1, 2, -1.0), (1, 0, 2, 1.0), (1, 2, 0, -1.0),
-                          (2, 1, 0, 1.0), (2, 0, 1, -1.0)):
-    _SKEW[_i, 3 * _j + _k] = _sign
+@kernel
+def support_points(points, radius, masks, placements, J, dJ, d, dq, motion, advance, rows,
+                   drift):
+    """Each body's support point along d = −n, its reach, its rows and its drift, into
+    ``advance``, ``rows`` and ``drift`` (one entry or row per body).
 
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross products of (m×3) arrays, as [aᵢ]× bᵢ (np.cross is several times slower
-    at this size)."""
-    return np.matmul((a @ _SKEW).reshape(-1, 3, 3), b[:, :, None])[:, :, 0]
+    ``points`` (m×w×3) and ``radius`` (m×w) per body in its joint's frame, ``masks`` (m×n) the
+    joints that move each body, ``placements`` (m×4×4) the joints' world placements, ``J``
+    and ``dJ`` (6×n) the world-frame joint Jacobians and their time variation, ``motion`` a
+    workspace of 12 entries. With P the
+    support point in the world and (v₀, ω) = J q̇, (a₀, α) = J̇ q̇ over the joints that move
+    the body: advance = dᵀP + radius; ṡ = dᵀṗ, ṗ = v₀ + ω × P, so rows = [d; P × d]ᵀ J; and at
+    q̈ = 0, s̈ = dᵀp̈ with p̈ = a₀ + α × P + ω × ṗ: drift = [d; P × d]ᵀ (a₀, α) + ṗᵀ (d × ω).
+    """
+    m, w, n = points.shape[0], points.shape[1], dq.shape[0]
+    d0, d1, d2 = d[0], d[1], d[2]
+    for i in range(m):
+        H = placements[i]
+        lx = H[0, 0] * d0 + H[1, 0] * d1 + H[2, 0] * d2       # Rᵀ d, the direction in the
+        ly = H[0, 1] * d0 + H[1, 1] * d1 + H[2, 1] * d2       # joint's frame
+        lz = H[0, 2] * d0 + H[1, 2] * d1 + H[2, 2] * d2
+        best, top = 0, -math.inf
+        for k in range(w):
+            r = points[i, k, 0] * lx + points[i, k, 1] * ly + points[i, k, 2] * lz + radius[i, k]
+            if r > top:
+                top, best = r, k
+        advance[i] = H[0, 3] * d0 + H[1, 3] * d1 + H[2, 3] * d2 + top
+        p0, p1, p2 = points[i, best, 0], points[i, best, 1], points[i, best, 2]
+        px = H[0, 0] * p0 + H[0, 1] * p1 + H[0, 2] * p2 + H[0, 3]
+        py = H[1, 0] * p0 + H[1, 1] * p1 + H[1, 2] * p2 + H[1, 3]
+        pz = H[2, 0] * p0 + H[2, 1] * p1 + H[2, 2] * p2 + H[2, 3]
+        line = (d0, d1, d2, py * d2 - pz * d1, pz * d0 - px * d2, px * d1 - py * d0)
+        motion[:] = 0.0                  # (v₀, ω, a₀, α) of the body
+        for j in range(n):
+            s = masks[i, j] * dq[j]
+            row = 0.0
+            for c in range(6):
+                motion[c] += J[c, j] * s
+                motion[6 + c] += dJ[c, j] * s
+                row += line[c] * J[c, j]
+            rows[i, j] = row * masks[i, j]
+        wx, wy, wz = motion[3], motion[4], motion[5]
+        vx = motion[0] + (wy * pz - wz * py)                  # ṗ = v₀ + ω × P
+        vy = motion[1] + (wz * px - wx * pz)
+        vz = motion[2] + (wx * py - wy * px)
+        acc = 0.0
+        for c in range(6):
+            acc += line[c] * motion[6 + c]
+        drift[i] = acc - (vx * (wy * d2 - wz * d1) + vy * (wz * d0 - wx * d2)
+                          + vz * (wx * d1 - wy * d0))

@@ -24,7 +24,9 @@ import proxsuite
 
 from impact_qp.core import constraints as cons
 from impact_qp.core.errors import ConfigurationError
-from impact_qp.core.impact_model import impulse_map, impulsive_torque_matrix_eq19, jump_matrix_eq22
+from impact_qp.core.impact_model import (check_impact_duration, impact_matrices_into,
+                                         jump_model_code, unit_normal)
+from impact_qp.core.jit import kernel
 from impact_qp.core.layout import INF, Layout
 from impact_qp.core.robot_model import DynamicsState, JointLimits
 from impact_qp.core.tasks import Regularization, Task
@@ -69,8 +71,11 @@ class QPProblem:
 
     def slack(self, x: np.ndarray, Cx: Optional[np.ndarray] = None) -> np.ndarray:
         """Row-wise min(C x − l, u − C x): negative where a row is violated."""
-        y = self.C @ x if Cx is None else Cx
-        return np.minimum(y - self.l, self.u - y)
+        if Cx is None:
+            Cx = self.C @ x
+        out = np.empty(Cx.shape[0])
+        row_slack(self.l, self.u, Cx, out)
+        return out
 
     def margins(self, x: np.ndarray, Cx: Optional[np.ndarray] = None,
                 slack: Optional[np.ndarray] = None,
@@ -171,9 +176,10 @@ def assemble_problem(layout: Layout, st: DynamicsState, lim: JointLimits, dt: fl
         if lin is not None:
             g += task.weight * lin
     if rows:
-        R = np.concatenate(rows)
-        H = H + R.T @ R
-        g -= R.T @ np.concatenate(rhs)
+        R, r = np.concatenate(rows), np.concatenate(rhs)
+        H, ls_g = np.empty_like(H), np.empty(layout.size)
+        least_squares_objective(R, r, np.ones(R.shape[0]), reg.hessian(layout), H, ls_g)
+        g += ls_g
     else:
         H = H.copy()
     starts = layout.constant(('group_starts',) + tuple(r.C.shape[0] for r in ineq),
@@ -186,14 +192,38 @@ def assemble_problem(layout: Layout, st: DynamicsState, lim: JointLimits, dt: fl
                      group_starts=starts)
 
 
-def impact_matrices(st: DynamicsState, imp: ImpactParameters):
-    """(G, B, T): the impulse map, B of (22) and T of (19) at one state, sharing Jᵀ G J."""
-    G = impulse_map(st.J, st.M_inv, imp.normal, imp.restitution_max, imp.jump_model)
-    JtGJ = st.J.T @ G @ st.J           # joint-space impulse map, shared by (19)/(20) and (22)
-    B = jump_matrix_eq22(st.J, st.M_inv, imp.normal, imp.restitution_max, imp.jump_model,
-                         JtGJ=JtGJ)
-    T19 = impulsive_torque_matrix_eq19(st.J, st.M_inv, imp.normal, imp.restitution_max,
-                                       imp.impact_duration, imp.jump_model, JtGJ=JtGJ)
+@kernel
+def least_squares_objective(R, r, scale, Q2, H, g):
+    """½ xᵀ H x + gᵀ x of Σ_k (scale_k (R_k x − r_k))² + ½ xᵀ Q2 x into H and g: H = Q2 +
+    (S R)ᵀ (S R) and g = −(S R)ᵀ (S r), S = diag(scale); R's rows are the tasks' A rows, the
+    scales √(2 w) of their weights."""
+    rows, nx = R.shape
+    for i in range(nx):
+        acc = 0.0
+        for k in range(rows):
+            acc -= scale[k] * R[k, i] * (scale[k] * r[k])
+        g[i] = acc
+        for j in range(i, nx):
+            acc = 0.0
+            for k in range(rows):
+                acc += scale[k] * R[k, i] * (scale[k] * R[k, j])
+            H[i, j] = acc + Q2[i, j]
+            H[j, i] = acc + Q2[j, i]
+
+
+def impact_matrices(st: DynamicsState, imp: ImpactParameters, out=None):
+    """(G, B, T): the impulse map, B of (22) and T of (19) at one state, sharing Jᵀ G J
+    (written into ``out`` = (G, JᵀGJ, B, T) when given)."""
+    code = jump_model_code(imp.jump_model)
+    check_impact_duration(imp.impact_duration)
+    if out is None:
+        n = st.J.shape[1]
+        out = (np.empty((3, 3)), np.empty((n, n)), np.empty((n, n)), np.empty((n, n)))
+    G, JtGJ, B, T19 = out
+    if not impact_matrices_into(st.J, st.M_inv, unit_normal(imp.normal),
+                                float(imp.restitution_max), float(imp.impact_duration), code,
+                                G, JtGJ, B, T19):
+        raise np.linalg.LinAlgError('singular 3x3 matrix (contact Jacobian rank-deficient)')
     return G, B, T19
 
 
@@ -234,6 +264,9 @@ class QPAssembly:
         self._state = {}          # what the last call left in rows written only on change
         self._dtau = (None, None, None)
         self._zero_force = np.zeros(3)
+        self._impact, self._impact_delayed = (
+            (np.empty((3, 3)), np.empty((n, n)), np.empty((n, n)), np.empty((n, n)))
+            for _ in range(2))
         # objective: stacked least-squares rows R, right-hand sides r (see _objective)
         self._tasks = None
 
@@ -252,7 +285,7 @@ class QPAssembly:
                                  separating, clearance, delayed)
         if K is None:
             K = cons.friction_cone_generators(imp.normal, imp.mu, imp.n_generators)
-        G, B, T19 = impact_matrices(st, imp)
+        G, B, T19 = impact_matrices(st, imp, self._impact)
         generic = formulation == 'generic'
         cons.joint_position_limits_eq7(layout, st, lim, dt, out=self._eq7)
         cons.joint_velocity_limits_eq8(layout, st, lim, dt, out=self._eq8)
@@ -274,7 +307,7 @@ class QPAssembly:
             if st_d is None or not impact_rows_on:
                 cons.impact_limits_after_delay_inactive(layout, out=rows)
             else:
-                _, B_d, T_d = impact_matrices(st_d, imp)
+                _, B_d, T_d = impact_matrices(st_d, imp, self._impact_delayed)
                 cons.impact_limits_after_delay(layout, st_d, lim, T_d, B_d, dt, dtau[1],
                                                dtau[2], out=rows)
         if not impact_rows_on:
@@ -338,13 +371,7 @@ class QPAssembly:
             task.least_squares(layout, st, out=out)
         H, g = self.H, self.g
         if self._ls:
-            SR, sr = self._SR, self._sr
-            np.multiply(self._R, self._scale, out=SR)
-            np.matmul(SR.T, SR, out=H)
-            H += reg.hessian(layout)
-            np.multiply(self._r, self._scale[:, 0], out=sr)
-            np.matmul(SR.T, sr, out=g)
-            np.negative(g, out=g)
+            least_squares_objective(self._R, self._r, self._scale, reg.hessian(layout), H, g)
         else:
             H[...] = reg.hessian(layout)
             g[...] = 0.0
@@ -369,8 +396,7 @@ class QPAssembly:
         rows = sum(A.shape[0] for _, A in blocks)
         self._R = np.zeros((rows, layout.size))
         self._r = np.zeros(rows)
-        self._SR, self._sr = np.zeros_like(self._R), np.zeros(rows)
-        self._scale = np.concatenate(scales)[:, None] if scales else np.zeros((0, 1))
+        self._scale = np.concatenate(scales) if scales else np.zeros(0)
         self._ls, start = [], 0
         for task, A in blocks:
             stop = start + A.shape[0]
@@ -478,11 +504,10 @@ class ProxQPSolver:
         Cx = slack = None
         violation = eq_residual = self.last_complementarity = math.inf
         if math.isfinite(float(x.sum())):
-            Cx = prob.C @ x
-            slack = prob.slack(x, Cx)
-            eq_residual = float(np.abs(prob.A @ x - prob.b).max()) if prob.b.size else 0.0
-            violation = max(0.0, -float(slack.min()), eq_residual)
-            self.last_complementarity = complementarity(prob, Cx, np.asarray(res.z))
+            # fresh arrays: the step's output keeps them
+            Cx, slack = np.empty(prob.C.shape[0]), np.empty(prob.C.shape[0])
+            eq_residual, violation, self.last_complementarity = solution_check(
+                prob.C, prob.l, prob.u, prob.A, prob.b, x, res.z, Cx, slack)
         ok = bool(solved and violation <= self.check_tolerance)
         name = _status_name(status)
         if solved and not ok:
@@ -517,12 +542,52 @@ def complementarity(prob: QPProblem, Cx: np.ndarray, z: np.ndarray) -> float:
     at a stationary feasible point whose multipliers sit on rows it has left (the multiplier of
     a row that was active a step earlier), which is not the optimum of a convex QP.
     """
-    upper = z > 0.0
-    gap = np.where(upper, prob.u - Cx, Cx - prob.l)
-    gap /= np.maximum(1.0, np.abs(np.where(upper, prob.u, prob.l)))   # relative to the bound
-    np.minimum(gap, 1.0, out=gap)
-    gap[gap <= ACTIVE_GAP] = 0.0          # rows on their bound are active
-    return float(np.max(np.abs(z) * gap)) if z.size else 0.0
+    return complementarity_of_rows(prob.l, prob.u, Cx, np.asarray(z, dtype=float))
+
+
+@kernel
+def complementarity_of_rows(lower, upper, Cx, z):
+    """:func:`complementarity` of the rows lower ≤ Cx ≤ upper with multipliers z."""
+    worst = 0.0
+    for i in range(z.shape[0]):
+        on_upper = z[i] > 0.0
+        bound = upper[i] if on_upper else lower[i]
+        gap = (bound - Cx[i] if on_upper else Cx[i] - bound) / max(1.0, abs(bound))
+        gap = min(gap, 1.0)
+        if gap <= ACTIVE_GAP:            # rows on their bound are active
+            gap = 0.0
+        worst = max(worst, abs(z[i]) * gap)
+    return worst
+
+
+@kernel
+def row_slack(lower, upper, Cx, out):
+    """min(C x − lower, upper − C x) row by row into ``out``: negative where a row is
+    violated."""
+    for i in range(Cx.shape[0]):
+        out[i] = min(Cx[i] - lower[i], upper[i] - Cx[i])
+
+
+@kernel
+def solution_check(C, lower, upper, A, b, x, z, Cx, slack):
+    """Cx and the slack of a solution x into ``Cx`` and ``slack``; returns (the largest
+    |A x − b|, the largest violation of any row or equality, :func:`complementarity`)."""
+    for i in range(C.shape[0]):
+        acc = 0.0
+        for j in range(x.shape[0]):
+            acc += C[i, j] * x[j]
+        Cx[i] = acc
+    row_slack(lower, upper, Cx, slack)
+    eq_residual = 0.0
+    for i in range(A.shape[0]):
+        acc = 0.0
+        for j in range(x.shape[0]):
+            acc += A[i, j] * x[j]
+        eq_residual = max(eq_residual, abs(acc - b[i]))
+    violation = max(0.0, eq_residual)
+    for i in range(slack.shape[0]):
+        violation = max(violation, -slack[i])
+    return eq_residual, violation, complementarity_of_rows(lower, upper, Cx, z)
 
 
 _SOLVED = proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED
