@@ -128,6 +128,45 @@ class ImpactController:
         self.delay_identifier = DelayIdentifier(self._n_delayed, cfg.dt,
                                                 known=cfg.control_delay_steps)
         self.reset(counters=True)
+        self.compile_time_s = self._compile_kernels()
+
+    def _compile_kernels(self) -> float:
+        """Run the step's code paths once at the start configuration, then forget them; the
+        seconds it took.
+
+        The kernels (:mod:`impact_qp.core.jit`) compile at their first call, one variant per
+        kind of argument (a view or a whole array, a read-only one): a path first taken in
+        a running loop (the generic QP after a live change, the robust form's delay rows)
+        would stall that step for the compile, up to seconds, or the load from numba's cache.
+        Here each path runs once: both formulations, a rebuild and an in-place assembly,
+        the delay rows, a contact force. Everything the steps changed is reset (a new
+        assembly, the solver's warm start, the counters, the last command): the controller
+        starts as if they had not run.
+        """
+        t0 = time.perf_counter()
+        cfg = self.config
+        formulation, uncertainty = cfg.formulation, self.uncertainty
+        q, dq = self.model.neutral(), np.zeros(self.n)
+        if self._n_delayed and uncertainty is None:
+            self.uncertainty = UncertaintySet()       # the delay rows' path
+        try:
+            k = 0
+            for cfg.formulation, steps in (('impact-aware', 3), ('generic', 2),
+                                           ('impact-aware', 2)):
+                for _ in range(steps):
+                    force = -self._n * (2.0 * self.contact_threshold) if k % 2 else None
+                    self.step(k * cfg.dt, q, dq, force)
+                    k += 1
+        finally:
+            cfg.formulation, self.uncertainty = formulation, uncertainty
+            self._assembly = QPAssembly(self.layout, self._n_clearance, self._n_delayed)
+            self._clearance_buf = None
+            self._delayed_states = [None] * self._n_delayed
+            self.last_good_state = self.last_tau = None
+            self._ramp = None
+            self.reset(counters=True)
+            self.solver.solves = self.solver.retries = 0
+        return time.perf_counter() - t0
 
     # ----------------------------------------------------------------- configuration
     READ_ONLY = frozenset({'robot', 'contact_frame', 'contact_offset', 'tool_axis', 'gravity',
