@@ -15,17 +15,24 @@ count) and the full step; the rest of a step (the phase logic, the solution's ch
 torque, the margins) is the full step less the three parts. Then the Panda (``--robots``), and
 the recorded QPs solved again by the other solvers installed (cvxopt, as the paper's authors
 used; quadprog; OSQP; DAQP) with the ratio to proxsuite (``--compare 0`` skips them).
-Without the peer's environment the bench says so and prints ours alone.
+Without the peer's environment the bench says so and prints ours alone. While the loops run,
+one line per round gives the three loops' p50 of that round, in the order they ran.
+
+First, the kernels' compile time (core/jit.py): a fresh interpreter builds a controller with
+numba's cache in an empty folder (the first run on a machine), then a second one with that
+cache (every later run); ``--no-compile-time`` skips them.
 
 The last two lines: ``controller_step_ms p50=<x> p99=<y> step/(update+solve)=<r>`` for the UR5
 impact-aware step (r the ratio of the p50s), then ``ratios: impact-aware/tsid p50=.. p99=..
-generic/tsid p50=.. p99=.. step/(update+solve)=..`` (the goals of issue 26: ≤ 5, ≤ 3, ≤ 1.3).
+generic/tsid p50=.. p99=.. step/(update+solve)=.. (goals 5, 3, 1.3)`` (the goals of issue 26:
+≤ 5, ≤ 3, ≤ 1.3).
 """
 
 import argparse
 import json
 import os
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -133,6 +140,25 @@ def start_peer(python: str, robot: str):
         return None
 
 
+COMPILE_PROBE = ('import json, time; t0 = time.perf_counter(); '
+                 'from impact_qp.core.config import ControllerConfig; '
+                 'from impact_qp.core.controller import ImpactController; '
+                 't1 = time.perf_counter(); ctl = ImpactController(ControllerConfig(robot={!r})); '
+                 'print(json.dumps([t1 - t0, time.perf_counter() - t1, ctl.compile_time_s]))')
+
+
+def compile_times(robot: str) -> None:
+    """Print the kernels' compile time with a cold cache, then their load from it."""
+    with tempfile.TemporaryDirectory(prefix='numba_cache_') as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+        for label in ('first run (empty cache): compile', 'next runs (cached): load'):
+            out = subprocess.run([sys.executable, '-c', COMPILE_PROBE.format(robot)], env=env,
+                                 capture_output=True, text=True, check=True).stdout
+            imports, construct, kernels = json.loads(out.splitlines()[-1])
+            print(f'kernels, {label} {kernels:.2f} s (a fresh process: imports {imports:.2f} s, '
+                  f'the controller built in {construct:.2f} s)')
+
+
 def pct(values, p):
     return float(np.percentile(np.asarray(values) * 1e3, p))
 
@@ -197,6 +223,10 @@ def other_solvers():
     return solvers
 
 
+def p50_of(outs) -> float:
+    return pct([o.step_time_s for o in outs], 50)
+
+
 def print_ours(name: str, outs) -> None:
     ok = sum(o.ok for o in outs)
     iters = [o.iterations for o in outs]
@@ -236,19 +266,26 @@ def main() -> None:
                         help='arms; the first runs against the peer')
     parser.add_argument('--tsid-python', default=str(ROOT / '.venv-tsid' / 'bin' / 'python'),
                         help='interpreter of the TSID peer (bench/make_tsid_env.sh)')
+    parser.add_argument('--no-compile-time', action='store_true',
+                        help="skip the kernels' compile-time probe")
     args = parser.parse_args()
     robots = args.robots.split(',')
     main_robot = robots[0]
+    if not args.no_compile_time:
+        compile_times(main_robot)
     capture = args.compare > 0
     ia = MovingLoop(main_robot, 'impact-aware', True, capture)
     generic = MovingLoop(main_robot, 'generic', False)
     peer = start_peer(args.tsid_python, main_robot)
     block = max(1, args.steps // args.rounds)
-    for _ in range(args.rounds):
+    for k in range(args.rounds):
         ia.run(block)
+        line = f'round {k + 1}: ours impact-aware {p50_of(ia.outs[-block:]):.3f} ms'
         if peer is not None:
             peer.run(block)
+            line += f', TSID {pct(peer.step[-block:], 50):.3f} ms'
         generic.run(block)
+        print(f'{line}, ours generic {p50_of(generic.outs[-block:]):.3f} ms (p50 of the round)')
     print_ours(f'{main_robot} impact-aware, link clearance', ia.outs)
     if capture:
         compare_solvers(ia, args.compare)
@@ -281,7 +318,7 @@ def main() -> None:
     t50, t99 = pct(peer.step, 50), pct(peer.step, 99)
     print(f'ratios: impact-aware/tsid p50={pct(step, 50) / t50:.1f} '
           f'p99={pct(step, 99) / t99:.1f} generic/tsid p50={pct(gen, 50) / t50:.1f} '
-          f'p99={pct(gen, 99) / t99:.1f} step/(update+solve)={own:.2f}')
+          f'p99={pct(gen, 99) / t99:.1f} step/(update+solve)={own:.2f} (goals 5, 3, 1.3)')
 
 
 if __name__ == '__main__':
