@@ -27,6 +27,7 @@ from impact_qp.core.constraints import (friction_cone_generators, link_clearance
 from impact_qp.core.delay import DelayIdentifier, state_after_delay
 from impact_qp.core.errors import ConfigurationError, InputError
 from impact_qp.core.impact_model import unit_normal
+from impact_qp.core.jit import kernel
 from impact_qp.core.layout import Layout
 from impact_qp.core.link_geometry import LinkGeometry
 from impact_qp.core.qp import ImpactParameters, ProxQPSolver, QPAssembly
@@ -107,6 +108,8 @@ class ImpactController:
                                    max_iter_in=cfg.solver_max_iter_in)
         self._assembly = QPAssembly(self.layout, self._n_clearance, self._n_delayed)
         self._clearance_buf: Optional[dict] = None
+        self._zero_force = np.zeros(3)
+        self._zero_force.setflags(write=False)
         self._apply_limits()
         self._refresh_geometry()
         self.counters = {}
@@ -673,13 +676,15 @@ class ImpactController:
             return out
 
         ddq, dq_jump, lam = self.layout.split(res.x)
-        f_qp = self._K @ lam
-        if cfg.formulation == 'generic':
-            f_cmd = f_meas if contact else np.zeros(3)
-        else:
-            f_cmd = f_qp
-        tau = st.M @ ddq + st.N - st.J.T @ f_cmd
-        tau, clipped = self._clip(tau)
+        tau, f_qp, dtau = np.empty(self.n), np.empty(3), np.empty(self.n)
+        # generic (9): the measured force (zero off contact); impact-aware (21): f_QP = K λ
+        measured = cfg.formulation == 'generic'
+        clipped, a_n = command_torque(st.M, st.N, st.J, st.dJ_dq, self._K, self.normal,
+                                      res.x, self.n, f_meas if contact else self._zero_force,
+                                      measured, self.model.limits.tau_max,
+                                      cfg.impact_duration_s, tau, f_qp, dtau)
+        if clipped:
+            self.counters['tau_clipped_steps'] += 1
         if self._ramp is not None:
             # within the window up to the solver's tolerance; exactly within it from here
             tau = np.clip(tau, limits.tau_min, limits.tau_max)
@@ -687,27 +692,19 @@ class ImpactController:
         self.last_tau = tau
         self._f_qp = f_qp
         v_n = T.approach_velocity(st, self.normal)
-        a_n = float(-self.normal @ (st.J @ ddq + st.dJ_dq))
         self._prev = {'t': t, 'v_n': v_n, 'a_n': a_n}
         self._a_n_history.appendleft(a_n)
         return StepOutput(
             t=t, ddq=ddq, tau=tau, status='ok', qp_status=res.status, phase=self.phase,
             formulation=cfg.formulation, task_set=cfg.task_set,
             predicted_dq_jump=dq_jump,          # views of res.x, a fresh array every solve
-            predicted_dtau=st.M @ dq_jump / cfg.impact_duration_s, f_qp=f_qp,
+            predicted_dtau=dtau, f_qp=f_qp,
             f_measured=f_meas, normal_velocity=v_n,
             margins=prob.margins(res.x, slack=res.slack, eq_residual=res.eq_residual),
             solve_time_s=res.solve_time_s, step_time_s=time.perf_counter() - t_start,
             iterations=res.iterations, tau_clipped=clipped, impact_detected=impact,
             update_time_s=t_update - t_start, assemble_time_s=t_assemble - t_update,
             clearance_time_s=t_clearance)
-
-    def _clip(self, tau: np.ndarray):
-        lim = self.model.limits.tau_max
-        clipped = bool((np.abs(tau) > lim * (1 + 1e-9)).any())   # beyond round-off
-        if clipped:
-            self.counters['tau_clipped_steps'] += 1
-        return np.minimum(np.maximum(tau, -lim), lim), clipped
 
     def fallback_torque(self, st: Optional[DynamicsState],
                         previous: Optional[np.ndarray] = None) -> np.ndarray:
@@ -755,3 +752,38 @@ class ImpactController:
             f_qp=np.zeros(3), f_measured=np.zeros(3), normal_velocity=v_n, margins={},
             solve_time_s=0.0, step_time_s=time.perf_counter() - t_start, iterations=0,
             tau_clipped=False, impact_detected=False)
+
+
+@kernel
+def command_torque(M, N, J, dJ_dq, K, normal, x, n, f_fixed, use_fixed, tau_max,
+                   impact_duration, tau, f_qp, dtau):
+    """The command of a solution x = [q̈*, δq̇, λ]: τ* = M q̈* + N − Jᵀ f into ``tau``, clipped
+    to ±τ_max, with f = ``f_fixed`` if ``use_fixed`` (the generic QP's measured force), else
+    the QP's contact force f_QP = K λ (into ``f_qp`` either way); the impulsive torque
+    M δq̇ / δt the jump predicts into ``dtau``. Returns (whether τ* exceeded τ_max beyond
+    round-off, the planned normal acceleration −nᵀ (J q̈* + J̇ q̇))."""
+    for r in range(3):
+        acc = 0.0
+        for k in range(K.shape[1]):
+            acc += K[r, k] * x[2 * n + k]
+        f_qp[r] = acc
+    f = f_fixed if use_fixed else f_qp
+    clipped = False
+    for j in range(n):
+        acc = 0.0
+        jump = 0.0
+        for k in range(n):
+            acc += M[j, k] * x[k]
+            jump += M[j, k] * x[n + k]
+        value = acc + N[j] - (J[0, j] * f[0] + J[1, j] * f[1] + J[2, j] * f[2])
+        if abs(value) > tau_max[j] * (1 + 1e-9):          # beyond round-off
+            clipped = True
+        tau[j] = min(max(value, -tau_max[j]), tau_max[j])
+        dtau[j] = jump / impact_duration
+    a_n = 0.0
+    for r in range(3):
+        acc = dJ_dq[r]
+        for k in range(n):
+            acc += J[r, k] * x[k]
+        a_n -= normal[r] * acc
+    return clipped, a_n
