@@ -62,9 +62,11 @@ def test_update_equals_the_separate_calls(robot):
             worst[name] = max(worst.get(name, 0.0), relative_error(got, ref[name]))
         assert np.array_equal(st.M, st.M.T) and np.array_equal(st.M_inv, st.M_inv.T)
     # Measured: M⁻¹ from the Cholesky factors differs from computeMinverse's by ≤ 1e-14
-    # relative; every other field is bit-equal.
+    # relative; the frame's velocity and acceleration, summed from the joint Jacobians in
+    # frame_terms rather than from Pinocchio's body motions, by ≤ 2.2e-15; M, N, g, the
+    # placement and the Jacobian are bit-equal.
     assert max(worst.values()) <= TOL, worst
-    assert all(worst[name] == 0.0 for name in FIELDS if name != 'M_inv'), worst
+    assert all(worst[name] == 0.0 for name in ('M', 'N', 'g', 'p', 'R', 'J', 'J_ang')), worst
 
 
 def test_a_state_owns_its_arrays():

@@ -15,6 +15,7 @@ import numpy as np
 import pinocchio as pin
 
 from impact_qp.core.errors import ConfigurationError, InputError, UnknownFrameError
+from impact_qp.core.jit import kernel
 from impact_qp.core.robots import RobotSpec, prepared_urdf_text, resolve_robot
 
 CONTACT_FRAME_NAME = 'impact_qp_contact'
@@ -202,7 +203,16 @@ class RobotModel:
                 spec.contact_frame), placement, pin.FrameType.OP_FRAME))
         self.data = self.model.createData()
         self.n = self.model.nv
-        self._lower_mask = np.tri(self.n, k=-1, dtype=bool)    # strictly below the diagonal
+        # The contact frame's joint, its placement in it, and the velocity columns of the
+        # joints that move it (what getFrameJacobian takes of the joint Jacobians).
+        frame = self.model.frames[self.contact_frame_id]
+        self._frame_joint = frame.parentJoint
+        self._frame_placement = np.array(frame.placement.homogeneous)
+        self._frame_mask = np.zeros(self.n)
+        for k in self.model.supports[frame.parentJoint]:
+            if k > 0:
+                joint = self.model.joints[k]
+                self._frame_mask[joint.idx_v:joint.idx_v + joint.nv] = 1.0
         self.joint_names = [self.model.names[i] for i in range(1, self.model.njoints)]
         self.limits = JointLimits(
             q_min=self._override('q_min', q_min, self.model.lowerPositionLimit),
@@ -277,7 +287,7 @@ class RobotModel:
         dq = np.asarray(dq, dtype=float)
         if not checked:
             self.check_state(q, dq)
-        model, data, fid = self.model, self.data, self.contact_frame_id
+        model, data = self.model, self.data
         # One pass of computeAllTerms: kinematics with q̈ = 0 (so frame accelerations are the
         # bias J̇q̇), the upper triangle of M, nle = N(q, q̇), g(q), the joint Jacobians J and
         # their time variation J̇ (link clearance reads the last two from data).
@@ -286,19 +296,21 @@ class RobotModel:
         # tree (computeMinverse runs one) and several times cheaper than numpy's inv.
         pin.cholesky.decompose(model, data)
         M_inv = pin.cholesky.computeMinv(model, data)
-        M = data.M.copy()
-        np.copyto(M, M.T, where=self._lower_mask)   # Pinocchio fills the upper triangle only
-        # The contact frame alone is placed; each call below returns a new array the state
-        # owns, so its fields are views into them (no further copies).
-        pin.updateFramePlacement(model, data, fid)
-        H = data.oMf[fid].homogeneous
-        J6 = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
-        acc = pin.getFrameClassicalAcceleration(model, data, fid, pin.LOCAL_WORLD_ALIGNED).vector
-        vel = pin.getFrameVelocity(model, data, fid, pin.LOCAL_WORLD_ALIGNED).vector
+        # The rest from this pass's arrays in one kernel, into one new block the state owns
+        # (its fields are views of it): M whole (Pinocchio fills the upper triangle), N, g,
+        # and the contact frame's placement, Jacobian, velocity and classical acceleration.
+        n = self.n
+        block = np.empty(n * n + 8 * n + 24)
+        M, J6 = block[:n * n].reshape(n, n), block[n * n:n * n + 6 * n].reshape(6, n)
+        rest = block[n * n + 6 * n:]
+        N, g, H = rest[:n], rest[n:2 * n], rest[2 * n:2 * n + 9].reshape(3, 3)
+        p, vel, acc = rest[2 * n + 9:2 * n + 12], rest[2 * n + 12:2 * n + 18], rest[2 * n + 18:]
+        frame_terms(data.M, data.nle, data.g, data.oMi[self._frame_joint].homogeneous,
+                    self._frame_placement, data.J, data.dJ, dq, self._frame_mask, M, N, g, H,
+                    p, J6, vel, acc)
         return DynamicsState(
-            q=q, dq=dq, M=M, M_inv=M_inv, N=data.nle.copy(), g=data.g.copy(), p=H[:3, 3],
-            R=H[:3, :3], J=J6[:3], J_ang=J6[3:], dJ_dq=acc[:3], dJ_ang_dq=acc[3:], v=vel[:3],
-            omega=vel[3:])
+            q=q, dq=dq, M=M, M_inv=M_inv, N=N, g=g, p=p, R=H, J=J6[:3], J_ang=J6[3:],
+            dJ_dq=acc[:3], dJ_ang_dq=acc[3:], v=vel[:3], omega=vel[3:])
 
     def contact_position(self, q: Sequence[float]) -> np.ndarray:
         """Contact point in the world [m] (forward kinematics only)."""
@@ -309,3 +321,49 @@ class RobotModel:
         """RNEA torques for (q, q̇, q̈) with no contact force [Nm]."""
         return pin.rnea(self.model, self.data, np.asarray(q, float), np.asarray(dq, float),
                         np.asarray(ddq, float)).copy()
+
+
+@kernel
+def frame_terms(M_upper, nle, grav, oMi, placement, J, dJ, dq, mask, M, N, g, R, p, J6, vel,
+                acc):
+    """What :meth:`RobotModel.update` reads of one computeAllTerms pass, into the outputs.
+
+    M whole from its upper triangle ``M_upper``; N = ``nle``, g = ``grav``; the contact
+    frame's placement (R, p) = oMi · placement, with oMi its joint's world placement; with
+    ``J`` and ``dJ`` the world-frame joint Jacobians and their time variation (the spatial
+    velocity (v₀, ω) of a body at the world origin is J q̇ over the joints that move it,
+    ``mask``; its acceleration at q̈ = 0 is J̇ q̇), the frame's LOCAL_WORLD_ALIGNED Jacobian
+    J6 = [J_v + J_ω × p; J_ω], velocity (v₀ + ω × p, ω) and classical acceleration
+    (a₀ + α × p + ω × ṗ, α).
+    """
+    n = N.shape[0]
+    for j in range(n):
+        N[j], g[j] = nle[j], grav[j]
+        for k in range(n):
+            M[j, k] = M_upper[j, k] if j <= k else M_upper[k, j]
+    for r in range(3):
+        for c in range(3):
+            R[r, c] = oMi[r, 0] * placement[0, c] + oMi[r, 1] * placement[1, c] + \
+                oMi[r, 2] * placement[2, c]
+        p[r] = oMi[r, 0] * placement[0, 3] + oMi[r, 1] * placement[1, 3] + \
+            oMi[r, 2] * placement[2, 3] + oMi[r, 3]
+    vel[:] = 0.0
+    acc[:] = 0.0
+    for j in range(n):
+        m = mask[j]
+        wx, wy, wz = J[3, j] * m, J[4, j] * m, J[5, j] * m
+        J6[0, j] = J[0, j] * m + (wy * p[2] - wz * p[1])
+        J6[1, j] = J[1, j] * m + (wz * p[0] - wx * p[2])
+        J6[2, j] = J[2, j] * m + (wx * p[1] - wy * p[0])
+        J6[3, j], J6[4, j], J6[5, j] = wx, wy, wz
+        for c in range(6):
+            vel[c] += J[c, j] * m * dq[j]            # (v₀, ω), then v₀ moved to p below
+            acc[c] += dJ[c, j] * m * dq[j]           # (a₀, α)
+    wx, wy, wz = vel[3], vel[4], vel[5]
+    vel[0] += wy * p[2] - wz * p[1]
+    vel[1] += wz * p[0] - wx * p[2]
+    vel[2] += wx * p[1] - wy * p[0]
+    ax, ay, az = acc[3], acc[4], acc[5]
+    acc[0] += ay * p[2] - az * p[1] + (wy * vel[2] - wz * vel[1])
+    acc[1] += az * p[0] - ax * p[2] + (wz * vel[0] - wx * vel[2])
+    acc[2] += ax * p[1] - ay * p[0] + (wx * vel[1] - wy * vel[0])
