@@ -270,9 +270,7 @@ def position_limits_under_jump_eq16(layout: Layout, st: DynamicsState, lim: Join
         if out is None:
             out = Rows.new('eq16_position_under_jump_literal', layout.constant(
                 'eq16_literal', lambda: layout.block_rows(layout.n, dq_jump=eye)))
-        # lb = −(q_max − q)/Δt, ub = −(q_min − q)/Δt: the pair [q_max; q_min] − q, over −Δt
-        np.subtract(lim.bounds('position')[::-1], st.q, out=out.lu)
-        out.lu /= -dt
+        position_bounds_literal_eq16(st.q, lim.bounds('position'), float(dt), out.lu)
         return out
     if out is None:
         out = Rows.new('eq16_position_under_jump', layout.constant(
@@ -280,6 +278,14 @@ def position_limits_under_jump_eq16(layout: Layout, st: DynamicsState, lim: Join
                                                     dq_jump=eye * dt)))
     position_bounds_ahead(st.q, st.dq, 2.0 * dt, lim.bounds('position'), out.lu)
     return out
+
+
+@kernel
+def position_bounds_literal_eq16(q, bounds, dt, lu):
+    """The printed (16)'s bounds: lb = −(q_max − q)/Δt, ub = −(q_min − q)/Δt."""
+    for j in range(q.shape[0]):
+        lu[0, j] = (bounds[1, j] - q[j]) / -dt
+        lu[1, j] = (bounds[0, j] - q[j]) / -dt
 
 
 def velocity_limits_under_jump_eq17(layout: Layout, st: DynamicsState, lim: JointLimits,

@@ -211,6 +211,44 @@ def least_squares_objective(R, r, scale, Q2, H, g):
             H[j, i] = acc + Q2[j, i]
 
 
+@kernel
+def state_rows(q, dq, M, N, J, M_inv, normal, restitution, impact_duration, jump_model, dt,
+               literal, position, velocity, torque, dtau_min, dtau_max, K, force, generic,
+               impact_rows, G, JtGJ, B, T, C, LU, A, b):
+    """The rows of a step that depend on the state, into the QP's C, LU = [l; u], A and b,
+    by the kernels of :mod:`~impact_qp.core.constraints` (each the one source of its
+    equation): G, Jᵀ G J, B, T of the impact model, then (7), (8), the torque rows ((9) with
+    ``force`` when ``generic``, else (21) with K), (20), (16) and (17) (±INF when
+    ``impact_rows`` is false: (20)'s matrix is kept), (22). The rows and columns are those of
+    :class:`QPAssembly` (row groups of n in the order above, x = [q̈, δq̇, λ]); the constant
+    blocks are written by :func:`assemble_problem`. False where M_eq does not exist.
+    """
+    n = q.shape[0]
+    if not impact_matrices_into(J, M_inv, normal, restitution, impact_duration, jump_model,
+                                G, JtGJ, B, T):
+        return False
+    cons.position_bounds_ahead(q, dq, dt, position, LU[:, :n])
+    cons.bounds_less(velocity, dq, LU[:, n:2 * n])
+    if generic:
+        cons.torque_rows_eq9(M, N, J, force, torque, C[2 * n:3 * n, :n], LU[:, 2 * n:3 * n])
+    else:
+        cons.torque_rows_eq21(M, N, J, K, torque, C[2 * n:3 * n, :n],
+                              C[2 * n:3 * n, 2 * n:2 * n + K.shape[1]], LU[:, 2 * n:3 * n])
+    cons.impulsive_torque_rows_eq20(T, dq, dt, dtau_min, dtau_max, C[5 * n:6 * n, :n],
+                                    LU[0, 5 * n:6 * n], LU[1, 5 * n:6 * n])
+    if not impact_rows:
+        LU[0, 3 * n:6 * n] = -INF
+        LU[1, 3 * n:6 * n] = INF
+    elif literal:
+        cons.position_bounds_literal_eq16(q, position, dt, LU[:, 3 * n:4 * n])
+        cons.bounds_less(velocity, dq, LU[:, 4 * n:5 * n])
+    else:
+        cons.position_bounds_ahead(q, dq, 2.0 * dt, position, LU[:, 3 * n:4 * n])
+        cons.bounds_less(velocity, dq, LU[:, 4 * n:5 * n])
+    cons.jump_rows_eq22(B, dq, dt, A[:, :n], b)
+    return True
+
+
 def impact_matrices(st: DynamicsState, imp: ImpactParameters, out=None):
     """(G, B, T): the impulse map, B of (22) and T of (19) at one state, sharing Jᵀ G J
     (written into ``out`` = (G, JᵀGJ, B, T) when given)."""
@@ -253,8 +291,7 @@ class QPAssembly:
          self._lambda, self._gate) = self._groups[:8]
         self._delayed = self._groups[8:8 + n_delayed]
         self.clearance_rows = self._groups[-1]
-        self._impact_rows = LU[:, starts[3]:starts[6]]         # (16), (17), (20)
-        self._impact_off = np.array([np.full(3 * n, -INF), np.full(3 * n, INF)])
+        self._LU = LU
         self._eq22 = cons.Equality('eq22_jump_prediction', self.A, self.b)
         groups = list(self._groups) if n_clearance else self._groups[:-1]
         self.problem = QPProblem(self.H, self.g, self.A, self.b, self.C, LU[0], LU[1],
@@ -285,24 +322,24 @@ class QPAssembly:
                                  separating, clearance, delayed)
         if K is None:
             K = cons.friction_cone_generators(imp.normal, imp.mu, imp.n_generators)
-        G, B, T19 = impact_matrices(st, imp, self._impact)
         generic = formulation == 'generic'
-        cons.joint_position_limits_eq7(layout, st, lim, dt, out=self._eq7)
-        cons.joint_velocity_limits_eq8(layout, st, lim, dt, out=self._eq8)
-        if generic:
-            cons.torque_limits_eq9(layout, st, lim, f_measured if contact_active
-                                   else self._zero_force, out=self._torque)
-        else:
-            cons.torque_limits_eq21(layout, st, lim, K, out=self._torque)
         dtau = self._dtau
         if dtau[0] is not imp.dtau_max:
             high = np.asarray(imp.dtau_max, dtype=float)
             dtau = self._dtau = (imp.dtau_max, -high, high)
-        cons.impulsive_torque_limits_eq20(layout, st, imp.normal, imp.restitution_max,
-                                          imp.impact_duration, dt, dtau[1], dtau[2],
-                                          imp.jump_model, G, T=T19, out=self._eq20)
         gated = not generic and impact_constraints_active and separating
         impact_rows_on = not (generic or not impact_constraints_active or gated)
+        # (7), (8), the torque rows, (16), (17), (20) and (22) with G, B, T, in one kernel
+        check_impact_duration(imp.impact_duration)
+        G, JtGJ, B, T19 = self._impact
+        if not state_rows(st.q, st.dq, st.M, st.N, st.J, st.M_inv, unit_normal(imp.normal),
+                          float(imp.restitution_max), float(imp.impact_duration),
+                          jump_model_code(imp.jump_model), float(dt), imp.literal_eq16_17,
+                          lim.bounds('position'), lim.bounds('velocity'), lim.bounds('torque'),
+                          dtau[1], dtau[2], K, f_measured if contact_active and generic
+                          else self._zero_force, generic, impact_rows_on, G, JtGJ, B, T19,
+                          self.C, self._LU, self.A, self.b):
+            raise np.linalg.LinAlgError('singular 3x3 matrix (contact Jacobian rank-deficient)')
         for st_d, rows in zip(delayed, self._delayed):
             if st_d is None or not impact_rows_on:
                 cons.impact_limits_after_delay_inactive(layout, out=rows)
@@ -310,13 +347,6 @@ class QPAssembly:
                 _, B_d, T_d = impact_matrices(st_d, imp, self._impact_delayed)
                 cons.impact_limits_after_delay(layout, st_d, lim, T_d, B_d, dt, dtau[1],
                                                dtau[2], out=rows)
-        if not impact_rows_on:
-            self._impact_rows[...] = self._impact_off
-        else:
-            cons.position_limits_under_jump_eq16(layout, st, lim, dt, imp.literal_eq16_17,
-                                                 out=self._eq16)
-            cons.velocity_limits_under_jump_eq17(layout, st, lim, dt, imp.literal_eq16_17,
-                                                 out=self._eq17)
         state = self._state
         if state['contact'] is not contact_active:
             cons.friction_cone_weights(layout, contact_active, out=self._lambda)
@@ -328,7 +358,6 @@ class QPAssembly:
         state['gated'] = gated
         if clearance is not None and clearance is not self.clearance_rows:
             self._copy_rows(clearance, self.clearance_rows)
-        cons.jump_prediction_eq22(layout, st, B, dt, out=self._eq22)
         self._objective(layout, st, tasks, reg)
         return self.problem
 
