@@ -7,7 +7,8 @@ The piece is LinkGeometry.support (core/link_geometry.py) on the UR5's 6 bodies 
 vertices, padded to 6 × 310) at states of a moving closed loop. It runs in four forms over the
 same inputs, alternated in one process, p50 / p99 per call:
 
-- ``numpy``: LinkGeometry.support as the controller runs it (the numpy form);
+- ``package``: LinkGeometry.support as the controller runs it (a numpy form when this bench
+  was written and measured; since the step is compiled, the package's own numba kernel);
 - ``numba``: ``support_kernel`` below, loops over bodies and points, under ``numba.njit``;
 - ``python``: the same ``support_kernel`` with no JIT (what ``NUMBA_DISABLE_JIT=1`` runs);
 - ``glue``: the Python glue below alone (the kernel a no-op);
@@ -174,7 +175,7 @@ def main() -> None:
     model, data, geo = ctl.model.model, ctl.model.data, ctl.link_geometry
     d = -np.asarray(ctl.normal, dtype=float)
     samples = states(ctl, args.states)
-    forms = {'numpy': lambda: (lambda data, d, dq: _numpy(geo, model, data, d, dq))}
+    forms = {'package': lambda: (lambda data, d, dq: _package(geo, model, data, d, dq))}
     forms['glue'] = lambda: Glue(ctl, lambda *args: None)      # the placements read alone
     forms['python'] = lambda: Glue(ctl, support_kernel)
     notes = []
@@ -211,7 +212,7 @@ def main() -> None:
     worst = dict.fromkeys(fns, 0.0)
     for q, dq in samples:
         ctl.model.update(q, dq, checked=True)
-        ref = _numpy(geo, model, data, d, dq)
+        ref = _package(geo, model, data, d, dq)
         for name, fn in fns.items():
             if name == 'glue':
                 continue
@@ -234,16 +235,16 @@ def main() -> None:
                 times[name].append(clock() - t0)
     for note in notes:
         print(note)
-    base = pct(times['numpy'], 50)
-    print('support-point search, UR5, µs per call p50 / p99 (ratio to numpy at p50), '
-          'max relative difference to numpy:')
+    base = pct(times['package'], 50)
+    print('support-point search, UR5, µs per call p50 / p99 (ratio to the package form at '
+          'p50), max relative difference to it:')
     for name, vals in times.items():
         diff = 'n/a' if name == 'glue' else f'{worst[name]:.1e}'
         print(f'  {name:<7} {pct(vals, 50):9.2f} / {pct(vals, 99):9.2f}  '
               f'({pct(vals, 50) / base:6.3f})  {diff}')
 
 
-def _numpy(geo, model, data, d, dq):
+def _package(geo, model, data, d, dq):
     sup = geo.support(model, data, -d, None, dq)
     return sup.advance, sup.rows, sup.drift
 
