@@ -36,6 +36,8 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   "$venv/bin/python" -m pip install --quiet --disable-pip-version-check -r "$root/requirements.txt"
   "$venv/bin/python" -m pip install --quiet --disable-pip-version-check --no-deps \
     --no-build-isolation -e "$root"
+  # numba compiles the controller step once, into its cache (impact_qp/core/jit.py)
+  "$venv/bin/python" -m impact_qp.core.jit >&2
   echo "$want" > "$stamp"
 fi
 # setup.cfg puts the console scripts in lib/impact_qp (where `ros2 run` looks in a colcon

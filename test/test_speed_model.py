@@ -89,7 +89,7 @@ def test_link_clearance_reads_the_jacobians_of_the_update():
     for q, dq in states(ctl.n, 10):
         ctl.model.update(q, dq)
         J, dJ = data.J.copy(), data.dJ.copy()
-        got = ctl.link_geometry.support(pm, data, n, q, dq)
+        got = ctl.link_geometry.support(pm, data, n, q, dq).copy()     # the next call reuses
         fresh = pm.createData()
         pin.computeJointJacobiansTimeVariation(pm, fresh, q, dq)
         assert np.array_equal(J, fresh.J) and np.array_equal(dJ, fresh.dJ)

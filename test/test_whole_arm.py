@@ -31,7 +31,7 @@ def test_support_point_rows_and_drift_match_finite_differences():
 
     def reach(qq, vv):
         ctl.model.update(qq, vv)
-        return ctl.link_geometry.support(model, data, n, qq, vv)
+        return ctl.link_geometry.support(model, data, n, qq, vv).copy()   # reused arrays
 
     h = 1e-5
     s0 = reach(q, dq)

@@ -21,3 +21,17 @@ COMPILED = not numba.config.DISABLE_JIT
 def kernel(fn):
     """``fn`` compiled by numba (IEEE arithmetic, no fastmath), cached on disk."""
     return numba.njit(cache=True, nogil=True)(fn)
+
+
+def main() -> None:
+    """Compile the step's kernels into numba's cache (or load them): a UR5 controller built
+    once (``python -m impact_qp.core.jit``; scripts/run.sh runs it when it sets up .venv)."""
+    from impact_qp.core.config import ControllerConfig
+    from impact_qp.core.controller import ImpactController
+    ctl = ImpactController(ControllerConfig(robot='ur5'))
+    print(f'impact_qp: the controller step compiled in {ctl.compile_time_s:.1f} s '
+          f'(numba, cached on disk)')
+
+
+if __name__ == '__main__':
+    main()

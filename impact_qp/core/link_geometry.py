@@ -63,6 +63,11 @@ class Support:
     rows: np.ndarray
     drift: np.ndarray
 
+    def copy(self) -> 'Support':
+        """A copy whose arrays do not change with the next :meth:`LinkGeometry.support`."""
+        return Support(list(self.names), self.advance.copy(), self.rows.copy(),
+                       self.drift.copy())
+
 
 def _shape_points(geometry) -> Tuple[np.ndarray, float]:
     """Vertices (k×3, shape frame) and swept radius of one coal shape."""
