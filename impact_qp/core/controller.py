@@ -160,6 +160,12 @@ class ImpactController:
                     force = -self._n * (2.0 * self.contact_threshold) if k % 2 else None
                     self.step(k * cfg.dt, q, dq, force)
                     k += 1
+            # the tasks with kernels, whether or not this configuration's task lists hold them
+            st, size = self.last_good_state, self.layout.size
+            for task in (T.OrientationTask(1.0, 1.0, 1.0), T.PostureTask(1.0, 1.0, 1.0),
+                         T.PlaneTranslationTask(1.0, 1.0, 1.0, self._tangents)):
+                rows = task.rows or self.n
+                task.least_squares(self.layout, st, out=(np.zeros((rows, size)), np.zeros(rows)))
         finally:
             cfg.formulation, self.uncertainty = formulation, uncertainty
             self._assembly = QPAssembly(self.layout, self._n_clearance, self._n_delayed)

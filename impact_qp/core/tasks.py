@@ -22,6 +22,7 @@ import pinocchio as pin
 from impact_qp.core.constraints import tangent_basis
 from impact_qp.core.errors import ConfigurationError
 from impact_qp.core.impact_model import unit_normal
+from impact_qp.core.jit import kernel
 from impact_qp.core.layout import Layout
 from impact_qp.core.robot_model import DynamicsState
 
@@ -76,11 +77,20 @@ class OrientationTask(Task):
 
     def least_squares(self, layout, st, out=None):
         A, b = self._ls_out(layout, out)
-        A[:, layout.ddq] = st.J_ang
-        np.multiply(self.error(st), self.kp, out=b)
-        b -= self.kd * st.omega
-        b -= st.dJ_ang_dq
+        pd_rows(st.J_ang, self.error(st), self.kp, self.kd, st.omega, st.dJ_ang_dq,
+                A[:, layout.ddq], b)
         return A, b
+
+
+@kernel
+def pd_rows(S, error, kp, kd, rate, bias, A, b):
+    """A PD task's rows: A = S on q̈ and b = kp e − kd ``rate`` − ``bias``, with ``rate`` the
+    task velocity S q̇ and ``bias`` its drift Ṡ q̇; the orientation task's with S = J_ω,
+    e = log(R* Rᵀ), rate ω and bias J̇_ω q̇."""
+    for r in range(S.shape[0]):
+        for k in range(S.shape[1]):
+            A[r, k] = S[r, k]
+        b[r] = error[r] * kp - kd * rate[r] - bias[r]
 
 
 class PlaneTranslationTask(Task):
@@ -107,10 +117,21 @@ class PlaneTranslationTask(Task):
 
     def least_squares(self, layout, st, out=None):
         A, b = self._ls_out(layout, out)
-        np.matmul(self.S, st.J, out=A[:, layout.ddq])
-        np.multiply(self.error(st), self.kp, out=b)
-        b -= self.S @ (self.kd * st.v + st.dJ_dq)
+        selected_pd_rows(self.S, st.J, self.error(st), self.kp, self.kd, st.v, st.dJ_dq,
+                         A[:, layout.ddq], b)
         return A, b
+
+
+@kernel
+def selected_pd_rows(S, J, error, kp, kd, v, bias, A, b):
+    """The plane task's rows: A = S J on q̈, b = kp e − S (kd ṗ + J̇ q̇) with e = S (p* − p)."""
+    for i in range(S.shape[0]):
+        for k in range(J.shape[1]):
+            A[i, k] = S[i, 0] * J[0, k] + S[i, 1] * J[1, k] + S[i, 2] * J[2, k]
+        damp = 0.0
+        for r in range(3):
+            damp += S[i, r] * (kd * v[r] + bias[r])
+        b[i] = error[i] * kp - damp
 
 
 def tangent_axes(n) -> np.ndarray:
@@ -272,10 +293,15 @@ class PostureTask(Task):
             b = np.empty(layout.n)
         else:
             A, b = out
-        np.subtract(q_des, st.q, out=b)
-        b *= self.kp
-        b -= self.kd * st.dq
+        posture_rhs(q_des, st.q, st.dq, self.kp, self.kd, b)
         return A, b
+
+
+@kernel
+def posture_rhs(q_des, q, dq, kp, kd, b):
+    """The posture task's right-hand side b = kp (q* − q) − kd q̇."""
+    for j in range(q.shape[0]):
+        b[j] = (q_des[j] - q[j]) * kp - kd * dq[j]
 
 
 @dataclasses.dataclass
