@@ -44,3 +44,34 @@ def test_a_read_only_package_caches_its_kernels_in_the_user_cache(tmp_path):
     assert not list(package.rglob('*.nbi'))
     assert list((home / '.cache' / 'numba').rglob('*.nbi'))
     assert second < first
+
+
+def test_no_step_compiles_a_kernel_after_the_controller_is_built():
+    """Live changes to every path a kernel serves (the generic QP, the printed (16)-(17), the
+    robust form off and on, another jump model, other tasks) find their kernels compiled."""
+    import numpy as np
+
+    from impact_qp.core import (constraints, controller, impact_model, jit, link_geometry, qp,
+                                robot_model, tasks)
+    from impact_qp.core.config import ControllerConfig
+    if not jit.COMPILED:
+        pytest.skip('NUMBA_DISABLE_JIT is set')
+
+    def signatures():
+        return {f'{module.__name__}.{name}': len(fn.signatures)
+                for module in (constraints, controller, impact_model, link_geometry, qp,
+                               robot_model, tasks)
+                for name, fn in vars(module).items() if hasattr(fn, 'signatures')}
+    ctl = controller.ImpactController(ControllerConfig(robot='ur5'))
+    before = signatures()
+    q, dq, k = ctl.model.neutral(), np.zeros(ctl.n), 0
+    for change in ({}, {'formulation': 'generic'}, {'literal_eq16_17': True},
+                   {'formulation': 'impact-aware'}, {'robust': False}, {'robust': True},
+                   {'jump_model': 'frictionless'},
+                   {'approach_tasks': ['posture', 'plane', 'orientation', 'impulse',
+                                       'normal_velocity']}):
+        ctl.configure(**change)
+        for _ in range(3):
+            out = ctl.step(k * 0.005, q, dq, [0.0, 0.0, 1.0] if k % 2 else None)
+            q, dq, k = q + 0.005 * dq, dq + 0.005 * out.ddq, k + 1
+    assert signatures() == before

@@ -141,21 +141,24 @@ class ImpactController:
         kind of argument (a view or a whole array, a read-only one): a path first taken in
         a running loop (the generic QP after a live change, the robust form's delay rows)
         would stall that step for the compile, up to seconds, or the load from numba's cache.
-        Here each path runs once: both formulations, a rebuild and an in-place assembly,
-        the delay rows, a contact force. Everything the steps changed is reset (a new
-        assembly, the solver's warm start, the counters, the last command): the controller
-        starts as if they had not run.
+        Here each path runs once: both formulations, the printed (16)-(17), a rebuild and an
+        in-place assembly, the delay rows, a contact force, the tasks with kernels. Everything
+        the steps changed is reset (a new assembly, the solver's warm start, the counters, the
+        last command): the controller starts as if they had not run.
         """
         t0 = time.perf_counter()
         cfg = self.config
-        formulation, uncertainty = cfg.formulation, self.uncertainty
+        formulation, uncertainty, literal = cfg.formulation, self.uncertainty, \
+            self._imp.literal_eq16_17
         q, dq = self.model.neutral(), np.zeros(self.n)
         if self._n_delayed and uncertainty is None:
             self.uncertainty = UncertaintySet()       # the delay rows' path
         try:
             k = 0
-            for cfg.formulation, steps in (('impact-aware', 3), ('generic', 2),
-                                           ('impact-aware', 2)):
+            imp = self._imp
+            for cfg.formulation, imp.literal_eq16_17, steps in (
+                    ('impact-aware', False, 3), ('generic', False, 2), ('impact-aware', True, 2),
+                    ('impact-aware', False, 1)):
                 for _ in range(steps):
                     force = -self._n * (2.0 * self.contact_threshold) if k % 2 else None
                     self.step(k * cfg.dt, q, dq, force)
@@ -168,6 +171,7 @@ class ImpactController:
                 task.least_squares(self.layout, st, out=(np.zeros((rows, size)), np.zeros(rows)))
         finally:
             cfg.formulation, self.uncertainty = formulation, uncertainty
+            self._imp.literal_eq16_17 = literal
             self._assembly = QPAssembly(self.layout, self._n_clearance, self._n_delayed)
             self._clearance_buf = None
             self._delayed_states = [None] * self._n_delayed
