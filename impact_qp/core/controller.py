@@ -27,7 +27,7 @@ from impact_qp.core.constraints import (friction_cone_generators, link_clearance
 from impact_qp.core.delay import DelayIdentifier, state_after_delay
 from impact_qp.core.errors import ConfigurationError, InputError
 from impact_qp.core.impact_model import unit_normal
-from impact_qp.core.jit import kernel
+from impact_qp.core.jit import all_finite, kernel
 from impact_qp.core.layout import Layout
 from impact_qp.core.link_geometry import LinkGeometry
 from impact_qp.core.qp import ImpactParameters, ProxQPSolver, QPAssembly
@@ -547,7 +547,7 @@ class ImpactController:
             fa = np.zeros(3) if f_measured is None else \
                 np.asarray(f_measured, dtype=float).reshape(-1)
             self.model.check_state(qa, dqa)
-            usable = fa.shape == (3,) and bool(np.all(np.isfinite(fa)))
+            usable = fa.shape == (3,) and all_finite(fa)
         except InputError:
             usable = False                 # the step below reports the bad state
         touching = usable and float(self._n @ fa) > self.contact_threshold

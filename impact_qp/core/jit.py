@@ -12,6 +12,8 @@ those are read-only, in numba's per-user cache directory (``NUMBA_CACHE_DIR`` mo
 
 from __future__ import annotations
 
+import math
+
 import numba
 
 #: True when numba compiles the kernels (False under NUMBA_DISABLE_JIT=1).
@@ -21,6 +23,15 @@ COMPILED = not numba.config.DISABLE_JIT
 def kernel(fn):
     """``fn`` compiled by numba (IEEE arithmetic, no fastmath), cached on disk."""
     return numba.njit(cache=True, nogil=True)(fn)
+
+
+@kernel
+def all_finite(a):
+    """True when every entry of the 1-D array ``a`` is finite."""
+    for i in range(a.shape[0]):
+        if not math.isfinite(a[i]):
+            return False
+    return True
 
 
 def main() -> None:

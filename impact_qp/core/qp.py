@@ -26,7 +26,7 @@ from impact_qp.core import constraints as cons
 from impact_qp.core.errors import ConfigurationError
 from impact_qp.core.impact_model import (check_impact_duration, impact_matrices_into,
                                          jump_model_code, unit_normal)
-from impact_qp.core.jit import kernel
+from impact_qp.core.jit import all_finite, kernel
 from impact_qp.core.layout import INF, Layout
 from impact_qp.core.robot_model import DynamicsState, JointLimits
 from impact_qp.core.tasks import Regularization, Task
@@ -532,7 +532,7 @@ class ProxQPSolver:
         solved = status == _SOLVED
         Cx = slack = None
         violation = eq_residual = self.last_complementarity = math.inf
-        if math.isfinite(float(x.sum())):
+        if all_finite(x):
             # fresh arrays: the step's output keeps them
             Cx, slack = np.empty(prob.C.shape[0]), np.empty(prob.C.shape[0])
             eq_residual, violation, self.last_complementarity = solution_check(

@@ -8,14 +8,13 @@ the world frame), named at each call. Units: SI (m, rad, s, N, Nm).
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Optional, Sequence
 
 import numpy as np
 import pinocchio as pin
 
 from impact_qp.core.errors import ConfigurationError, InputError, UnknownFrameError
-from impact_qp.core.jit import kernel
+from impact_qp.core.jit import all_finite, kernel
 from impact_qp.core.robots import RobotSpec, prepared_urdf_text, resolve_robot
 
 CONTACT_FRAME_NAME = 'impact_qp_contact'
@@ -273,8 +272,7 @@ class RobotModel:
         for name, arr in (('q', q), ('dq', dq)):
             if arr.shape != (self.n,):
                 raise InputError(f'{name} must have {self.n} values, got shape {arr.shape}')
-            # A sum is non-finite iff an element is (or it overflows, equally unusable).
-            if not math.isfinite(float(arr.sum())):
+            if not all_finite(arr):
                 raise InputError(f'{name} is not finite: {arr.tolist()}')
 
     def update(self, q: Sequence[float], dq: Sequence[float],
