@@ -12,6 +12,10 @@ blocks of C that depend only on the layout and the periods (identities scaled by
 are not written again: the caller wrote them once (it assembles once without ``out`` whenever
 the layout, the periods or the formulation change). Without ``out`` the rows are built whole,
 the straightforward reference that :func:`~impact_qp.core.qp.assemble_problem` stacks.
+
+The arithmetic that changes with the state sits in a kernel below the function (numba,
+:mod:`impact_qp.core.jit`), its one source: the function calls it on its rows, and
+:func:`~impact_qp.core.qp.state_rows` calls the same kernels on the QP's arrays.
 """
 
 from __future__ import annotations

@@ -8,8 +8,10 @@ updated and warm-started (explicitly: its default initial guess is not a warm st
 :func:`assemble_problem` builds the QP from scratch, the straightforward reading of (10) and
 (23). :class:`QPAssembly` builds the same QP every control step into arrays allocated once:
 the blocks that depend only on the layout and the periods are written when those change,
-the rest in place, by the same functions of :mod:`~impact_qp.core.constraints` and
-:mod:`~impact_qp.core.tasks` given ``out``.
+the rest in place: the state's rows of (7)-(9), (16), (17), (20)-(22) in one call of
+:func:`state_rows`, which runs the kernels those equations' functions in
+:mod:`~impact_qp.core.constraints` run (:mod:`impact_qp.core.jit`), the other rows and the
+tasks by those functions given ``out``.
 """
 
 from __future__ import annotations
