@@ -96,3 +96,27 @@ def test_link_clearance_reads_the_jacobians_of_the_update():
         ref = ctl.link_geometry.support(pm, fresh, n, q, dq)
         for name in ('advance', 'rows', 'drift'):
             assert np.array_equal(getattr(got, name), getattr(ref, name)), name
+
+
+@pytest.mark.parametrize('robot', ['ur5', 'panda'])
+def test_link_clearance_places_the_joints_as_pinocchio_does(robot):
+    """The joint placements of the support search, from q (link_geometry.joint_placements),
+    against Pinocchio's forward kinematics; and the support points against those of the
+    placements read from Pinocchio's data (the path of other joint types)."""
+    ctl = ImpactController(ControllerConfig(robot=robot))
+    geometry, pm, data = ctl.link_geometry, ctl.model.model, ctl.model.data
+    worst = 0.0
+    for q, dq in states(ctl.n, 20):
+        ctl.model.update(q, dq)
+        got = geometry.support(pm, data, ctl.normal, q, dq).copy()
+        ref = np.array([data.oMi[j].homogeneous for j in geometry._joints])
+        worst = max(worst, float(np.max(np.abs(geometry._placements - ref))))
+        kinematics, geometry._kinematics = geometry._kinematics, None
+        try:
+            read = geometry.support(pm, data, ctl.normal, q, dq)
+        finally:
+            geometry._kinematics = kinematics
+        for name in ('advance', 'rows', 'drift'):
+            assert relative_error(getattr(got, name), getattr(read, name)) <= TOL, name
+    # Measured: bit-equal on the UR5, 2.2e-16 on the Panda.
+    assert kinematics is not None and worst <= 1e-14, worst

@@ -187,6 +187,17 @@ class LinkGeometry:
             self._points[i, k:], self._radius[i, k:] = body.points[0], body.radius[0]
         self._placements = np.empty((m, 4, 4))
         self._d, self._motion = np.empty(3), np.empty(12)
+        # The joints' placements from q where every joint is one of _JOINT_KINDS (the arms
+        # here), else read from Pinocchio's data one by one.
+        kinds = [_JOINT_KINDS.get(model.joints[j].shortname()) for j in range(1, model.njoints)]
+        self._kinematics = None
+        if None not in kinds:
+            self._kinematics = (
+                np.array([0] + [model.parents[j] for j in range(1, model.njoints)]),
+                np.array([model.jointPlacements[j].homogeneous for j in range(model.njoints)]),
+                np.array([-1] + kinds), np.array([0] + [model.joints[j].idx_q
+                                                        for j in range(1, model.njoints)]),
+                np.empty((model.njoints, 4, 4)), np.array(self._joints))
         self._support = Support(names=self.names, advance=np.empty(m),
                                 rows=np.empty((m, model.nv)), drift=np.empty(m))
 
@@ -195,15 +206,21 @@ class LinkGeometry:
         """Support points along −n at (q, q̇), from ``data`` as :meth:`RobotModel.update` (one
         computeAllTerms) left it at (q, q̇): the joint placements, the world-frame joint
         Jacobians ``data.J`` and their time variation ``data.dJ`` (computeAllTerms fills both,
-        equal to computeJointJacobiansTimeVariation's to the last bit).
+        equal to computeJointJacobiansTimeVariation's to the last bit). The joint placements
+        come from q (:func:`joint_placements`) for arms of revolute and prismatic joints along
+        their axes, else from ``data``.
 
         The arrays of the :class:`Support` returned are the same every call, overwritten by
         the next one (copy them to keep them)."""
         if self._masks is None:
             self._prepare(model)
-        oMi, H = data.oMi, self._placements
-        for i, j in enumerate(self._joints):
-            H[i] = oMi[j].homogeneous
+        H = self._placements
+        if self._kinematics is not None:
+            joint_placements(np.asarray(q, dtype=float), *self._kinematics, H)
+        else:
+            oMi = data.oMi
+            for i, j in enumerate(self._joints):
+                H[i] = oMi[j].homogeneous
         d = self._d
         np.negative(n, out=d)
         out = self._support
@@ -211,6 +228,44 @@ class LinkGeometry:
                        np.asarray(dq, dtype=float), self._motion, out.advance, out.rows,
                        out.drift)
         return out
+
+
+# Pinocchio's joint models that joint_placements computes: rotation (0-2) or translation (3-5)
+# about/along the joint frame's x, y or z axis.
+_JOINT_KINDS = {'JointModelRX': 0, 'JointModelRY': 1, 'JointModelRZ': 2, 'JointModelPX': 3,
+                'JointModelPY': 4, 'JointModelPZ': 5}
+
+
+@kernel
+def joint_placements(q, parents, local, kinds, idx_q, world, bodies, out):
+    """Forward kinematics: each joint's world placement oMi = oMi[parent] · L · M(q) into
+    ``world`` (joints × 4 × 4, the universe first), then those of ``bodies`` into ``out``.
+    ``local`` holds the joints' placements L in their parents, ``kinds`` the joint's type
+    and axis (see _JOINT_KINDS), ``idx_q`` its coordinate: M(q) turns by q about the axis
+    (columns a, b of L mix as c, s) or moves by q along it."""
+    world[0, :, :] = 0.0
+    for r in range(4):
+        world[0, r, r] = 1.0
+    for j in range(1, parents.shape[0]):
+        kind, value = kinds[j], q[idx_q[j]]
+        axis = kind % 3
+        a, b = (axis + 1) % 3, (axis + 2) % 3
+        c, s = (math.cos(value), math.sin(value)) if kind < 3 else (1.0, 0.0)
+        W, L = world[j], local[j]
+        for r in range(3):                                        # W = L · M(q)
+            W[r, a] = L[r, a] * c + L[r, b] * s
+            W[r, b] = L[r, b] * c - L[r, a] * s
+            W[r, axis] = L[r, axis]
+            W[r, 3] = L[r, 3] + L[r, axis] * value if kind >= 3 else L[r, 3]
+        P = world[parents[j]]
+        for col in range(4):                                      # W = P · W
+            x0, x1, x2 = W[0, col], W[1, col], W[2, col]
+            for r in range(3):
+                W[r, col] = P[r, 0] * x0 + P[r, 1] * x1 + P[r, 2] * x2 + (
+                    P[r, 3] if col == 3 else 0.0)
+        W[3, 0], W[3, 1], W[3, 2], W[3, 3] = 0.0, 0.0, 0.0, 1.0
+    for i in range(bodies.shape[0]):
+        out[i, :, :] = world[bodies[i]]
 
 
 @kernel
