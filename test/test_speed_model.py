@@ -62,9 +62,11 @@ def test_update_equals_the_separate_calls(robot):
             worst[name] = max(worst.get(name, 0.0), relative_error(got, ref[name]))
         assert np.array_equal(st.M, st.M.T) and np.array_equal(st.M_inv, st.M_inv.T)
     # Measured: M⁻¹ from the Cholesky factors differs from computeMinverse's by ≤ 1e-14
-    # relative; every other field is bit-equal.
+    # relative; the frame's velocity and acceleration, summed from the joint Jacobians in
+    # frame_terms rather than from Pinocchio's body motions, by ≤ 2.2e-15; M, N, g, the
+    # placement and the Jacobian are bit-equal.
     assert max(worst.values()) <= TOL, worst
-    assert all(worst[name] == 0.0 for name in FIELDS if name != 'M_inv'), worst
+    assert all(worst[name] == 0.0 for name in ('M', 'N', 'g', 'p', 'R', 'J', 'J_ang')), worst
 
 
 def test_a_state_owns_its_arrays():
@@ -87,10 +89,34 @@ def test_link_clearance_reads_the_jacobians_of_the_update():
     for q, dq in states(ctl.n, 10):
         ctl.model.update(q, dq)
         J, dJ = data.J.copy(), data.dJ.copy()
-        got = ctl.link_geometry.support(pm, data, n, q, dq)
+        got = ctl.link_geometry.support(pm, data, n, q, dq).copy()     # the next call reuses
         fresh = pm.createData()
         pin.computeJointJacobiansTimeVariation(pm, fresh, q, dq)
         assert np.array_equal(J, fresh.J) and np.array_equal(dJ, fresh.dJ)
         ref = ctl.link_geometry.support(pm, fresh, n, q, dq)
         for name in ('advance', 'rows', 'drift'):
             assert np.array_equal(getattr(got, name), getattr(ref, name)), name
+
+
+@pytest.mark.parametrize('robot', ['ur5', 'panda'])
+def test_link_clearance_places_the_joints_as_pinocchio_does(robot):
+    """The joint placements of the support search, from q (link_geometry.joint_placements),
+    against Pinocchio's forward kinematics; and the support points against those of the
+    placements read from Pinocchio's data (the path of other joint types)."""
+    ctl = ImpactController(ControllerConfig(robot=robot))
+    geometry, pm, data = ctl.link_geometry, ctl.model.model, ctl.model.data
+    worst = 0.0
+    for q, dq in states(ctl.n, 20):
+        ctl.model.update(q, dq)
+        got = geometry.support(pm, data, ctl.normal, q, dq).copy()
+        ref = np.array([data.oMi[j].homogeneous for j in geometry._joints])
+        worst = max(worst, float(np.max(np.abs(geometry._placements - ref))))
+        kinematics, geometry._kinematics = geometry._kinematics, None
+        try:
+            read = geometry.support(pm, data, ctl.normal, q, dq)
+        finally:
+            geometry._kinematics = kinematics
+        for name in ('advance', 'rows', 'drift'):
+            assert relative_error(getattr(got, name), getattr(read, name)) <= TOL, name
+    # Measured: bit-equal on the UR5, 2.2e-16 on the Panda.
+    assert kinematics is not None and worst <= 1e-14, worst
