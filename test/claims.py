@@ -13,7 +13,7 @@ it:
 - names the run it reports: a commit ("at commit abc1234"; a hash of digits only counts after
   the word commit) and a command, an inline code span that starts with one of COMMAND_WORDS
   (``impact_qp experiment ...``, not the module path ``impact_qp.core``; environment
-  assignments and ``.venv/bin/`` before it are skipped) or, for a paragraph, a line of the
+  assignments, ``nice -n N`` and ``.venv/bin/`` before it are skipped) or, for a paragraph, a line of the
   code block shown last before it in its section ("The runs were made at commit abc1234"
   under the command they ran): ``measured``. A block is also measured when a prose
   paragraph before it in its section names a run (the intro of a table or a list),
@@ -337,10 +337,10 @@ def names_a_run(block, shown=''):
     "The runs were made at commit abc1234" under the command they ran)."""
     commands = [c.strip('`').strip() for c in INLINE_CODE.findall(block)]
     commands += [line.strip() for line in shown.splitlines()]
-    # environment assignments before a command (PYTHONPATH=<...>, PYTHON=python3.12) and the
-    # checkout's .venv/bin/ are not part of its name
-    commands = [re.sub(r'^(?:\w+=(?:<[^>]*>|\S+)\s+)*(?:\S*\.venv/bin/)?', '', c)
-                for c in commands]
+    # environment assignments before a command (PYTHONPATH=<...>, PYTHON=python3.12), a
+    # scheduling prefix (nice -n 10) and the checkout's .venv/bin/ are not part of its name
+    commands = [re.sub(r'^(?:(?:\w+=(?:<[^>]*>|\S+)|nice(?:\s+-n\s*-?\d+)?)\s+)*'
+                       r'(?:\S*\.venv/bin/)?', '', c) for c in commands]
     return bool(COMMIT.search(block)) and any(
         c.startswith(w) and (w.endswith((' ', '/')) or c[len(w):len(w) + 1] in ('', ' '))
         for c in commands for w in COMMAND_WORDS)
