@@ -14,8 +14,8 @@ it:
   the word commit) and a command, an inline code span that starts with one of COMMAND_WORDS
   (``impact_qp experiment ...``, not the module path ``impact_qp.core``; environment
   assignments, ``nice -n N`` and ``.venv/bin/`` before it are skipped) or, for a paragraph, a
-  line of the code block shown last before it in its section ("The runs were made at commit abc1234"
-  under the command they ran): ``measured``. A block is also measured when a prose
+  line of the code block shown last before it in its section ("The runs were made at commit
+  abc1234" under the command they ran): ``measured``. A block is also measured when a prose
   paragraph before it in its section names a run (the intro of a table or a list),
   up to the next paragraph that opens with a bold title (**Soak.** starts a new part of the
   section, backed only by the run it names itself); a list item that names a run backs only
