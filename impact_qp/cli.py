@@ -8,10 +8,12 @@ Nodes can be started without the ``ros2`` command (a pip install):
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from typing import List, Optional
 
 from impact_qp.core.errors import ImpactQPError
+from impact_qp.names import ENGINES
 
 NODE_COMMANDS = {
     'controller': 'impact_qp.nodes.controller',
@@ -100,6 +102,7 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     _add_robot_options(p)
     p.add_argument('--control-rate', type=float, help='control rate [Hz] (default 200)')
     p.add_argument('--physics-rate', type=float, help='physics rate [Hz] (default 1000)')
+    _add_engine_option(p)
     _add_param_options(p)
     p.add_argument('--no-record', action='store_true', help='do not record a bag')
     p.add_argument('--no-plots', action='store_true', help='do not write plots')
@@ -109,10 +112,24 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument('--quiet', action='store_true', help='no progress lines')
 
 
+def _add_engine_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--engine', choices=ENGINES, help='physics engine of the simulation bridge '
+                   '(its parameter engine; default pybullet, docs/sim_bridge.md)')
+
+
+def _bridge_overrides(args) -> dict:
+    """The ``-b`` overrides, with ``--engine`` as the bridge's ``engine``."""
+    from impact_qp.experiment import parse_overrides
+    bridge = parse_overrides(args.bridge_param)
+    if getattr(args, 'engine', None):
+        bridge['engine'] = args.engine
+    return bridge
+
+
 def _param_options(args) -> dict:
     from impact_qp.experiment import parse_overrides
     return dict(params_file=args.params_file, controller=parse_overrides(args.param),
-                bridge=parse_overrides(args.bridge_param), duration=args.duration,
+                bridge=_bridge_overrides(args), duration=args.duration,
                 robot=args.robot, control_rate=args.control_rate,
                 physics_rate=args.physics_rate, allow_unknown=args.allow_unknown,
                 robot_description=_robot_description(args), q0=args.q0)
@@ -197,14 +214,25 @@ def cmd_study(args) -> int:
         print('impact_qp study: give --samples N, or --certify P (which sets the samples)',
               file=sys.stderr)
         return 2
-    result = run_study(args.scenario, modes, args.samples or 0, args.uncertainty, args.out,
-                       seed=args.seed, path=args.path, duration=args.duration,
-                       controller=parse_overrides(args.param), scheduler=args.scheduler,
-                       workers=args.workers, interval=args.interval, timeout_s=args.timeout,
-                       plots=not args.no_plots, known=args.controller_knows,
-                       certify=args.certify)
-    certs = result.get('certificates')
-    return 0 if certs is None or all(c['certified'] for c in certs.values()) else 1
+    engines = list(dict.fromkeys(args.engine or [None]))
+    certified = True
+    per_engine = {}
+    for engine in engines:
+        # One engine: the study in OUT; several: the same draws in OUT/ENGINE each.
+        out = args.out if len(engines) == 1 else os.path.join(args.out, engine)
+        result = run_study(args.scenario, modes, args.samples or 0, args.uncertainty, out,
+                           seed=args.seed, path=args.path, duration=args.duration,
+                           controller=parse_overrides(args.param), scheduler=args.scheduler,
+                           workers=args.workers, interval=args.interval,
+                           timeout_s=args.timeout, plots=not args.no_plots,
+                           known=args.controller_knows, certify=args.certify, engine=engine)
+        certs = result.get('certificates')
+        certified &= certs is None or all(c['certified'] for c in certs.values())
+        per_engine[engine] = result['statistics']
+    if len(engines) > 1:
+        from impact_qp.study.runner import write_engine_table
+        write_engine_table(args.out, per_engine)
+    return 0 if certified else 1
 
 
 def cmd_soak(args) -> int:
@@ -344,6 +372,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help='95 %% confidence intervals of the proportions')
     p.add_argument('--timeout', type=float, help='wall-clock limit per ROS-path sample [s]')
     p.add_argument('--no-plots', action='store_true', help='do not write plots')
+    p.add_argument('--engine', action='append', choices=ENGINES, metavar='ENGINE',
+                   help='physics engine of every sample (pybullet | dart | mujoco); repeat it '
+                   'to run the same draws in each engine, OUT/ENGINE each, and '
+                   'OUT/engines.json with P(success) per engine')
     p.set_defaults(func=cmd_study)
     p = add('soak', help='long run of repeated impacts (reliability)')
     p.add_argument('--out', required=True)

@@ -15,3 +15,7 @@ RECORDER = 'impact_qp_recorder'
 
 class ExperimentError(ImpactQPError):
     """A node died, timed out or produced no report; the message says which and why."""
+
+
+# The physics engines of the simulation bridge (its parameter engine; sim_bridge.engines).
+ENGINES = ('pybullet', 'dart', 'mujoco')

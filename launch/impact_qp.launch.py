@@ -6,7 +6,8 @@ Arguments: scenario (feasibility | stabilization | max_impulse: a file of share/
 params_file (overrides the scenario file), formulation, record (true/false), bag (output dir),
 and the robot's description, given once for both nodes under the parameter names (empty = the
 file's): robot, contact_frame, contact_offset, tool_axis, gravity, torque_limit, e.g.
-``robot:=/path/arm.urdf contact_frame:=tool0 tool_axis:='[1.0, 0.0, 0.0]'``.
+``robot:=/path/arm.urdf contact_frame:=tool0 tool_axis:='[1.0, 0.0, 0.0]'``; engine (the
+bridge's physics engine: pybullet | dart | mujoco, empty = the params file's).
 
 With record:=true the recorder records every topic it discovers, and the bridge and the
 controller wait until it is subscribed and matched on each of their outputs before they step or
@@ -54,10 +55,13 @@ def _bridge_and_controller(params_file, condition, extra):
     robot description given as launch arguments added (the same values for both)."""
     def nodes(context):
         shared = _description(context)
+        engine = LaunchConfiguration('engine').perform(context).strip()
+        bridge_only = {'engine': engine} if engine else {}
         return [
             Node(package='impact_qp', executable='sim_bridge', name='sim_bridge',
                  output='screen', condition=condition,
-                 parameters=[params_file, {'use_sim_time': False, **extra, **shared}]),
+                 parameters=[params_file, {'use_sim_time': False, **extra, **shared,
+                                           **bridge_only}]),
             Node(package='impact_qp', executable='controller', name='impact_qp_controller',
                  output='screen', condition=condition,
                  parameters=[params_file, {'use_sim_time': True,
@@ -83,6 +87,8 @@ def generate_launch_description():
         DeclareLaunchArgument('formulation', default_value='impact-aware',
                               description='generic | impact-aware'),
         DeclareLaunchArgument('record', default_value='true', description='record a bag'),
+        DeclareLaunchArgument('engine', default_value='', description='physics engine of the '
+                              'bridge: pybullet | dart | mujoco (empty = the params file)'),
         DeclareLaunchArgument('bag', default_value='impact_qp_bag',
                               description='bag output directory'),
         *[DeclareLaunchArgument(name, default_value='', description=f'{name} for both nodes '

@@ -25,6 +25,22 @@ def cross3(a, b) -> np.ndarray:
     return np.array((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0))
 
 
+def tip_reading(tip_pts, p_c: np.ndarray, other: bool, links: frozenset,
+                gen: np.ndarray) -> 'ContactReading':
+    """The reading of a step with tip contact: ``tip_pts`` are (position, force, normal force)
+    of the tip's points, ``p_c`` the contact point (the torque's reference)."""
+    force = np.zeros(3)
+    torque = np.zeros(3)
+    weight = 0.0
+    point = np.zeros(3)
+    for pos, f, fn in tip_pts:
+        force += f
+        torque += cross3(pos - p_c, f)
+        point += fn * pos
+        weight += fn
+    return ContactReading(force, torque, point / weight, other, links, gen)
+
+
 class ContactReading(NamedTuple):
     """The wall's action on the robot in one physics step.
 
@@ -108,15 +124,7 @@ class ContactSensor:
             gen += self.generalized_force(link, forces, q())
         if not tip_pts:
             return ContactReading(force, torque, None, other, frozenset(links), gen)
-        p_c = contact_point()
-        weight = 0.0
-        point = np.zeros(3)
-        for pos, f, fn in tip_pts:
-            force += f
-            torque += cross3(pos - p_c, f)
-            point += fn * pos
-            weight += fn
-        return ContactReading(force, torque, point / weight, other, frozenset(links), gen)
+        return tip_reading(tip_pts, contact_point(), other, frozenset(links), gen)
 
     def generalized_force(self, link: int, forces, q: np.ndarray) -> np.ndarray:
         """Σ Jᵀ f for world forces f at world points p on one link at joint positions q: with

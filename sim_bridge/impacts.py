@@ -64,8 +64,8 @@ class ImpactEvent:
         normal_lever: J_M† n = Jᵀ (J M⁻¹ Jᵀ)⁻¹ n of the tip's contact point at q, with
             pybullet's M and J (the simulator's own impact geometry; with its restitution c,
             (19) gives |δτ_i| = (1 + c)/δt · v_n · |lever_i|) [kg m].
-        restitution: the effective restitution the simulator applied to this contact (0 below
-            restitution_velocity_threshold, else the configured one).
+        restitution: the effective restitution the engine applied to this contact (pybullet:
+            0 below restitution_velocity_threshold, else the configured one).
 
     """
 
@@ -157,8 +157,7 @@ def impact_event(world, pend: PendingImpact, q_post: np.ndarray,
     M = world.mass_matrix(pend.q)
     lever = J.T @ np.linalg.solve(J @ np.linalg.solve(M, J.T), n)
     v_n = float(-n @ v_pre)
-    cfg = world.config
-    restitution = cfg.restitution if v_n >= cfg.restitution_velocity_threshold else 0.0
+    restitution = world.engine.restitution_applied(v_n)
     return ImpactEvent(
         t_s=pend.t_s,
         normal_velocity_pre_mps=float(-n @ v_pre),
@@ -192,7 +191,8 @@ class ImpactTracker:
     stays open (summing impulse, generalised impulse and the free-motion drift) while some
     contact lasts, for at most ``impact_window_steps`` steps. The world passed to
     :meth:`observe` provides ``dt``, ``dof``, ``config``, ``n_vec``, ``contact_jacobian``,
-    ``mass_matrix`` and ``free_acceleration`` (it is not kept: no reference cycle).
+    ``mass_matrix``, ``free_acceleration``, ``impact_window_steps`` and ``engine`` (it is not
+    kept: no reference cycle).
     """
 
     def __init__(self, link_names: Dict[int, str], tip_link: int) -> None:
@@ -246,7 +246,7 @@ class ImpactTracker:
             if not links:  # the window closed at the end of the previous step
                 event = impact_event(world, pend, *pre())
                 self.pending = None
-            elif pend.steps >= int(world.config.impact_window_steps):
+            elif pend.steps >= world.impact_window_steps:
                 event = impact_event(world, pend, *post())
                 self.pending = None
         self.links = links

@@ -17,7 +17,7 @@ from impact_qp.core.errors import ConfigurationError
 from impact_qp.core.params import ParamSpec, _p, by_name, check_not_above
 from sim_bridge.robot import TIP_SHAPES
 from sim_bridge.uncertainty import HOLD_DAMPING_TIME_S, UNCERTAINTY_NAMES, UNCERTAINTY_PARAMS
-from sim_bridge.world_config import WALL_COLLISION_MODES, WorldConfig
+from sim_bridge.world_config import ENGINES, WALL_COLLISION_MODES, WorldConfig
 
 TIMINGS = ('lockstep', 'realtime')
 COMMAND_INTERFACES = ('effort', 'acceleration')
@@ -28,6 +28,8 @@ WALL_RANGE_PARAMS = ('wall_distance_min', 'wall_distance_max')
 
 BRIDGE_PARAMS: Tuple[ParamSpec, ...] = (
     # --- the world (read-only unless said otherwise) ---
+    _p('engine', 'string', 'pybullet', 'physics engine: pybullet | dart | mujoco '
+       '(docs/sim_bridge.md, "Engines")', live=False, choices=ENGINES),
     _p('robot', 'string', 'ur5', 'example-robot-data name (ur5, ur3, ur10, panda) or URDF path',
        live=False),
     _p('contact_frame', 'string', '', 'frame carrying the contact point; empty = robot default',
@@ -163,7 +165,8 @@ def world_config(values: Mapping[str, Any]) -> WorldConfig:
     """The :class:`WorldConfig` of a full set of bridge parameter values."""
     wd = values['wall_distance']
     return WorldConfig(
-        robot=values['robot'], contact_frame=values['contact_frame'] or None,
+        engine=values['engine'], robot=values['robot'],
+        contact_frame=values['contact_frame'] or None,
         contact_offset=list(values['contact_offset']) or None,
         tool_axis=list(values['tool_axis']),
         q0=list(values['q0']) or None, tip=values['tip'], tip_radius=values['tip_radius'],

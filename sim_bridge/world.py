@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: BSD-3-Clause
-"""pybullet world of the simulation bridge: one torque-controlled arm, a tip and a static wall.
+"""The world of the simulation bridge: one torque-controlled arm, a tip and a static wall.
 
 ROS-free on purpose (no rclpy import), so tests, benchmarks and evaluation scripts can run it
 directly. Conventions (shared with the controller):
@@ -14,10 +14,10 @@ directly. Conventions (shared with the controller):
   tool and the tip), in world axes, torque about the contact point. Contacts of other robot links
   with the wall act on the robot but are only counted, not put in the wrench.
 
-The pybullet settings (docs/sim_bridge.md, "pybullet set-up and calibration": fixed step, no
-sub-steps, contactERP = 0, contactSlop = 0, contact processing threshold ~0, restitution and
-friction split between the bodies so that Bullet's product equals the configured value, no
-damping, inertia from the URDF, velocity motors off, torque re-applied before every step).
+The physics engine is a backend of :mod:`sim_bridge.engines` (``config.engine``: pybullet, the
+default, DART or MuJoCo; docs/sim_bridge.md, "Engines"); this module holds what does not depend
+on it: the wall placement, the impact records, the sensor model, the command delay, the
+statistics.
 
 The parts have modules of their own: the arm with its tip (:mod:`sim_bridge.robot`), the
 configuration (:mod:`sim_bridge.world_config`), contact sensing (:mod:`sim_bridge.contact`)
@@ -36,21 +36,18 @@ import numpy as np
 
 from impact_qp.core.errors import ConfigurationError, InputError
 from impact_qp.core.robots import RobotSpec, mount_warning, resolve_robot
-from sim_bridge.contact import CONTACT_FORCE_EPS, ContactSensor, cross3
+from sim_bridge.contact import CONTACT_FORCE_EPS
+from sim_bridge.engines import make_engine
+from sim_bridge.engines.bullet import WALL_FRICTION, WALL_HALF_THICKNESS, WALL_RESTITUTION
 from sim_bridge.impacts import ImpactEvent, ImpactTracker, json_safe
-from sim_bridge.robot import (TIP_JOINT, TIP_LINK, TIP_SHAPES, effort_limits, load_arm,
-                              tip_urdf_text)
+from sim_bridge.robot import TIP_JOINT, TIP_LINK, TIP_SHAPES, effort_limits, tip_urdf_text
 from sim_bridge import uncertainty
 from sim_bridge.world_config import WALL_COLLISION_MODES, WorldConfig
 
 __all__ = ['CONTACT_FORCE_EPS', 'ImpactEvent', 'MAX_KEPT_IMPACTS', 'SimWorld', 'StepResult',
            'TIP_JOINT', 'TIP_LINK', 'TIP_SHAPES', 'WALL_COLLISION_MODES', 'WorldConfig',
-           'tip_urdf_text']
+           'tip_urdf_text', 'WALL_FRICTION', 'WALL_RESTITUTION']
 
-# Bullet multiplies the two bodies' coefficients; the wall carries 1.0 so that the tip's (and
-# every robot link's) value is the effective one.
-WALL_RESTITUTION = 1.0
-WALL_FRICTION = 1.0
 MAX_KEPT_IMPACTS = 10000   # impacts SimWorld.impacts keeps per episode
 _ZERO3 = np.zeros(3)
 _ZERO3.flags.writeable = False
@@ -108,16 +105,13 @@ TOOL_FACING_WARN_DEG = 30.0
 
 
 class SimWorld:
-    """A torque-controlled arm with a contact tip in front of a static wall (pybullet).
+    """A torque-controlled arm with a contact tip in front of a static wall.
 
     Joint order everywhere is :attr:`joint_names` (the URDF's actuated joints in tree order).
     :attr:`time` keeps running across :meth:`reset` (it is the ``/clock`` of the bridge).
     """
 
     def __init__(self, config: Optional[WorldConfig] = None) -> None:
-        import pybullet  # imported here so that importing the module stays cheap
-
-        self._p = pybullet
         self.config = config = dataclasses.replace(config or WorldConfig())
         config.validate()
         self.spec: RobotSpec = resolve_robot(config.robot, config.contact_frame,
@@ -131,10 +125,9 @@ class SimWorld:
         self.n_vec = uncertainty.tilted_normal(self.n_vec, config.wall_tilt_deg,
                                                config.wall_tilt_azimuth_deg)
         self.dt = 1.0 / float(config.physics_rate_hz)
-        p = pybullet
-        self._cid = p.connect(p.GUI if config.gui else p.DIRECT)
-        if self._cid < 0:
-            raise ConfigurationError('pybullet could not connect (GUI needs a display)')
+        self._wall_half_thickness = WALL_HALF_THICKNESS
+        self._wall_quat = _rotation_x_to(self.n_vec)
+        self.engine = make_engine(config, self.spec, self.dt, self._wall_quat)
         self._closed = False
         try:
             self._build()
@@ -169,72 +162,29 @@ class SimWorld:
 
     # ------------------------------------------------------------------ construction
     def _build(self) -> None:
-        p, cid, cfg = self._p, self._cid, self.config
-        with uncertainty.urdf_with_com_error(self.spec, cfg.link_com_error) as spec:
-            arm = load_arm(p, cid, spec, cfg.tip, cfg.tip_radius, cfg.tip_mass, cfg.palm_size)
-        self.robot, self._front = arm.body, arm.front
-        self._joint_idx: List[int] = arm.joint_indices
-        self._tip_link = arm.tip_link
-        self._link_names: Dict[int, str] = arm.link_names
-        self.joint_names: List[str] = arm.joint_names
-        self.dof = len(arm.joint_names)
+        eng, cfg = self.engine, self.config
+        if eng.name == 'pybullet':
+            # pybullet's handles, for the callers that reach into the client.
+            self._p, self._cid, self.robot, self.wall = eng.p, eng.cid, eng.robot, eng.wall
+        self._front = eng.front
+        self._tip_link = eng.tip_link
+        self._link_names: Dict[int, str] = eng.link_names
+        self.joint_names: List[str] = list(eng.joint_names)
+        self.dof = len(self.joint_names)
         self.sensors = uncertainty.SensorModel(cfg, self.wall_normal_nominal, self.dof)
         self.delay = uncertainty.CommandDelay(cfg.control_delay_steps, lambda q, dq: (
             self.safe_torque(q, dq, uncertainty.HOLD_DAMPING_TIME_S)))
-        self.q_min, self.q_max, self.dq_max = arm.q_min, arm.q_max, arm.dq_max
-        self.effort_limits = effort_limits(cfg.torque_limit, arm.urdf_effort, self.joint_names)
+        self.q_min, self.q_max, self.dq_max = eng.q_min, eng.q_max, eng.dq_max
+        self.effort_limits = effort_limits(cfg.torque_limit, eng.urdf_effort, self.joint_names)
         q0 = self.spec.q0 if cfg.q0 is None else cfg.q0
         self.q0 = np.zeros(self.dof) if q0 is None else self._vector(q0, 'q0')
-        # Physics engine (docs/sim_bridge.md, "pybullet set-up and calibration").
-        p.setPhysicsEngineParameter(
-            fixedTimeStep=self.dt, numSubSteps=0, numSolverIterations=int(cfg.solver_iterations),
-            restitutionVelocityThreshold=float(cfg.restitution_velocity_threshold),
-            contactERP=0.0, contactSlop=0.0, deterministicOverlappingPairs=1,
-            physicsClientId=cid)
-        p.setGravity(*self.spec.gravity, physicsClientId=cid)
-        # Wall: static box whose face (local +x side) has the outward normal n.
-        half = [0.05, cfg.wall_size / 2.0, cfg.wall_size / 2.0]
-        shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=cid)
-        visual = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=[0.6, 0.6, 0.7, 0.6],
-                                     physicsClientId=cid)
-        self._wall_half_thickness = half[0]
-        self._wall_quat = _rotation_x_to(self.n_vec)
-        self.wall = p.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=shape,
-                                      baseVisualShapeIndex=visual, basePosition=[5.0, 0.0, 0.0],
-                                      baseOrientation=self._wall_quat, physicsClientId=cid)
-        p.changeDynamics(self.wall, -1, restitution=WALL_RESTITUTION,
-                         lateralFriction=WALL_FRICTION, rollingFriction=0.0,
-                         spinningFriction=0.0, linearDamping=0.0, angularDamping=0.0,
-                         contactProcessingThreshold=float(cfg.contact_processing_threshold),
-                         physicsClientId=cid)
-        uncertainty.apply_wall_compliance(p, cid, self.wall, cfg.wall_stiffness,
-                                          cfg.wall_damping)
-        self._contact = ContactSensor(p, cid, self.robot, self.wall, self._tip_link, self.dof)
         self._impact_tracker = ImpactTracker(self._link_names, self._tip_link)
-        self._apply_contact_coefficients()
-        # link_mass_scale (masses and inertias together) and the study's separate errors.
-        scale = float(cfg.link_mass_scale)
-        uncertainty.apply_link_errors(p, cid, self.robot, scale * (1.0 + cfg.link_mass_error),
-                                      scale * (1.0 + cfg.link_inertia_error))
-        if cfg.wall_collision == 'tip':
-            for link in range(-1, p.getNumJoints(self.robot, physicsClientId=cid)):
-                if link != self._tip_link:
-                    p.setCollisionFilterPair(self.robot, self.wall, link, -1, 0,
-                                             physicsClientId=cid)
-        # Velocity motors off, so torque control acts alone.
-        p.setJointMotorControlArray(self.robot, self._joint_idx, p.VELOCITY_CONTROL,
-                                    forces=[0.0] * self.dof, physicsClientId=cid)
 
-    def _apply_contact_coefficients(self) -> None:
-        """Give every robot link the configured values (the wall's are 1.0) and no damping."""
-        p, cid, cfg = self._p, self._cid, self.config
-        for link in range(-1, p.getNumJoints(self.robot, physicsClientId=cid)):
-            p.changeDynamics(
-                self.robot, link, restitution=float(cfg.restitution) / WALL_RESTITUTION,
-                lateralFriction=float(cfg.friction) / WALL_FRICTION, rollingFriction=0.0,
-                spinningFriction=0.0, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0,
-                contactProcessingThreshold=float(cfg.contact_processing_threshold),
-                physicsClientId=cid)
+    @property
+    def impact_window_steps(self) -> int:
+        """Physics steps one impact window may span: ``impact_window_steps``, at least the
+        engine's own (a soft contact lasts several steps)."""
+        return max(int(self.config.impact_window_steps), self.engine.min_impact_window_steps)
 
     def set_contact_parameters(self, restitution: Optional[float] = None,
                                friction: Optional[float] = None,
@@ -249,10 +199,8 @@ class SimWorld:
             cfg.restitution_velocity_threshold = float(restitution_velocity_threshold)
         cfg.validate()
         self.config = cfg
-        self._apply_contact_coefficients()
-        self._p.setPhysicsEngineParameter(
-            restitutionVelocityThreshold=float(cfg.restitution_velocity_threshold),
-            physicsClientId=self._cid)
+        self.engine.set_contact_coefficients(cfg.restitution, cfg.friction,
+                                             cfg.restitution_velocity_threshold)
 
     def _vector(self, values, name: str) -> np.ndarray:
         arr = np.asarray(values, dtype=float).reshape(-1)
@@ -320,8 +268,7 @@ class SimWorld:
         p_c = self.contact_point()
         self._wall_point = p_c - wall_distance * self.n_vec
         centre = self._wall_point - self._wall_half_thickness * self.n_vec
-        self._p.resetBasePositionAndOrientation(self.wall, centre.tolist(), self._wall_quat,
-                                                physicsClientId=self._cid)
+        self.engine.place_wall(centre.tolist(), self._wall_quat)
         self.wall_distance = wall_distance
         self.impacts.clear()
         self.delay.clear()
@@ -332,29 +279,17 @@ class SimWorld:
         """Robot links (other than the tip) that cross the plane through the contact point
         normal to the wall at q0 (checked with the wall placed at distance 0)."""
         self.reset(wall_distance=0.0)
-        p, cid = self._p, self._cid
-        names = []
-        for link in range(-1, p.getNumJoints(self.robot, physicsClientId=cid)):
-            if link == self._tip_link:
-                continue
-            pts = p.getClosestPoints(self.robot, self.wall, 0.01, link, -1, physicsClientId=cid)
-            if any(pt[8] < -margin for pt in pts):
-                names.append(self._link_names[link])
-        return names
+        return [self._link_names[link]
+                for link, dist in self.engine.link_distances(0.01).items() if dist < -margin]
 
     def other_links_clearance(self, max_distance: float = 0.1) -> float:
         """Smallest distance of a robot link other than the tip to the wall [m].
 
         Negative when a link penetrates the wall; ``max_distance`` when none is closer.
         """
-        p, cid = self._p, self._cid
         best = float(max_distance)
-        for link in range(-1, p.getNumJoints(self.robot, physicsClientId=cid)):
-            if link == self._tip_link:
-                continue
-            for pt in p.getClosestPoints(self.robot, self.wall, max_distance, link, -1,
-                                         physicsClientId=cid):
-                best = min(best, float(pt[8]))
+        for dist in self.engine.link_distances(max_distance).values():
+            best = min(best, dist)
         return best
 
     def reset_stats(self) -> None:
@@ -369,8 +304,8 @@ class SimWorld:
 
     def _reset_contact_tracking(self) -> None:
         self._store(*self._read_state())
-        self._in_contact = self._contact.tip_touching()
-        self._impact_tracker.restart(self._contact.links_touching())
+        self._in_contact = self.engine.tip_touching()
+        self._impact_tracker.restart(self.engine.links_touching())
         self._last_force = np.zeros(3)
         self._last_torque = np.zeros(3)
         self._avg_force = np.zeros(3)
@@ -378,24 +313,19 @@ class SimWorld:
         self._tau_last = np.zeros(self.dof)
 
     def set_state(self, q: Sequence[float], dq: Optional[Sequence[float]] = None) -> None:
-        """Teleport the arm (``resetJointState``); contact tracking restarts from here."""
+        """Teleport the arm; contact tracking restarts from here."""
         q = self._vector(q, 'q')
         dq = np.zeros(self.dof) if dq is None else self._vector(dq, 'dq')
-        for j, qi, dqi in zip(self._joint_idx, q, dq):
-            self._p.resetJointState(self.robot, j, float(qi), float(dqi),
-                                    physicsClientId=self._cid)
+        self.engine.set_state(q, dq)
         self._store(q.copy(), dq.copy())
         self._impact_tracker.restart()
         self._in_contact = False
 
     def _read_state(self) -> Tuple[np.ndarray, np.ndarray]:
-        states = self._p.getJointStates(self.robot, self._joint_idx, physicsClientId=self._cid)
-        return self._convert(states)
+        return self._convert(self.engine.raw_state())
 
-    @staticmethod
-    def _convert(states) -> Tuple[np.ndarray, np.ndarray]:
-        arr = np.array([s[:2] for s in states], dtype=float)
-        return arr[:, 0].copy(), arr[:, 1].copy()
+    def _convert(self, raw) -> Tuple[np.ndarray, np.ndarray]:
+        return self.engine.convert(raw)
 
     @property
     def _q(self) -> np.ndarray:
@@ -432,16 +362,12 @@ class SimWorld:
     # ------------------------------------------------------------------ kinematics
     def contact_point(self) -> np.ndarray:
         """Contact point (front point of the tip) in the world, current state [m]."""
-        pos, orn = self._p.getLinkState(self.robot, self._tip_link, computeForwardKinematics=1,
-                                        physicsClientId=self._cid)[4:6]
-        R = np.array(self._p.getMatrixFromQuaternion(orn)).reshape(3, 3)
-        return np.array(pos) + self._front * R[:, 2]
+        pos, R = self.engine.tip_frame()
+        return pos + self._front * R[:, 2]
 
     def tool_axis_world(self) -> np.ndarray:
         """The tool axis (the tip's z axis) in the world, current state."""
-        orn = self._p.getLinkState(self.robot, self._tip_link, computeForwardKinematics=1,
-                                   physicsClientId=self._cid)[5]
-        return np.array(self._p.getMatrixFromQuaternion(orn)).reshape(3, 3)[:, 2]
+        return self.engine.tip_frame()[1][:, 2]
 
     def tool_facing_angle(self) -> float:
         """Angle between the tool axis and the direction into the wall (−n) [deg]."""
@@ -450,39 +376,31 @@ class SimWorld:
 
     def contact_point_velocity(self) -> np.ndarray:
         """Linear velocity of the contact point in the world, current state [m/s]."""
-        st = self._p.getLinkState(self.robot, self._tip_link, computeLinkVelocity=1,
-                                  computeForwardKinematics=1, physicsClientId=self._cid)
-        R = np.array(self._p.getMatrixFromQuaternion(st[5])).reshape(3, 3)
-        return np.array(st[6]) + cross3(st[7], self._front * R[:, 2])
+        return self.engine.contact_point_velocity(self._front)
 
     def normal_velocity(self) -> float:
         """Approach velocity v_n = -nᵀṗ of the contact point [m/s]."""
         return float(-self.n_vec @ self.contact_point_velocity())
 
     def contact_jacobian(self, q: Optional[Sequence[float]] = None) -> np.ndarray:
-        """World-aligned translation Jacobian of the contact point (3×dof), pybullet's."""
+        """World-aligned translation Jacobian of the contact point (3×dof), the engine's."""
         return self._jacobian_at(np.array([0.0, 0.0, self._front]), q)
 
     def _jacobian_at(self, local: np.ndarray, q: Optional[Sequence[float]] = None) -> np.ndarray:
         q = self._q if q is None else self._vector(q, 'q')
-        zeros = [0.0] * self.dof
-        lin, _ = self._p.calculateJacobian(self.robot, self._tip_link, local.tolist(),
-                                           q.tolist(), zeros, zeros, physicsClientId=self._cid)
-        return np.array(lin, dtype=float)
+        return self.engine.jacobian(local, q)
 
-    # ------------------------------------------------------------------ dynamics (pybullet)
+    # ------------------------------------------------------------------ dynamics (the engine's)
     def mass_matrix(self, q: Optional[Sequence[float]] = None) -> np.ndarray:
-        """Joint-space inertia M(q) from pybullet (tip included) [kg m²]."""
+        """Joint-space inertia M(q) from the engine (tip included) [kg m²]."""
         q = self._q if q is None else self._vector(q, 'q')
-        return np.array(self._p.calculateMassMatrix(self.robot, q.tolist(),
-                                                    physicsClientId=self._cid))
+        return self.engine.mass_matrix(q)
 
     def inverse_dynamics(self, q: Sequence[float], dq: Sequence[float],
                          ddq: Sequence[float]) -> np.ndarray:
-        """τ = M q̈ + h(q, q̇) from pybullet's RNEA (gravity as configured) [Nm]."""
+        """τ = M q̈ + h(q, q̇) from the engine's RNEA (gravity as configured) [Nm]."""
         q, dq, ddq = self._vector(q, 'q'), self._vector(dq, 'dq'), self._vector(ddq, 'ddq')
-        return np.array(self._p.calculateInverseDynamics(
-            self.robot, q.tolist(), dq.tolist(), ddq.tolist(), physicsClientId=self._cid))
+        return self.engine.inverse_dynamics(q, dq, ddq)
 
     def gravity_torques(self, q: Optional[Sequence[float]] = None) -> np.ndarray:
         """Gravity torques g(q) [Nm] (zero with gravity off)."""
@@ -524,10 +442,9 @@ class SimWorld:
         n_steps = int(n_physics_steps)
         if n_steps < 1:
             raise InputError(f'n_physics_steps must be >= 1, got {n_physics_steps}')
-        p, cid, robot, wall = self._p, self._cid, self.robot, self.wall
-        joint_idx, torque_mode = self._joint_idx, p.TORQUE_CONTROL
-        set_motors, step_sim = p.setJointMotorControlArray, p.stepSimulation
-        get_states, get_contacts = p.getJointStates, p.getContactPoints
+        eng = self.engine
+        step_sim, get_states, get_contacts = eng.step, eng.raw_state, eng.contacts
+        read_contacts = eng.read_contacts
         stats = self.stats
         clipped_any = np.zeros(self.dof, dtype=bool)
         clipped_steps = contact_steps = other_steps = 0
@@ -551,18 +468,17 @@ class SimWorld:
                 clipped_steps += 1
                 stats['clipped_per_joint'] += mask
             raw_pre, qdq_pre = self._raw, self._qdq
-            set_motors(robot, joint_idx, torque_mode, forces=forces, physicsClientId=cid)
             t_start = self._steps_total * self.dt
-            step_sim(physicsClientId=cid)
+            step_sim(forces)
             self._steps_total += 1
-            self._raw = get_states(robot, joint_idx, physicsClientId=cid)
+            self._raw = get_states()
             self._qdq = None
-            pts = get_contacts(robot, wall, physicsClientId=cid)
+            pts = get_contacts()
             if not pts and tracker.idle:
                 self._last_force = self._last_torque = _ZERO3
                 continue
             # Slow path: contacts now, or a contact just ended, or an impact window is open.
-            reading = self._contact.read(pts, self._positions, self.contact_point)
+            reading = read_contacts(pts, self._positions, self.contact_point)
             in_contact = reading.point is not None
             contact_steps += in_contact
             other_steps += reading.other
@@ -636,13 +552,10 @@ class SimWorld:
         return {key: json_safe(value) for key, value in self.stats.items()}
 
     def close(self) -> None:
-        """Disconnect from pybullet (idempotent)."""
+        """Release the engine (idempotent)."""
         if not self._closed:
             self._closed = True
-            try:
-                self._p.disconnect(physicsClientId=self._cid)
-            except self._p.error:
-                pass
+            self.engine.close()
 
     def __enter__(self) -> 'SimWorld':
         return self

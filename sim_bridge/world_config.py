@@ -13,6 +13,7 @@ from typing import Optional, Sequence, Tuple, Union
 
 from impact_qp.core.errors import ConfigurationError
 from impact_qp.core.robots import DEFAULT_GRAVITY, vector3
+from impact_qp.names import ENGINES
 from sim_bridge.robot import TIP_SHAPES
 from sim_bridge.uncertainty import check as check_uncertainty, UncertaintyFields
 
@@ -24,6 +25,8 @@ class WorldConfig(UncertaintyFields):
     """Everything that defines a :class:`sim_bridge.world.SimWorld`.
 
     Attributes:
+        engine: the physics engine: 'pybullet' (default), 'dart' or 'mujoco'
+            (:mod:`sim_bridge.engines`, docs/sim_bridge.md "Engines").
         robot: example-robot-data name ('ur5', 'panda', ...) or a URDF path.
         contact_frame: frame carrying the contact point (None: the robot spec's).
         contact_offset: contact point in ``contact_frame`` [m] (None: the spec's).
@@ -70,6 +73,7 @@ class WorldConfig(UncertaintyFields):
 
     """
 
+    engine: str = 'pybullet'
     robot: str = 'ur5'
     contact_frame: Optional[str] = None
     contact_offset: Optional[Sequence[float]] = None
@@ -118,6 +122,8 @@ class WorldConfig(UncertaintyFields):
         for name in ('tip_radius', 'tip_mass', 'physics_rate_hz', 'max_command_ratio',
                      'impact_duration', 'wall_size', 'link_mass_scale'):
             positive(name)
+        if self.engine not in ENGINES:
+            raise ConfigurationError(f'engine must be one of {ENGINES}, got {self.engine!r}')
         if self.tip not in TIP_SHAPES:
             raise ConfigurationError(f'tip must be one of {TIP_SHAPES}, got {self.tip!r}')
         if self.wall_collision not in WALL_COLLISION_MODES:

@@ -57,13 +57,15 @@ def _git_commit() -> Optional[str]:
 
 def _inputs(scenario: str, modes: Sequence[str], dists, seed: int, path: str,
             duration: float, controller: Dict[str, Any],
-            known: Sequence[str] = ()) -> Dict[str, Any]:
+            known: Sequence[str] = (), engine: Optional[str] = None) -> Dict[str, Any]:
     """What defines the runs of a study (a resumed study must have the same)."""
     out = {'scenario': scenario, 'modes': list(modes), 'seed': int(seed), 'path': path,
            'duration_s': float(duration), 'controller_overrides': dict(controller),
            'distributions': {name: d.as_dict() for name, d in dists.items()}}
     if known:
         out['controller_knows'] = sorted(known)
+    if engine is not None:
+        out['engine'] = engine
     return out
 
 
@@ -108,8 +110,11 @@ def run_study(scenario: str, modes: Sequence[str], samples: int, uncertainty: st
               controller: Optional[Dict[str, Any]] = None, scheduler: Optional[str] = None,
               workers: Optional[int] = None, interval: str = 'clopper-pearson',
               timeout_s: Optional[float] = None, plots: bool = True,
-              known: Sequence[str] = (), certify: Optional[float] = None) -> Dict[str, Any]:
+              known: Sequence[str] = (), certify: Optional[float] = None,
+              engine: Optional[str] = None) -> Dict[str, Any]:
     """Run (or resume) the study; write its outputs into ``out``; return study.json's dict.
+
+    ``engine``: the bridge's physics engine in every sample (None: the bridge default).
 
     ``known``: parameters of both nodes whose drawn value the controller is given too in
     each sample (``--controller-knows``), e.g. a control delay measured on the robot.
@@ -137,7 +142,8 @@ def run_study(scenario: str, modes: Sequence[str], samples: int, uncertainty: st
     dists = dist_mod.load(uncertainty)
     _check_known(known, dists)
     # Names and values the experiment would refuse are refused here, before any run.
-    first = dist_mod.draw(dists, seed, 0)
+    with_engine = {} if engine is None else {'engine': engine}
+    first = dict(dist_mod.draw(dists, seed, 0), **with_engine)
     params = build_parameters(scenario, modes[0], controller=controller, bridge=first,
                               duration=duration)
     from impact_qp.study.samples import bridge_values
@@ -145,7 +151,7 @@ def run_study(scenario: str, modes: Sequence[str], samples: int, uncertainty: st
     bound = nominal_bound(scenario, modes[0])
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    inputs = _inputs(scenario, modes, dists, seed, path, duration, controller, known)
+    inputs = _inputs(scenario, modes, dists, seed, path, duration, controller, known, engine)
     done = _load_done(out_dir, inputs)
     (out_dir / CONFIG).write_text(json.dumps({'inputs': inputs}, indent=1))
     tasks = []
@@ -153,7 +159,7 @@ def run_study(scenario: str, modes: Sequence[str], samples: int, uncertainty: st
         for i in range(samples):
             if (mode, i) in done:
                 continue
-            drawn = dist_mod.draw(dists, seed, i)
+            drawn = dict(dist_mod.draw(dists, seed, i), **with_engine)
             told = dict(controller, **{name: drawn[name] for name in known})
             tasks.append({'scenario': scenario, 'mode': mode, 'sample': i, 'path': path,
                           'duration': float(duration), 'controller': told,
@@ -199,6 +205,25 @@ def run_study(scenario: str, modes: Sequence[str], samples: int, uncertainty: st
         for mode, cert in result['certificates'].items():
             print(format_certificate(inputs['scenario'], mode, cert))
     return result
+
+
+def write_engine_table(out: str, per_engine: Dict[str, Dict[str, Any]]) -> Dict[str, Any]:
+    """``OUT/engines.json``: per engine and mode, P(success) and the worst whole-arm ratio of
+    studies over the same draws (``per_engine``: {engine: study.json's statistics}); printed
+    as one line each."""
+    table: Dict[str, Any] = {}
+    for engine, stats in per_engine.items():
+        table[engine] = {}
+        for mode, s in stats.items():
+            table[engine][mode] = {
+                'samples': s['samples'], 'samples_ok': s['samples_ok'],
+                'p_success': s['p_success'], 'p_qp_failure': s['p_qp_failure'],
+                'worst_safety_ratio': s.get('worst', {}).get('safety_ratio')}
+            print(f'engine {engine} {mode}: P(success) = {_fmt(s["p_success"])}, worst ratio '
+                  f'{table[engine][mode]["worst_safety_ratio"]}')
+    Path(out).mkdir(parents=True, exist_ok=True)
+    (Path(out) / 'engines.json').write_text(json.dumps(table, indent=1, default=float))
+    return table
 
 
 def format_certificate(scenario: str, mode: str, cert: Dict[str, Any]) -> str:
