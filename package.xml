@@ -36,6 +36,7 @@
   <!-- Not in rosdep's default sources everywhere: install with pip (see README). -->
   <exec_depend>python3-pybullet-pip</exec_depend>
   <exec_depend>python3-mujoco-pip</exec_depend>
+  <exec_depend>python3-dartpy-pip</exec_depend>
   <exec_depend>python3-mcap-pip</exec_depend>
   <exec_depend>python3-distributed-pip</exec_depend>
   <exec_depend>python3-imageio-ffmpeg-pip</exec_depend>

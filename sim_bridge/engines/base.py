@@ -140,6 +140,24 @@ class Engine:
         """Release the engine (idempotent)."""
 
 
+class PointEngine(Engine):
+    """A backend that turns each step's contacts into :data:`ContactPoint` rows itself
+    (``_pts``) with their Σ_l J_lᵀ f_l (``_gen``), read by :func:`read_points`."""
+
+    _pts: list = []
+    _gen: Optional[np.ndarray] = None
+
+    def contacts(self):
+        return self._pts
+
+    def read_contacts(self, pts, q, contact_point) -> ContactReading:
+        gen = None if self._gen is None else self._gen.copy()
+        return read_points(pts, self.tip_link, self.dof, gen, contact_point)
+
+    def links_touching(self) -> frozenset:
+        return frozenset(pt[0] for pt in self._pts)
+
+
 def read_points(points: Sequence[ContactPoint], tip_link: int, dof: int,
                 generalized: Optional[np.ndarray], contact_point) -> ContactReading:
     """A :class:`ContactReading` from engine-neutral contact points.

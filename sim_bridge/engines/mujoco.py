@@ -26,8 +26,7 @@ import numpy as np
 
 from impact_qp.core.errors import ConfigurationError
 from sim_bridge import uncertainty
-from sim_bridge.contact import ContactReading
-from sim_bridge.engines.base import Engine, read_points
+from sim_bridge.engines.base import PointEngine
 from sim_bridge.engines.bullet import WALL_HALF_THICKNESS
 from sim_bridge.robot import TIP_LINK, simulated_urdf_text
 
@@ -69,7 +68,7 @@ def mujoco_urdf_text(spec, cfg) -> Tuple[str, float]:
     return text[:end] + _COMPILER + text[end:], front
 
 
-class MujocoEngine(Engine):
+class MujocoEngine(PointEngine):
     """A MuJoCo model and data holding the arm and a mocap wall box."""
 
     name = 'mujoco'
@@ -252,12 +251,6 @@ class MujocoEngine(Engine):
             pts.append((link, pos, force, float(f6[0])))
         self._gen = gen
         return pts
-
-    def contacts(self):
-        return self._pts
-
-    def read_contacts(self, pts, q, contact_point) -> ContactReading:
-        return read_points(pts, self.tip_link, self.dof, self._gen.copy(), contact_point)
 
     def links_touching(self) -> frozenset:
         return frozenset(pt[0] for pt in (self._pts or self._read_now()))
