@@ -29,6 +29,7 @@ def format_summary(s: Dict[str, Any]) -> str:
         ('scenario / mode', f"{s['scenario']} / {s['mode']}"),
         ('outcome', _fmt(s.get('outcome'))),
         ('robot, wall distance', f"{s['robot']}, {_fmt(s.get('wall_distance_m'), ' m')}"),
+        ('physics engine', s.get('engine', 'pybullet')),
         ('first contact velocity', _fmt(s.get('first_contact_velocity_mps'), ' m/s')),
         ('closed-form max velocity', _fmt(s.get('closed_form_max_normal_velocity_mps'),
                                           ' m/s')),

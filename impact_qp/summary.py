@@ -232,6 +232,7 @@ def summarize(out_dir: Path, params: Dict[str, Dict[str, Any]], scenario: str, m
     sim_duration = float(bridge.get('sim_time_s', 0.0))
     summary: Dict[str, Any] = {
         'scenario': scenario, 'mode': mode, 'robot': cfg.robot,
+        'engine': params[BRIDGE].get('engine', 'pybullet'),
         'seed': params[BRIDGE].get('seed', 0),
         'wall_distance_m': bridge.get('wall_distance_m'),
         'control_rate_hz': cfg.control_rate_hz,

@@ -194,55 +194,47 @@ class DartEngine(PointEngine):
 
     def step(self, forces) -> None:
         skel = self.skel
-        q_pre = skel.getPositions()
         tau = np.zeros(skel.getNumDofs())
         tau[self._index] = forces
         skel.setForces(tau)
         self.world.step()
-        self._pts = self._read(q_pre)
+        self._pts = self._read()
 
-    def _read(self, q_pre) -> list:
-        """The contacts of the step just taken, their forces from DART's contact constraints
-        and Σ Jᵀ f with the Jacobians of the state the step started from."""
-        result = self.world.getLastCollisionResult()
-        contacts = result.getContacts()
+    def _read(self) -> list:
+        """The contacts of the step just taken with DART's contact forces (the tip's wrench,
+        the links touching); their Σ_l J_lᵀ f_l is DART's generalized constraint force of the
+        step (its LCP's impulse / dt, exact: with several links at once, summing Jᵀ over the
+        reported contact forces misses up to a few %)."""
+        contacts = self.world.getLastCollisionResult().getContacts()
         if not contacts:
             self._gen = np.zeros(self.dof)
             return []
-        s = self._scratch
-        s.setPositions(q_pre)
         pts = []
-        gen = np.zeros(self.dof)
         for con in contacts:
-            node1 = con.collisionObject1.getShapeFrame()
-            node2 = con.collisionObject2.getShapeFrame()
-            name1 = node1.asShapeNode().getBodyNodePtr().getName()
-            name2 = node2.asShapeNode().getBodyNodePtr().getName()
-            wall_name = self.wall_body.getName()
-            if name1 == wall_name and node1.asShapeNode().getSkeleton().getName() == \
-                    'impact_qp_wall':
-                robot_body, sign = name2, -1.0
-            elif name2 == wall_name and node2.asShapeNode().getSkeleton().getName() == \
-                    'impact_qp_wall':
-                robot_body, sign = name1, 1.0
-            else:
+            robot_body, sign = self._robot_side(con)
+            if robot_body is None:
                 continue
             # DART's contact force acts on the first object.
             force = sign * np.array(con.force, dtype=float)
-            normal = np.array(con.normal, dtype=float)
-            fn = abs(float(force @ normal))
-            if fn <= 0.0:
-                continue
-            pos = np.array(con.point, dtype=float)
-            link = self._link_of[robot_body]
-            if link >= 0:
-                body = s.getBodyNode(robot_body)
-                local = body.getWorldTransform().inverse().multiply(pos)
-                J = np.array(s.getLinearJacobian(body, local))
-                gen += J[:, self._index].T @ force
-            pts.append((link, pos, force, fn))
-        self._gen = gen
+            fn = abs(float(force @ np.array(con.normal, dtype=float)))
+            if fn > 0.0:
+                pts.append((self._link_of[robot_body], np.array(con.point, dtype=float),
+                            force, fn))
+        self._gen = np.array(self.skel.getConstraintForces(), dtype=float)[self._index]
         return pts
+
+    def _robot_side(self, con):
+        """(robot body name, +1 when the robot is the contact's first object, else -1), or
+        (None, 0) for a contact that is not robot-wall."""
+        frames = []
+        for obj in (con.collisionObject1, con.collisionObject2):
+            node = obj.getShapeFrame().asShapeNode()
+            frames.append((node.getSkeleton().getName(), node.getBodyNodePtr().getName()))
+        if frames[1][0] == 'impact_qp_wall' and frames[0][0] != 'impact_qp_wall':
+            return frames[0][1], 1.0
+        if frames[0][0] == 'impact_qp_wall' and frames[1][0] != 'impact_qp_wall':
+            return frames[1][1], -1.0
+        return None, 0.0
 
     # ------------------------------------------------------------------ kinematics, dynamics
     def _at(self, q, dq=None):
