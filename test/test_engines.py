@@ -164,3 +164,15 @@ def test_closed_loop_feasibility(engine):
         whole = np.asarray(ev['whole_arm_impulsive_torque_Nm'])
         jump = np.asarray(ev['impulsive_torque_from_jump_Nm'])
         assert np.max(np.abs(whole - jump)) <= 0.01 * max(BOUND, np.max(np.abs(jump)))
+
+
+def test_model_errors_of_the_study(engine):
+    """link_mass_error and link_inertia_error together scale M(q) (uncertainty.py's errors);
+    link_com_error moves g(q)."""
+    q = np.array([0.1, -1.7, 1.9, -0.2, 1.5, 0.1])
+    with SimWorld(WorldConfig(engine=engine)) as nominal, SimWorld(WorldConfig(
+            engine=engine, link_mass_error=0.1, link_inertia_error=0.1)) as heavy, \
+            SimWorld(WorldConfig(engine=engine, link_com_error=0.1)) as shifted:
+        np.testing.assert_allclose(heavy.mass_matrix(q), 1.1 * nominal.mass_matrix(q),
+                                   rtol=1e-9, atol=1e-12)
+        assert np.linalg.norm(shifted.gravity_torques(q) - nominal.gravity_torques(q)) > 0.1
