@@ -60,8 +60,8 @@ BRIDGE_PARAMS: Tuple[ParamSpec, ...] = (
        low=0.0, high=1.0),
     _p('friction', 'double', 0.7, 'effective Coulomb friction coefficient', low=0.0, high=10.0),
     _p('restitution_velocity_threshold', 'double', 0.08, 'no restitution below this approach '
-       'speed [m/s]; must exceed ~5.5 f* dt / m_eff for a steady push (pybullet; DART has its '
-       'own, c v_n < 0.1 m/s, MuJoCo none)', low=0.0, high=10.0),
+       'speed [m/s]; must exceed ~5.5 f* dt / m_eff for a steady push (pybullet, MuJoCo: the '
+       'tip; DART has its own, c v_n < 0.1 m/s)', low=0.0, high=10.0),
     _p('contact_processing_threshold', 'double', 1e-6, 'Bullet contact processing threshold '
        '[m]', live=False, low=0.0, high=0.1),
     _p('solver_iterations', 'int', 50, 'Bullet solver iterations per physics step', live=False,

@@ -105,15 +105,12 @@ def test_rebound_ratio_is_c(world, v_n):
 
 
 def test_slow_impacts(world):
-    """Below its threshold pybullet applies no restitution (0.08 m/s here), DART none when
-    c v_n < 0.1 m/s; MuJoCo's spring-damper rebounds at any speed."""
+    """Below restitution_velocity_threshold (0.08 m/s) pybullet applies no restitution, nor
+    does MuJoCo's tip contact (critically stopped: the penetration of its first step pushes
+    back at most a few % of v_n); DART none when c v_n < 0.1 m/s."""
     event = launch(world, 0.06, steps=400)
-    ratio = event.restitution_ratio
-    if world.engine.name == 'mujoco':
-        assert ratio == pytest.approx(RESTITUTION, rel=0.10)
-    else:
-        assert abs(ratio) < 0.02
-    assert event.restitution == world.engine.restitution_applied(0.06)
+    assert abs(event.restitution_ratio) < (0.05 if world.engine.name == 'mujoco' else 0.02)
+    assert event.restitution == world.engine.restitution_applied(0.06) == 0.0
 
 
 def test_contact_impulse_agrees_with_the_velocity_jump(world):

@@ -13,7 +13,10 @@ Restitution: MuJoCo has none. A contact is a spring-damper in constraint space,
 rebound comes from a damping ratio: ζ = -ln c / sqrt(π² + ln² c) gives c for a linear
 oscillator. The stiffness sets the contact's duration, :data:`CONTACT_DURATION_S` (half a
 period of the damped oscillator), long enough for the 1 kHz step to resolve it. The rebound
-this gives is measured (docs/sim_bridge.md, "Engines"), not assumed.
+this gives is measured (docs/sim_bridge.md, "Engines"), not assumed. As in Bullet, a tip
+approaching slower than ``restitution_velocity_threshold`` gets no rebound (a damping that
+stops it in one step, :func:`damped_solref`); without that a pressed tip bounces on its
+spring forever.
 """
 
 from __future__ import annotations
@@ -56,6 +59,15 @@ def solref(restitution: float, duration: float = CONTACT_DURATION_S) -> Tuple[fl
     d = IMPEDANCE
     # The effective stiffness is d·k/d², the effective damping d·b/d: ω² = k/d, 2ζω = b.
     return -omega ** 2 * d, -2.0 * zeta * omega
+
+
+def damped_solref(restitution: float, dt: float) -> Tuple[float, float]:
+    """A contact without rebound, what one approaching slower than
+    restitution_velocity_threshold gets: the damping stops the approach in one physics step
+    (b dt = 1; critical damping, b = 2ω, overshoots at 1 kHz: b dt = 1.3 gave a rebound of
+    0.28), the stiffness a tenth of :func:`solref`'s so that the penetration of that step
+    pushes back little (18 µm → 0.18 mm under 57 N on the UR5)."""
+    return 0.1 * solref(restitution)[0], -1.0 / dt
 
 
 def mujoco_urdf_text(spec, cfg) -> Tuple[str, float]:
@@ -142,6 +154,12 @@ class MujocoEngine(PointEngine):
             m.body_mass[moving] *= mass_scale
             m.body_inertia[moving] *= inertia_scale
             mujoco.mj_setConst(m, self.data)
+        # The tip's geoms take precedence over the wall's in their contacts (MuJoCo uses the
+        # higher priority's solref and friction): their solref follows the approach speed.
+        self._tip_geoms = [g for g in self._robot_geoms if m.geom_bodyid[g] == self.tip_body]
+        m.geom_priority[self._tip_geoms] = 1
+        self._normal = np.array([1.0, 0.0, 0.0])
+        self._tip_ref = None
         self.set_contact_coefficients(cfg.restitution, cfg.friction,
                                       cfg.restitution_velocity_threshold)
         self.place_wall(np.array([5.0, 0.0, 0.0]), wall_quat)
@@ -175,7 +193,10 @@ class MujocoEngine(PointEngine):
         equal ones stay as they are)."""
         m = self.model
         self._restitution = float(restitution)
+        self._threshold = float(restitution_velocity_threshold)
         ref = solref(restitution)
+        self._refs = (ref, damped_solref(restitution, self.dt))
+        self._tip_ref = None
         for g in range(m.ngeom):
             m.geom_solref[g] = ref
             m.geom_solimp[g] = (IMPEDANCE, IMPEDANCE, 0.001, 0.5, 2.0)
@@ -183,12 +204,14 @@ class MujocoEngine(PointEngine):
             m.geom_condim[g] = 3
 
     def restitution_applied(self, normal_velocity: float) -> float:
-        """The configured c at every speed (no velocity threshold); the realised one is the
-        measured rebound."""
-        return self._restitution
+        """The configured c from restitution_velocity_threshold up (the tip), none below; the
+        realised one is the measured rebound."""
+        return self._restitution if normal_velocity >= self._threshold else 0.0
 
     def place_wall(self, centre, quat) -> None:
         x, y, z, w = (float(v) for v in quat)
+        self._normal = np.array([1 - 2 * (y * y + z * z), 2 * (x * y + z * w),
+                                 2 * (x * z - y * w)])   # the box's x axis: the face normal
         self.data.mocap_pos[self._mocap] = centre
         self.data.mocap_quat[self._mocap] = (w, x, y, z)
         self.mj.mj_forward(self.model, self.data)
@@ -212,9 +235,25 @@ class MujocoEngine(PointEngine):
 
     def step(self, forces) -> None:
         d = self.data
+        if not any(pt[0] == self.tip_link for pt in self._pts):
+            self._choose_tip_contact()
         d.qfrc_applied[self._vadr] = forces
         self.mj.mj_step(self.model, d)
         self._pts = self._read()
+
+    def _choose_tip_contact(self) -> None:
+        """Before the tip touches: the rebounding contact if it approaches at
+        restitution_velocity_threshold or faster, else the critically damped one (kept while
+        the contact lasts, like Bullet's threshold)."""
+        v_n = float(-self._normal @ self.contact_point_velocity(self.front))
+        ref = self._refs[0] if v_n >= self._threshold else self._refs[1]
+        if ref != self._tip_ref:
+            self._tip_ref = ref
+            self.model.geom_solref[self._tip_geoms] = ref
+
+    def contact_point_velocity(self, front: float) -> np.ndarray:
+        q, dq = self.raw_state()
+        return self.jacobian(np.array([0.0, 0.0, front]), q) @ dq
 
     def _read(self) -> list:
         """The contacts of the step just taken: forces of its constraint solution at the
