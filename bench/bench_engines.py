@@ -67,8 +67,11 @@ def measure(engine: str, robot: str, impacts: int) -> None:
         rng = np.random.default_rng(3)
         n = world.n
         ratios, gen_err, jump_err = [], [], []
-        while len(ratios) < impacts:
-            q = world.q0 + rng.uniform(-0.15, 0.15, world.dof)
+        q_home = world.q0.copy()    # reset(q0=...) moves world.q0
+        for _ in range(20 * impacts):
+            if len(ratios) == impacts:
+                break
+            q = q_home + rng.uniform(-0.15, 0.15, world.dof)
             world.reset(q0=q, wall_distance=0.005)
             if world.other_links_clearance() <= 0.02:
                 continue
