@@ -11,7 +11,7 @@ setup(
     name=PACKAGE,
     version='0.1.0',
     packages=['impact_qp', 'impact_qp.bag', 'impact_qp.core', 'impact_qp.nodes', 'impact_qp.plot',
-              'impact_qp.study', 'impact_qp.viz', 'sim_bridge'],
+              'impact_qp.study', 'impact_qp.viz', 'sim_bridge', 'sim_bridge.engines'],
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
         ('share/' + PACKAGE, ['package.xml']),
