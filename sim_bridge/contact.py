@@ -1,5 +1,6 @@
 # SPDX-License-Identifier: BSD-3-Clause
-"""Contact sensing: what the wall does to the robot in one physics step, from pybullet's points.
+"""Contact sensing: what the wall does to the robot in one physics step (pybullet's points;
+the other engines' readings come through :func:`sim_bridge.engines.base.read_points`).
 
 The wrench is the wall's action on the tip (a force/torque sensor between the tool and the
 tip), world axes, torque about the contact point. Contacts of other robot links act on the arm
@@ -49,7 +50,7 @@ class ContactReading(NamedTuple):
         torque: its torque about the contact point [Nm].
         point: force-weighted tip contact position [m] (None without tip contact).
         other: some robot link other than the tip touches.
-        links: the links touching (pybullet link indices, tip included).
+        links: the links touching (the engine's link indices, tip included).
         generalized: Σ_l J_lᵀ f_l over every robot contact point [N m per joint].
 
     """

@@ -26,8 +26,10 @@ class ImpactEvent:
     An impact starts in a physics step where a robot link (the tip or any other) touches the
     wall after at least one physics step in which it did not. Its window is that step plus the
     following ones, while some contact lasts, up to ``impact_window_steps`` steps in total
-    (default 1: Bullet resolves a rigid impact in the first contact step). Pre-impact values are
-    those of the state before the window, post-impact values those after it. The tip fields
+    (default 1: Bullet and DART resolve a rigid impact in the first contact step; an engine
+    whose contact lasts longer widens it: ``Engine.min_impact_window_steps``, MuJoCo's 50).
+    Pre-impact values are those of the state before the window, post-impact values those after
+    it. The tip fields
     (velocities, ``impulse_Ns``, ``measured_impulsive_torque_Nm``) describe the tip's contact
     point whichever link struck; the whole-arm fields sum every contacting link.
 
@@ -45,7 +47,7 @@ class ImpactEvent:
         dq_pre, dq_post: joint velocities before and after the window [rad/s].
         measured_joint_velocity_jump: dq_post - dq_pre - Σ_window M⁻¹(τ - h) dt, i.e. the jump
             with the free-motion drift of the window removed [rad/s].
-        measured_impulsive_torque_Nm: J_cᵀ Π / δt with J_c pybullet's world-aligned translation
+        measured_impulsive_torque_Nm: J_cᵀ Π / δt with J_c the engine's world-aligned translation
             Jacobian of the contact point at q [Nm].
         impulsive_torque_from_jump_Nm: M(q) · jump / δt, the generalised impulse the robot
             actually felt (includes lever arms of off-axis contact points) [Nm].
@@ -57,12 +59,12 @@ class ImpactEvent:
             ``impact_qp_tip``).
         tip_impact: the tip is one of ``links``.
         generalized_impulse_Ns: Σ_l J_lᵀ Π_l over every robot contact point of the window, J_l
-            pybullet's world-aligned translation Jacobian of the contact point on link l and
+            the engine's world-aligned translation Jacobian of the contact point on link l and
             Π_l the wall's impulse on it [N m s per joint].
         whole_arm_impulsive_torque_Nm: generalized_impulse_Ns / δt, the impulsive torque every
             joint felt from the wall, whichever links touched [Nm].
         normal_lever: J_M† n = Jᵀ (J M⁻¹ Jᵀ)⁻¹ n of the tip's contact point at q, with
-            pybullet's M and J (the simulator's own impact geometry; with its restitution c,
+            the engine's M and J (the simulator's own impact geometry; with its restitution c,
             (19) gives |δτ_i| = (1 + c)/δt · v_n · |lever_i|) [kg m].
         restitution: the effective restitution the engine applied to this contact (pybullet:
             0 below restitution_velocity_threshold, else the configured one).
@@ -146,7 +148,7 @@ class PendingImpact:
 def impact_event(world, pend: PendingImpact, q_post: np.ndarray,
                  dq_post: np.ndarray) -> ImpactEvent:
     """Close an impact window: the :class:`ImpactEvent` of ``pend`` with the state after it,
-    from ``world``'s (pybullet's) Jacobian and mass matrix."""
+    from ``world``'s (the engine's) Jacobian and mass matrix."""
     v_post = world.contact_jacobian(q_post) @ dq_post
     jump = dq_post - pend.dq_pre - pend.drift
     delta_t = float(world.config.impact_duration)

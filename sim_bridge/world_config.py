@@ -56,7 +56,7 @@ class WorldConfig(UncertaintyFields):
         physics_rate_hz: physics steps per second (fixed step 1/rate).
         gravity: gravity in the world (the URDF's root link) [m/s²]; True is the default
             (0, 0, -9.81) and False is none.
-        gui: open the pybullet GUI (needs a display).
+        gui: open the pybullet GUI (needs a display; pybullet only).
         torque_limit: torque limits [Nm] (None: the URDF's effort attributes; required where
             the URDF has none).
         max_command_ratio: a command above this multiple of the effort limit is absurd (the ROS
@@ -124,6 +124,8 @@ class WorldConfig(UncertaintyFields):
             positive(name)
         if self.engine not in ENGINES:
             raise ConfigurationError(f'engine must be one of {ENGINES}, got {self.engine!r}')
+        if self.gui and self.engine != 'pybullet':
+            raise ConfigurationError(f"gui is pybullet's only, not {self.engine}'s")
         if self.tip not in TIP_SHAPES:
             raise ConfigurationError(f'tip must be one of {TIP_SHAPES}, got {self.tip!r}')
         if self.wall_collision not in WALL_COLLISION_MODES:
