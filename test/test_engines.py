@@ -173,3 +173,22 @@ def test_model_errors_of_the_study(engine):
         np.testing.assert_allclose(heavy.mass_matrix(q), 1.1 * nominal.mass_matrix(q),
                                    rtol=1e-9, atol=1e-12)
         assert np.linalg.norm(shifted.gravity_torques(q) - nominal.gravity_torques(q)) > 0.1
+
+
+def test_engine_option_reaches_the_bridge():
+    """``--engine`` is the bridge's parameter ``engine`` for experiment and sweep; study takes
+    it repeated; the bridge refuses an unknown engine."""
+    from impact_qp.cli import _param_options, build_parser
+    from impact_qp.core.errors import ConfigurationError
+    from sim_bridge.params import BRIDGE_PARAMS_BY_NAME
+    parser = build_parser()
+    for command in ('experiment', 'sweep'):
+        args = parser.parse_args([command, '--scenario', 'feasibility', '--out', 'x',
+                                  '--engine', 'mujoco'])
+        assert _param_options(args)['bridge'] == {'engine': 'mujoco'}
+    args = parser.parse_args(['study', '--scenario', 'feasibility', '--uncertainty', 'u.yaml',
+                              '--out', 'x', '--engine', 'dart', '--engine', 'mujoco'])
+    assert args.engine == ['dart', 'mujoco']
+    assert BRIDGE_PARAMS_BY_NAME['engine'].default == 'pybullet'
+    with pytest.raises(ConfigurationError):
+        WorldConfig(engine='ode').validate()
