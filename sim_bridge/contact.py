@@ -1,5 +1,6 @@
 # SPDX-License-Identifier: BSD-3-Clause
-"""Contact sensing: what the wall does to the robot in one physics step, from pybullet's points.
+"""Contact sensing: what the wall does to the robot in one physics step (pybullet's points;
+the other engines' readings come through :func:`sim_bridge.engines.base.read_points`).
 
 The wrench is the wall's action on the tip (a force/torque sensor between the tool and the
 tip), world axes, torque about the contact point. Contacts of other robot links act on the arm
@@ -25,6 +26,22 @@ def cross3(a, b) -> np.ndarray:
     return np.array((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0))
 
 
+def tip_reading(tip_pts, p_c: np.ndarray, other: bool, links: frozenset,
+                gen: np.ndarray) -> 'ContactReading':
+    """The reading of a step with tip contact: ``tip_pts`` are (position, force, normal force)
+    of the tip's points, ``p_c`` the contact point (the torque's reference)."""
+    force = np.zeros(3)
+    torque = np.zeros(3)
+    weight = 0.0
+    point = np.zeros(3)
+    for pos, f, fn in tip_pts:
+        force += f
+        torque += cross3(pos - p_c, f)
+        point += fn * pos
+        weight += fn
+    return ContactReading(force, torque, point / weight, other, links, gen)
+
+
 class ContactReading(NamedTuple):
     """The wall's action on the robot in one physics step.
 
@@ -33,7 +50,7 @@ class ContactReading(NamedTuple):
         torque: its torque about the contact point [Nm].
         point: force-weighted tip contact position [m] (None without tip contact).
         other: some robot link other than the tip touches.
-        links: the links touching (pybullet link indices, tip included).
+        links: the links touching (the engine's link indices, tip included).
         generalized: Σ_l J_lᵀ f_l over every robot contact point [N m per joint].
 
     """
@@ -108,15 +125,7 @@ class ContactSensor:
             gen += self.generalized_force(link, forces, q())
         if not tip_pts:
             return ContactReading(force, torque, None, other, frozenset(links), gen)
-        p_c = contact_point()
-        weight = 0.0
-        point = np.zeros(3)
-        for pos, f, fn in tip_pts:
-            force += f
-            torque += cross3(pos - p_c, f)
-            point += fn * pos
-            weight += fn
-        return ContactReading(force, torque, point / weight, other, frozenset(links), gen)
+        return tip_reading(tip_pts, contact_point(), other, frozenset(links), gen)
 
     def generalized_force(self, link: int, forces, q: np.ndarray) -> np.ndarray:
         """Σ Jᵀ f for world forces f at world points p on one link at joint positions q: with
