@@ -361,8 +361,11 @@ class ControllerNode(Node):
                          key=lambda i: (_stamp_ns(candidates[i].header.stamp), i))
             self.counters['states_skipped'] += len(candidates) - 1
             msg = candidates[newest]
-        # The bridge publishes the wrench of this step just before the state: take it now
-        # rather than in a later executor wake-up, so the step uses this step's force.
+        self._answer_with_latest_wrench(msg)
+
+    def _answer_with_latest_wrench(self, msg: JointState) -> None:
+        """Answer ``msg`` with the newest wrench taken first: the bridge publishes a step's
+        wrench just before its state, and a later executor wake-up would be a step late."""
         wrench = take_latest(self.wrench_sub)
         if wrench is not None:
             self.on_wrench(wrench)
@@ -392,10 +395,7 @@ class ControllerNode(Node):
                 # A state that came before the outputs were matched or the first wrench came:
                 # answered as soon as they are, without waiting for the simulator's next copy.
                 held, self._held_state = self._held_state, None
-                wrench = take_latest(self.wrench_sub)
-                if wrench is not None:
-                    self.on_wrench(wrench)
-                self._answer(held)
+                self._answer_with_latest_wrench(held)
             now = time.monotonic()
             if not got or now - last_poll >= service_period_s:
                 last_poll = now
