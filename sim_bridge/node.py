@@ -206,9 +206,13 @@ class SimBridgeNode(Node):
 
     def subscribers_ready(self) -> bool:
         """The outputs' handshake done, the viewer's status inputs matched and, with a
-        handshake, a controller (a /joint_states reader besides the awaited node) in view."""
-        return (self.outputs.subscribers_ready() and self.viewer.inputs_matched() and
-                self.outputs.controller_in_view())
+        handshake, a controller (a /joint_states reader besides the awaited node) in view.
+
+        The controller is looked for first: the outputs' check then counts its readers among
+        those in view, each of which must be matched (a reader that came into view between
+        the two checks would otherwise get a state its writer did not send it)."""
+        return (self.outputs.controller_in_view() and self.outputs.subscribers_ready() and
+                self.viewer.inputs_matched())
 
     def state_readers(self) -> int:
         return self.outputs.pub_joints.get_subscription_count()

@@ -7,6 +7,7 @@ subscriber was matched: the counts a recorder's bag is checked against).
 from __future__ import annotations
 
 import json
+import time
 from typing import Dict, List
 
 import numpy as np
@@ -18,11 +19,13 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
-from impact_qp.nodes.graph import outputs_ready
+from impact_qp.nodes.graph import input_marks, outputs_ready
 
 WRENCH_TOPIC = '/force_torque_sensor_broadcaster/wrench'
 IMPACTS_TOPIC = '/sim_bridge/impacts'
 STATUS_TOPIC = '/sim_bridge/status'
+# How long a /joint_states reader without input marks is waited for at the start.
+CONTROLLER_MARK_WAIT_S = 2.0
 PUBLISHER_DEPTH = 1000   # samples kept for reliable redelivery per topic
 
 
@@ -63,6 +66,8 @@ class BridgeOutputs:
         self.pub_status = node.create_publisher(String, STATUS_TOPIC, reliable)
         self._need = min_subscribers
         self._subscriber = wait_for_subscriber
+        self._controller_seen = 0.0    # when a reader without the mark came into view
+        self.controller_start = None   # why the start state went out (for the report)
         self._wrench_msg = WrenchStamped()
         self._joint_msg = JointState()
         self._joint_msg.name = list(joints)
@@ -100,11 +105,29 @@ class BridgeOutputs:
 
     def controller_in_view(self) -> bool:
         """Without a handshake True; with one, a node other than ``wait_for_subscriber``
-        subscribes to /joint_states (the controller the first state is for)."""
+        subscribes to /joint_states (the controller the first state is for) and has marked
+        its inputs matched (``impact_qp.nodes.graph``), so that the start state goes out once
+        and reaches it. While a reader's inputs are marked pending, it is waited for; a
+        reader with no marks (a controller of another package) is taken after
+        CONTROLLER_MARK_WAIT_S in view, and the start state's once-a-second republishing
+        covers a copy it lost."""
         if self._need <= 0 and not self._subscriber:
             return True
-        infos = self._node.get_subscriptions_info_by_topic(self.pub_joints.topic_name)
-        return any(i.node_name != self._subscriber for i in infos)
+        infos = [i for i in self._node.get_subscriptions_info_by_topic(
+            self.pub_joints.topic_name) if i.node_name != self._subscriber]
+        if not infos:
+            return False
+        marks = [input_marks(self._node, i.node_name, i.node_namespace) for i in infos]
+        matched = [i.node_name for i, m in zip(infos, marks) if 'matched' in m]
+        now = time.monotonic()
+        self._controller_seen = self._controller_seen or now
+        if not matched and (any(marks) or now - self._controller_seen < CONTROLLER_MARK_WAIT_S):
+            return False
+        if self.controller_start is None:
+            self.controller_start = (f'{matched[0]} marked its inputs matched' if matched else
+                                     f'{infos[0].node_name} in view for '
+                                     f'{CONTROLLER_MARK_WAIT_S:g} s without marks')
+        return True
 
     def _count(self, topic: str) -> None:
         """Messages published per topic once the subscribers were ready (for loss checks)."""

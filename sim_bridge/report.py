@@ -149,6 +149,7 @@ class BridgeRecords:
             'published_before_first_step': dict(outputs.published_phase['before_first_step']),
             'published_after_first_step': dict(outputs.published_phase['after_first_step']),
             'first_step_time_ns': self.drive.start_time_ns,
+            'start_state_for': outputs.controller_start,
             'lockstep_ms_per_step': lockstep_ms or {},
         })
         return report

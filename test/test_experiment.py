@@ -221,17 +221,19 @@ def test_stabilization_regulates_the_contact_force(stabilization):
 
 
 def test_one_state_per_sim_time_and_no_fallback_at_the_normal_end(stabilization):
-    """The bag holds /joint_states once per stamp (the start state at most twice: the bridge's
-    once-a-second net, should the controller take that long to answer), and the controller
-    is stopped when the bridge ends, before its stale-state watchdog commands a fallback."""
+    """The bag holds /joint_states once per stamp, the start state included (the bridge sends
+    it once the controller has marked its inputs matched: without the mark it was lost and
+    sent again a second later in 5 of 14 loaded runs), and the controller is stopped when
+    the bridge ends, before its stale-state watchdog commands a fallback."""
     import collections
     out, s = stabilization
     states = read_bag_topics(out / 'bag', ['/joint_states'])['/joint_states']
     copies = collections.Counter(_stamp_ns(m) for _, m in states)
     first = min(copies)
     print(f'/joint_states: {len(states)} messages, {copies[first]} at t = 0')
-    assert copies[first] <= 2
-    assert max(n for stamp, n in copies.items() if stamp != first) == 1
+    report = json.loads((out / 'bridge_report.json').read_text())
+    assert 'marked its inputs matched' in report['start_state_for'], report['start_state_for']
+    assert max(copies.values()) == 1
     log = (out / 'logs' / 'controller.log').read_text()
     assert 'no joint state' not in log and 'fallback' not in log
     assert s['fallback_steps'] == 0

@@ -17,6 +17,7 @@ states return.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -35,14 +36,14 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
+from std_msgs.msg import Empty, Float64MultiArray, MultiArrayDimension, String
 from std_srvs.srv import Trigger
 
 from impact_qp.core.config import CONTROLLER_PARAMS, ControllerConfig
 from impact_qp.core.controller import ImpactController, StepOutput
 from impact_qp.core.errors import ConfigurationError, ImpactQPError
 from impact_qp.nodes.fastwait import Intake, take_all, take_latest
-from impact_qp.nodes.graph import outputs_ready
+from impact_qp.nodes.graph import INPUTS_MATCHED_TOPIC, INPUTS_PENDING_TOPIC, outputs_ready
 from impact_qp.nodes.params import declare_all, init_rclpy, install_callbacks, warn_unknown
 from impact_qp.stats import DurationHistogram
 from impact_qp.status import STEP_STATUS_TOPIC_NAME, step_fields, step_label
@@ -153,6 +154,9 @@ class ControllerNode(Node):
         wrench_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
 
         def subscribe(node):
+            # The pending mark first, so that it is in the graph when the readers are.
+            self._inputs_mark = (node, node.create_publisher(Empty, INPUTS_PENDING_TOPIC, 1))
+            self._inputs_matched = False
             self.state_sub = node.create_subscription(JointState, state_topic,
                                                       self.on_joint_state, state_qos)
             self.wrench_sub = node.create_subscription(WrenchStamped, wrench_topic,
@@ -373,6 +377,7 @@ class ControllerNode(Node):
 
     def rebuild_intake(self, reason: str) -> None:
         """Move the input subscriptions to a new participant (see STALL_REBUILD_S)."""
+        self._unmark_inputs()
         self.intake.rebuild()
         self._intake_built = time.monotonic()
         self.counters['intake_rebuilds'] += 1
@@ -600,7 +605,28 @@ class ControllerNode(Node):
         response.message = 'controller reset: approach phase, references from the next state'
         return response
 
+    def _mark_inputs_matched(self) -> None:
+        """Once the state and wrench readers have each matched a writer, replace the input
+        node's pending mark by the matched one (impact_qp.nodes.graph): the simulator sends
+        its start state once it sees it, and a best-effort reader that has matched its writer
+        receives it. A rebuilt input node starts pending again."""
+        if self._inputs_matched:
+            return
+        if self.state_sub.get_publisher_count() and self.wrench_sub.get_publisher_count():
+            node, pending = self._inputs_mark
+            self._inputs_mark = (node, node.create_publisher(Empty, INPUTS_MATCHED_TOPIC, 1))
+            self._inputs_matched = True
+            with contextlib.suppress(Exception):
+                node.destroy_publisher(pending)
+
+    def _unmark_inputs(self) -> None:
+        """The old input node of a rebuild (kept, with its name) loses its mark."""
+        node, pub = self._inputs_mark
+        with contextlib.suppress(Exception):
+            node.destroy_publisher(pub)
+
     def on_watchdog(self) -> None:
+        self._mark_inputs_matched()
         if self.counters['states'] == 0:
             return
         cfg = self.core.config

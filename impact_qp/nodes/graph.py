@@ -12,7 +12,7 @@ one is matched too (a reliable publisher then delivers everything it publishes f
 
 from __future__ import annotations
 
-from typing import Iterable
+from typing import Iterable, Set
 
 
 def outputs_ready(node, publishers: Iterable, min_subscribers: int, wait_for_node: str) -> bool:
@@ -27,3 +27,28 @@ def outputs_ready(node, publishers: Iterable, min_subscribers: int, wait_for_nod
             if matched < len(infos) or not any(i.node_name == wait_for_node for i in infos):
                 return False
     return True
+
+
+# A subscriber's side of the handshake. A best-effort reader drops what a writer sends before
+# the reader has matched that writer, and the two sides of a match are discovered apart: the
+# bridge's writer may have matched the controller's reader (and send it the start state) some
+# 100 ms before the reader matches the writer (measured on a loaded 2-core machine), and the
+# start state is lost. A node whose input readers wait for their writers says so in the ROS
+# graph with a publisher on INPUTS_PENDING_TOPIC, made before the readers (so that it is in
+# view with them), and replaces it by one on INPUTS_MATCHED_TOPIC once they have matched.
+# Both are relative to that node and never publish.
+INPUTS_PENDING_TOPIC = '~/inputs_pending'
+INPUTS_MATCHED_TOPIC = '~/inputs_matched'
+
+
+def input_marks(node, node_name: str, node_namespace: str) -> Set[str]:
+    """The marks ('pending', 'matched') that node ``node_namespace``/``node_name`` shows in
+    the graph seen from ``node``; empty for a node without them (or gone from the graph)."""
+    try:
+        topics = node.get_publisher_names_and_types_by_node(node_name, node_namespace)
+    except Exception:       # the node left the graph (NodeNameNonExistentError) or is new
+        return set()
+    base = node_namespace.rstrip('/') + '/' + node_name + '/'
+    marks = {INPUTS_PENDING_TOPIC[2:]: 'pending', INPUTS_MATCHED_TOPIC[2:]: 'matched'}
+    return {marks[name[len(base):]] for name, _ in topics
+            if name.startswith(base) and name[len(base):] in marks}

@@ -1,0 +1,155 @@
+# SPDX-License-Identifier: BSD-3-Clause
+"""The start state's handshake on the reader's side (impact_qp.nodes.graph): the controller
+marks its inputs pending, then matched once its state and wrench readers have both matched a
+writer; the bridge sends the start state to a reader marked matched, waits while one is
+marked pending, and takes a reader without marks after CONTROLLER_MARK_WAIT_S.
+
+Without it a best-effort reader lost the start state (its writer had matched it before it
+matched the writer) in 5 of 14 loaded experiment runs, and the bag held it twice.
+"""
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from ros_helpers import isolate_domain, node_process
+
+isolate_domain()
+
+import rclpy  # noqa: E402
+from geometry_msgs.msg import WrenchStamped  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
+from rosgraph_msgs.msg import Clock  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+from std_msgs.msg import Empty, String  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from impact_qp.nodes.graph import (INPUTS_MATCHED_TOPIC, INPUTS_PENDING_TOPIC,  # noqa: E402
+                                   input_marks)
+from sim_bridge.outputs import CONTROLLER_MARK_WAIT_S, WRENCH_TOPIC  # noqa: E402
+
+INTAKE = 'impact_qp_controller_intake'     # the controller's input node (nodes/fastwait.py)
+AWAITED = 'handshake_recorder'             # the bridge's wait_for_subscriber in these tests
+
+
+class Graph:
+    """A node of the test's own context, spun while waiting."""
+
+    def __init__(self, name):
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node(name, context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+
+    def spin(self, seconds, until=lambda: False, proc=None):
+        """Spin for up to ``seconds``; True as soon as ``until()``."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            if until():
+                return True
+            assert proc is None or proc.poll() is None, 'the node process exited'
+            self.executor.spin_once(timeout_sec=0.02)
+        return until()
+
+    def close(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.shutdown(context=self.context)
+
+
+@pytest.fixture
+def graph():
+    g = Graph('handshake_probe')
+    yield g
+    g.close()
+
+
+def test_controller_marks_its_inputs_matched_once_both_readers_have_a_writer(graph, tmp_path):
+    with node_process('impact_qp.nodes.controller', [], tmp_path / 'controller.log') as proc:
+        def marks():
+            return input_marks(graph.node, INTAKE, '/')
+        log = tmp_path / 'controller.log'
+        assert graph.spin(60, lambda: bool(marks()), proc), log.read_text()
+        # No writer of either input: pending, for as long as that lasts (the controller checks
+        # every 50 ms).
+        assert not graph.spin(1.0, lambda: marks() != {'pending'}, proc), marks()
+        state_pub = graph.node.create_publisher(JointState, '/joint_states', 10)
+        assert graph.spin(10, lambda: state_pub.get_subscription_count() >= 1, proc)
+        # The state reader matched, the wrench reader has no writer yet: still pending.
+        assert not graph.spin(1.0, lambda: marks() != {'pending'}, proc), marks()
+        graph.node.create_publisher(WrenchStamped, WRENCH_TOPIC, 10)
+        assert graph.spin(30, lambda: marks() == {'matched'}, proc), marks()
+        names = dict(graph.node.get_publisher_names_and_types_by_node(INTAKE, '/'))
+        assert '/' + INTAKE + INPUTS_MATCHED_TOPIC[1:] in names
+        assert '/' + INTAKE + INPUTS_PENDING_TOPIC[1:] not in names
+
+
+def _bridge(tmp_path):
+    args = ['--ros-args', '-p', 'min_subscribers:=1', '-p', f'wait_for_subscriber:={AWAITED}',
+            '-p', 'marker_rate_hz:=0.0', '-p', 'startup_timeout_s:=0.0',
+            '-p', f'report_path:={tmp_path / "bridge_report.json"}']
+    return node_process('sim_bridge.node', args, tmp_path / 'bridge.log')
+
+
+def _awaited(graph, states):
+    """The node the bridge waits for, subscribed to each of its outputs."""
+    reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+    node = graph.node
+    node.create_subscription(JointState, '/joint_states', states.append, reliable)
+    for msg_type, topic in ((Clock, '/clock'), (WrenchStamped, WRENCH_TOPIC),
+                            (String, '/sim_bridge/impacts'), (String, '/sim_bridge/status')):
+        node.create_subscription(msg_type, topic, lambda m: None, reliable)
+
+
+def test_bridge_waits_for_a_pending_reader_and_sends_once_it_is_matched(tmp_path):
+    recorder, controller = Graph(AWAITED), Graph('pending_controller')
+    try:
+        states = []
+        _awaited(recorder, states)
+        with _bridge(tmp_path) as proc:
+            node = controller.node
+            # The controller's order: the pending mark, then the reader.
+            pending = node.create_publisher(Empty, INPUTS_PENDING_TOPIC, 1)
+            node.create_subscription(JointState, '/joint_states', lambda m: None,
+                                     QoSProfile(depth=10,
+                                                reliability=ReliabilityPolicy.BEST_EFFORT))
+            # Twice the wait for a reader without marks: no state while it is pending.
+            assert not recorder.spin(2 * CONTROLLER_MARK_WAIT_S + 1.0, lambda: bool(states),
+                                     proc)
+            node.create_publisher(Empty, INPUTS_MATCHED_TOPIC, 1)
+            node.destroy_publisher(pending)
+            log = tmp_path / 'bridge.log'
+            assert recorder.spin(30, lambda: bool(states), proc), log.read_text()
+    finally:
+        recorder.close()
+        controller.close()
+    report = json.loads((tmp_path / 'bridge_report.json').read_text())
+    assert report['start_state_for'] == 'pending_controller marked its inputs matched'
+
+
+def test_bridge_takes_a_reader_without_marks_after_the_wait(tmp_path):
+    recorder, controller = Graph(AWAITED), Graph('foreign_controller')
+    try:
+        states = []
+        _awaited(recorder, states)
+        with _bridge(tmp_path) as proc:
+            t_reader = time.monotonic()
+            controller.node.create_subscription(JointState, '/joint_states', lambda m: None, 10)
+            log = tmp_path / 'bridge.log'
+            assert recorder.spin(60, lambda: bool(states), proc), log.read_text()
+            waited = time.monotonic() - t_reader
+    finally:
+        recorder.close()
+        controller.close()
+    print(f'start state {waited:.2f} s after the reader without marks was made')
+    # The bridge can see the reader no earlier than it was made.
+    assert waited >= CONTROLLER_MARK_WAIT_S
+    report = json.loads((tmp_path / 'bridge_report.json').read_text())
+    assert report['start_state_for'].startswith('foreign_controller in view for')
