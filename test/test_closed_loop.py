@@ -164,3 +164,19 @@ def test_separation_gate_keeps_the_1khz_bouncing_arm_feasible():
     tip = max(float(np.max(np.abs(ev['measured_impulsive_torque_Nm']))) / 200.0
               for ev in runs[True].impacts if ev['tip_impact'])
     assert tip <= 1.05
+
+
+@pytest.mark.parametrize('seed', [7, 16])
+def test_panda_feasibility_keeps_the_qp_feasible_after_the_rebound(seed):
+    """docs/results.md's Panda sweep: at seeds 7 and 16 the impact-aware QP failed for 1-5
+    steps 15-20 ms after the impact, each a feasible QP that proxsuite's infeasibility test
+    declared infeasible. Same parameters as the sweep, on the direct path."""
+    from impact_qp.experiment import build_parameters
+    from impact_qp.study.samples import direct_summary
+    params = build_parameters('feasibility', 'impact-aware', seed=seed, duration=1.6,
+                              robot='panda')
+    summary = direct_summary('feasibility', 'impact-aware', params, 1.6)
+    assert summary['qp_failures'] == 0
+    assert summary['fallback_steps'] == 0
+    assert summary['max_impulsive_torque_ratio'] <= BOUND_TOLERANCE
+    assert summary['outcome'] == 'ok', summary['failures']

@@ -5,6 +5,7 @@ Nothing here reuses the constraint rows: each limit is recomputed from its meani
 position and velocity, torque of (1), the impulse of a rigid point impact).
 """
 
+import dataclasses
 import math
 
 import numpy as np
@@ -320,3 +321,34 @@ def test_a_start_with_the_tip_pressing_starts_in_the_contact_phase(force, phase)
     out = ctl.step(0.0, q, np.zeros(6), f)
     assert out.ok and out.phase == phase
     assert ctl.impacts_detected == 0
+
+
+def _captured_qps():
+    """Two QPs the impact-aware controller assembled on the Panda (feasibility, seed 7,
+    pybullet) at t = 1.005 and 1.015 s, after the impact's rebound."""
+    from pathlib import Path
+
+    from impact_qp.core.qp import QPProblem
+    data = np.load(Path(__file__).parent / 'data' / 'panda_seed7_false_infeasible_qps.npz')
+    return [QPProblem(H=data[f'{k}_H'], g=data[f'{k}_g'], A=data[f'{k}_A'], b=data[f'{k}_b'],
+                      C=data[f'{k}_C'], l=data[f'{k}_l'], u=data[f'{k}_u'], inequalities=[],
+                      equalities=[]) for k in ('a', 'b')]
+
+
+@pytest.mark.parametrize('index', [0, 1])
+def test_a_feasible_qp_is_solved_not_declared_infeasible(index):
+    """proxsuite's primal-infeasibility test (0.7-0.8) declared these feasible QPs
+    infeasible at its first or second iteration (its support term has the sign of lᵀ[dz]₋
+    wrong). A Chebyshev ball of radius 2.17 fits in their feasible set (HiGHS), so the
+    solver must solve them, and solve their mirror image (C, l, u) → (−C, −u, −l) alike."""
+    from impact_qp.core.qp import ProxQPSolver
+    prob = _captured_qps()[index]
+    mirror = dataclasses.replace(prob, C=-prob.C, l=-prob.u, u=-prob.l)
+    xs = []
+    for p in (prob, mirror):
+        solver = ProxQPSolver(p.H.shape[0], p.A.shape[0], p.C.shape[0])
+        res = solver.solve(p)
+        assert res.ok, res.status
+        assert res.max_violation <= 1e-6
+        xs.append(res.x)
+    np.testing.assert_allclose(xs[0], xs[1], atol=1e-6)

@@ -483,6 +483,7 @@ class ProxQPSolver:
         qp.settings.max_iter = self.max_iter          # outer (proximal) iterations
         qp.settings.max_iter_in = self.max_iter_in    # inner iterations per outer one
         qp.settings.verbose = False
+        qp.settings.eps_primal_inf = NO_INFEASIBILITY_CERTIFICATE
         return qp
 
     def reset(self) -> None:
@@ -493,8 +494,9 @@ class ProxQPSolver:
         """Solve warm-started; a failed warm solve is retried once from a cold start.
 
         A warm start far from the new solution (the first step after an impact, say) can end in
-        a premature PRIMAL_INFEASIBLE or MAX_ITER within the iteration budget where a cold start
-        solves; the retry costs a second budget only on such steps.
+        MAX_ITER within the iteration budget where a cold start solves; the retry costs a
+        second budget only on such steps (proxsuite's infeasibility test is off:
+        NO_INFEASIBILITY_CERTIFICATE).
         """
         warm = self._qp is not None
         res = self._solve_once(prob)
@@ -555,6 +557,16 @@ class ProxQPSolver:
                            max_violation=float(violation), Cx=Cx if ok else None,
                            slack=slack if ok else None, eq_residual=eq_residual)
 
+
+# proxsuite's primal-infeasibility test is switched off (a negative tolerance: its
+# ‖Aᵀdy + Cᵀdz‖ ≤ tol·‖(dy, dz)‖ never holds). In proxsuite 0.7.2-0.8.0 (dense/utils.hpp,
+# global_primal_residual_infeasibility) its support term is uᵀ[dz]₊ − lᵀ[dz]₋ where the
+# Farkas certificate has uᵀ[dz]₊ + lᵀ[dz]₋, so it is not invariant under the mirror image
+# (C, l, u) → (−C, −u, −l) and declares feasible QPs infeasible: on the Panda (feasibility,
+# seeds 7 and 16) every post-impact failure was such a QP, with a Chebyshev ball of radius
+# 2.17 in its feasible set, solved in 4-24 iterations with the test off. An infeasible QP now
+# ends at max_iter, and solution_check rejects it.
+NO_INFEASIBILITY_CERTIFICATE = -1.0
 
 # Largest |z_i| × min(gap_i, 1) accepted, gap_i the relative distance of row i from the bound
 # its multiplier z_i presses on (see complementarity). Converged solves stay below 1e-5 (3 s
