@@ -559,9 +559,10 @@ class ProxQPSolver:
 
 
 # proxsuite's primal-infeasibility test is switched off (a negative tolerance: its
-# ‖Aᵀdy + Cᵀdz‖ ≤ tol·‖(dy, dz)‖ never holds). In proxsuite 0.7.2-0.8.0 (dense/utils.hpp,
-# global_primal_residual_infeasibility) its support term is uᵀ[dz]₊ − lᵀ[dz]₋ where the
-# Farkas certificate has uᵀ[dz]₊ + lᵀ[dz]₋, so it is not invariant under the mirror image
+# ‖Aᵀdy + Cᵀdz‖ ≤ tol·‖(dy, dz)‖ never holds). In proxsuite 0.8.0, the version pinned
+# (dense/utils.hpp, global_primal_residual_infeasibility), the support term is computed as
+# uᵀ[dz]₊ − lᵀmin(dz, 0), where the certificate its own comment states, uᵀ[dz]₊ − lᵀ[−dz]₊,
+# is uᵀ[dz]₊ + lᵀmin(dz, 0): the test is not invariant under the mirror image
 # (C, l, u) → (−C, −u, −l) and declares feasible QPs infeasible: on the Panda (feasibility,
 # seeds 7 and 16) every post-impact failure was such a QP, with a Chebyshev ball of radius
 # 2.17 in its feasible set, solved in 4-24 iterations with the test off. An infeasible QP now
