@@ -8,6 +8,7 @@ Without it a best-effort reader lost the start state (its writer had matched it 
 matched the writer) in 5 of 14 loaded experiment runs, and the bag held it twice.
 """
 
+import contextlib
 import json
 import sys
 import time
@@ -91,65 +92,56 @@ def test_controller_marks_its_inputs_matched_once_both_readers_have_a_writer(gra
         assert '/' + INTAKE + INPUTS_PENDING_TOPIC[1:] not in names
 
 
-def _bridge(tmp_path):
+@contextlib.contextmanager
+def bridge_and_controller(tmp_path, controller_name):
+    """A bridge with a handshake, the node it waits for (collecting /joint_states) and a
+    controller's node with nothing on it yet: (bridge process, states, controller node)."""
+    recorder, controller = Graph(AWAITED), Graph(controller_name)
+    reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+    states = []
+    recorder.node.create_subscription(JointState, '/joint_states', states.append, reliable)
+    for msg_type, topic in ((Clock, '/clock'), (WrenchStamped, WRENCH_TOPIC),
+                            (String, '/sim_bridge/impacts'), (String, '/sim_bridge/status')):
+        recorder.node.create_subscription(msg_type, topic, lambda m: None, reliable)
     args = ['--ros-args', '-p', 'min_subscribers:=1', '-p', f'wait_for_subscriber:={AWAITED}',
             '-p', 'marker_rate_hz:=0.0', '-p', 'startup_timeout_s:=0.0',
             '-p', f'report_path:={tmp_path / "bridge_report.json"}']
-    return node_process('sim_bridge.node', args, tmp_path / 'bridge.log')
+    try:
+        with node_process('sim_bridge.node', args, tmp_path / 'bridge.log') as proc:
+            def first_state(timeout_s):
+                """True once the awaited node has a state, within ``timeout_s``."""
+                return recorder.spin(timeout_s, lambda: bool(states), proc)
+            yield first_state, controller.node
+    finally:
+        recorder.close()
+        controller.close()
 
 
-def _awaited(graph, states):
-    """The node the bridge waits for, subscribed to each of its outputs."""
-    reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
-    node = graph.node
-    node.create_subscription(JointState, '/joint_states', states.append, reliable)
-    for msg_type, topic in ((Clock, '/clock'), (WrenchStamped, WRENCH_TOPIC),
-                            (String, '/sim_bridge/impacts'), (String, '/sim_bridge/status')):
-        node.create_subscription(msg_type, topic, lambda m: None, reliable)
+def start_state_for(tmp_path):
+    return json.loads((tmp_path / 'bridge_report.json').read_text())['start_state_for']
 
 
 def test_bridge_waits_for_a_pending_reader_and_sends_once_it_is_matched(tmp_path):
-    recorder, controller = Graph(AWAITED), Graph('pending_controller')
-    try:
-        states = []
-        _awaited(recorder, states)
-        with _bridge(tmp_path) as proc:
-            node = controller.node
-            # The controller's order: the pending mark, then the reader.
-            pending = node.create_publisher(Empty, INPUTS_PENDING_TOPIC, 1)
-            node.create_subscription(JointState, '/joint_states', lambda m: None,
-                                     QoSProfile(depth=10,
-                                                reliability=ReliabilityPolicy.BEST_EFFORT))
-            # Twice the wait for a reader without marks: no state while it is pending.
-            assert not recorder.spin(2 * CONTROLLER_MARK_WAIT_S + 1.0, lambda: bool(states),
-                                     proc)
-            node.create_publisher(Empty, INPUTS_MATCHED_TOPIC, 1)
-            node.destroy_publisher(pending)
-            log = tmp_path / 'bridge.log'
-            assert recorder.spin(30, lambda: bool(states), proc), log.read_text()
-    finally:
-        recorder.close()
-        controller.close()
-    report = json.loads((tmp_path / 'bridge_report.json').read_text())
-    assert report['start_state_for'] == 'pending_controller marked its inputs matched'
+    with bridge_and_controller(tmp_path, 'pending_controller') as (first_state, node):
+        # The controller's order: the pending mark, then the reader.
+        pending = node.create_publisher(Empty, INPUTS_PENDING_TOPIC, 1)
+        node.create_subscription(JointState, '/joint_states', lambda m: None,
+                                 QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
+        # Twice the wait for a reader without marks: no state while it is pending.
+        assert not first_state(2 * CONTROLLER_MARK_WAIT_S + 1.0)
+        node.create_publisher(Empty, INPUTS_MATCHED_TOPIC, 1)
+        node.destroy_publisher(pending)
+        assert first_state(30), (tmp_path / 'bridge.log').read_text()
+    assert start_state_for(tmp_path) == 'pending_controller marked its inputs matched'
 
 
 def test_bridge_takes_a_reader_without_marks_after_the_wait(tmp_path):
-    recorder, controller = Graph(AWAITED), Graph('foreign_controller')
-    try:
-        states = []
-        _awaited(recorder, states)
-        with _bridge(tmp_path) as proc:
-            t_reader = time.monotonic()
-            controller.node.create_subscription(JointState, '/joint_states', lambda m: None, 10)
-            log = tmp_path / 'bridge.log'
-            assert recorder.spin(60, lambda: bool(states), proc), log.read_text()
-            waited = time.monotonic() - t_reader
-    finally:
-        recorder.close()
-        controller.close()
+    with bridge_and_controller(tmp_path, 'foreign_controller') as (first_state, node):
+        t_reader = time.monotonic()
+        node.create_subscription(JointState, '/joint_states', lambda m: None, 10)
+        assert first_state(60), (tmp_path / 'bridge.log').read_text()
+        waited = time.monotonic() - t_reader
     print(f'start state {waited:.2f} s after the reader without marks was made')
     # The bridge can see the reader no earlier than it was made.
     assert waited >= CONTROLLER_MARK_WAIT_S
-    report = json.loads((tmp_path / 'bridge_report.json').read_text())
-    assert report['start_state_for'].startswith('foreign_controller in view for')
+    assert start_state_for(tmp_path).startswith('foreign_controller in view for')
