@@ -337,7 +337,7 @@ def _captured_qps():
 
 @pytest.mark.parametrize('index', [0, 1])
 def test_a_feasible_qp_is_solved_not_declared_infeasible(index):
-    """proxsuite's primal-infeasibility test (0.7-0.8) declared these feasible QPs
+    """proxsuite's primal-infeasibility test (0.8.0, pinned) declared these feasible QPs
     infeasible at its first or second iteration (its support term has the sign of lᵀ[dz]₋
     wrong). A Chebyshev ball of radius 2.17 fits in their feasible set (HiGHS), so the
     solver must solve them, and solve their mirror image (C, l, u) → (−C, −u, −l) alike."""
