@@ -487,6 +487,16 @@ def test_controller_reset_on_the_wall_is_bumpless(tmp_path):
         assert ctl.poll() is None and bridge.poll() is None
 
 
+def missed_between(w, t0_ns, t1_ns):
+    """Commands the bridge counted missed between sim times t0 and t1, from its status (the
+    last one at or before t0, 0 without one; the first at or after t1, else its last)."""
+    seen = [(round(s['time_s'] * 1e9), s['missed_commands']) for s in w.bridge
+            if 'time_s' in s and 'missed_commands' in s]
+    before = [m for t, m in seen if t <= t0_ns]
+    after = [m for t, m in seen if t >= t1_ns] or [m for _, m in seen[-1:]]
+    return (after[0] if after else 0) - (before[-1] if before else 0)
+
+
 def test_bridge_restart_back_in_step(tmp_path):
     """SIGKILL the bridge with the arm on the wall, start a new one (arm back at q0, sim time
     from 0): the controller takes the new time base, starts bumpless, back in step."""
@@ -502,6 +512,7 @@ def test_bridge_restart_back_in_step(tmp_path):
             w.forget_commands()
             w.force.clear()
             w.impacts.clear()          # the first bridge's
+            w.bridge.clear()
             with node_process(SIM, args, tmp_path / 'bridge2.log') as b2:
                 on_wall(w, b2, seconds=1.5)
                 w.until(lambda: False, 0.3)
@@ -515,14 +526,17 @@ def test_bridge_restart_back_in_step(tmp_path):
                 print('bridge restart:', fig, first)
                 assert max(fig['max_step_change_over_limit']) <= \
                     STEP_CHANGE_MAX['bridge restart'], f'{fig} {first}'
-                # The new time base is taken at once: every step of its first second in step
-                # but at most one (199 of 200 at lag 0, one at lag 1, in 1 of 3 fresh-clone
-                # CI runs; 200 of 200 in the others).
-                assert first['steps'] >= (200 if t0 == 0 else 100), f'{t0} {fig} {first}'
-                assert first['lag_hist'].get(0, 0) >= first['steps'] - 1, \
-                    f'{t0} {fig} {first}'
-                assert set(first['lag_hist']) <= {0, 1}, f'{t0} {fig} {first}'
-                assert first['fallbacks'] == 0, f'{fig} {first}'
+                # The new time base is taken at once: every step of its first second at lag 0
+                # but a step whose answer the bridge counted missed (later than
+                # command_timeout_s, 0.2 s: it then steps with the command it has, lag 1).
+                # 200 of 200 in 2 of 3 fresh-clone CI runs and 3 of 3 loaded local ones, 199
+                # in the third (before the bridge's misses were read here).
+                missed = missed_between(w, t0, t0 + 1_000_000_000)
+                msg = f'{t0} {fig} {first}; missed {missed}; bridge {w.bridge[-1:]}'
+                assert first['steps'] >= (200 if t0 == 0 else 100), msg
+                assert first['lag_hist'].get(0, 0) + min(first['lag_hist'].get(1, 0), missed) \
+                    == first['steps'], msg
+                assert first['fallbacks'] == 0, msg
                 # Its approach hits the wall as a first impact does: within the bound to the
                 # precision every impact is held to (README: 0.3 %; measured 1.0019).
                 assert fig['impact_ratios'] and max(fig['impact_ratios']) <= IMPACT_RATIO_MAX, \
