@@ -216,6 +216,32 @@ def assert_finite_and_within_limits(w, label):
     assert not bad, f'{label}: {len(bad)} non-finite or over the limits, first {bad[:3]}'
 
 
+BRIDGE_COUNTS = ('missed_commands', 'safe_steps', 'watchdog_steps', 'control_steps')
+
+
+def bridge_counts(w, t0_ns, t1_ns, keys=BRIDGE_COUNTS):
+    """What the bridge itself counted between sim times t0 and t1, from its status (every
+    0.1 s of wall time): the last status at or before t0 (zeros without one) to the first at
+    or after t1 (else its last), so the span covers the window and may exceed it."""
+    seen = [(round(s['time_s'] * 1e9), s) for s in w.bridge
+            if 'time_s' in s and all(k in s for k in keys)]
+    before = [st for t, st in seen if t <= t0_ns][-1:]
+    after = [st for t, st in seen if t >= t1_ns][:1] or [st for _, st in seen[-1:]]
+    if not after:
+        return dict.fromkeys(keys)
+    return {k: after[0][k] - (before[0][k] if before else 0) for k in keys}
+
+
+# The watcher's own share of a window's states: under a load of 4-9 on the 2 cores its
+# reliable readers lost states for good (158 of 200, 86 of 400, 0 of 100 in three windows,
+# where the bridge's status printed with two of them counted no missed command: the writer's
+# history had moved on before the repair).
+# Lag 0 in every step is the bridge's count (no command missed, no safe or watchdog step);
+# the watcher checks the lag, the force and the limits on every state it has, at least this
+# share of them.
+WATCHER_MIN_SHARE = 0.5
+
+
 def assert_in_step_and_on_task(w, t_fault_end_ns, label, extra=''):
     """From 1 s of sim time after the fault, for 0.5 s: lag 0, no fallback, and the arm on
     task: in contact in every step, the wall force within f* ± ON_TASK_TOLERANCE."""
@@ -228,12 +254,17 @@ def assert_in_step_and_on_task(w, t_fault_end_ns, label, extra=''):
     stamps = [s for s in w.states if t0 <= s < t0 + 500_000_000]
     w.until(lambda: bool(stamps) and all(s in w.force for s in stamps), 10.0)
     fig = window(w, t0, t0 + 500_000_000)
+    counted = bridge_counts(w, t0, t0 + 500_000_000)
     last = [b for b in w.bridge if 'commands_ignored' in b][-1:] or w.bridge[-1:]
-    msg = f'{label}: {fig}; bridge {last}; {extra}'
-    assert fig['steps'] == 100, msg                  # 0.5 s at 200 Hz, every state recorded
-    assert fig['lag_hist'] == {0: 100}, msg
+    msg = f'{label}: {fig}; bridge counted {counted}; bridge {last}; {extra}'
+    # Every step of the 0.5 s in lockstep with an answer in time, by the bridge's count ...
+    assert counted['missed_commands'] == 0 and counted['safe_steps'] == 0, msg
+    assert counted['watchdog_steps'] == 0 and counted['control_steps'] >= 100, msg
+    # ... and at lag 0 in every state the watcher has (all 100 unless it lost some).
+    assert fig['steps'] >= WATCHER_MIN_SHARE * 100, msg
+    assert fig['lag_hist'] == {0: fig['steps']}, msg
     assert fig['fallbacks'] == 0, msg
-    assert fig['forces'] == 100, f'wrenches missing in the window: {msg}'
+    assert fig['forces'] == fig['steps'], f'wrenches missing in the window: {msg}'
     assert fig['contact_phase'] == fig['steps'], f'not in contact in every step: {msg}'
     assert abs(fig['force_min'] / F_DESIRED - 1) <= ON_TASK_TOLERANCE, msg
     assert abs(fig['force_max'] / F_DESIRED - 1) <= ON_TASK_TOLERANCE, msg
@@ -487,16 +518,6 @@ def test_controller_reset_on_the_wall_is_bumpless(tmp_path):
         assert ctl.poll() is None and bridge.poll() is None
 
 
-def missed_between(w, t0_ns, t1_ns):
-    """Commands the bridge counted missed between sim times t0 and t1, from its status (the
-    last one at or before t0, 0 without one; the first at or after t1, else its last)."""
-    seen = [(round(s['time_s'] * 1e9), s['missed_commands']) for s in w.bridge
-            if 'time_s' in s and 'missed_commands' in s]
-    before = [m for t, m in seen if t <= t0_ns]
-    after = [m for t, m in seen if t >= t1_ns] or [m for _, m in seen[-1:]]
-    return (after[0] if after else 0) - (before[-1] if before else 0)
-
-
 def test_bridge_restart_back_in_step(tmp_path):
     """SIGKILL the bridge with the arm on the wall, start a new one (arm back at q0, sim time
     from 0): the controller takes the new time base, starts bumpless, back in step."""
@@ -531,9 +552,12 @@ def test_bridge_restart_back_in_step(tmp_path):
                 # command_timeout_s, 0.2 s: it then steps with the command it has, lag 1).
                 # 200 of 200 in 2 of 3 fresh-clone CI runs and 3 of 3 loaded local ones, 199
                 # in the third (before the bridge's misses were read here).
-                missed = missed_between(w, t0, t0 + 1_000_000_000)
-                msg = f'{t0} {fig} {first}; missed {missed}; bridge {w.bridge[-1:]}'
-                assert first['steps'] >= (200 if t0 == 0 else 100), msg
+                counted = bridge_counts(w, t0, t0 + 1_000_000_000)
+                missed = counted['missed_commands']
+                msg = f'{t0} {fig} {first}; bridge counted {counted}; bridge {w.bridge[-1:]}'
+                assert counted['control_steps'] >= 200, msg
+                assert counted['safe_steps'] == 0 and counted['watchdog_steps'] == 0, msg
+                assert first['steps'] >= WATCHER_MIN_SHARE * (200 if t0 == 0 else 100), msg
                 assert first['lag_hist'].get(0, 0) + min(first['lag_hist'].get(1, 0), missed) \
                     == first['steps'], msg
                 assert first['fallbacks'] == 0, msg
