@@ -253,6 +253,7 @@ def assert_in_step_and_on_task(w, t_fault_end_ns, label, extra=''):
     # have run past the window, so its states are in.
     stamps = [s for s in w.states if t0 <= s < t0 + 500_000_000]
     w.until(lambda: bool(stamps) and all(s in w.force for s in stamps), 10.0)
+    w.until(lambda: any(b.get('time_s', 0) * 1e9 >= t0 + 500_000_000 for b in w.bridge), 10.0)
     fig = window(w, t0, t0 + 500_000_000)
     counted = bridge_counts(w, t0, t0 + 500_000_000)
     last = [b for b in w.bridge if 'commands_ignored' in b][-1:] or w.bridge[-1:]
