@@ -74,10 +74,24 @@ STATE_DRAIN_BUDGET_S = 0.05
 # when the node's loop finds it did not run for this long (the process was frozen: its
 # shared-memory port is being rebuilt, which can leave it deaf) ...
 STALL_REBUILD_S = 0.5
-# ... and while no state comes (the watchdog's stale state), at most this often.
+# ... and while no state comes (the watchdog's stale state), at most this often, once its
+# readers have matched a writer (deaf); readers that have not are still being discovered, which
+# a rebuild starts again: that waits until the participant is INTAKE_DISCOVERY_GRACE_S old (on
+# a 2-core machine loaded 6-9 deep, a stall rebuild was followed by two more 2 s apart
+# and the controller got no state for over 2 s after a flood).
 INTAKE_REBUILD_PERIOD_S = 2.0
+INTAKE_DISCOVERY_GRACE_S = 6.0
 
 _STOP = {'requested': False}
+
+
+def intake_rebuild_due(silent_s: float, limit_s: float, age_s: float, writers: int) -> bool:
+    """The watchdog's rule: rebuild the input participant after ``silent_s`` without any
+    state (over the stale limit), at most every INTAKE_REBUILD_PERIOD_S of its ``age_s``, and
+    only once its state reader has matched ``writers`` (deaf) or it is
+    INTAKE_DISCOVERY_GRACE_S old (no writer found: discovery would start again)."""
+    return (silent_s > limit_s and age_s >= INTAKE_REBUILD_PERIOD_S and
+            (writers > 0 or age_s >= INTAKE_DISCOVERY_GRACE_S))
 
 
 def _on_signal(signum, frame) -> None:
@@ -377,12 +391,15 @@ class ControllerNode(Node):
 
     def rebuild_intake(self, reason: str) -> None:
         """Move the input subscriptions to a new participant (see STALL_REBUILD_S)."""
+        matched = (self.state_sub.get_publisher_count(), self.wrench_sub.get_publisher_count())
+        age = time.monotonic() - self._intake_built
         self._unmark_inputs()
         self.intake.rebuild()
         self._intake_built = time.monotonic()
         self.counters['intake_rebuilds'] += 1
         self.warn_limited('intake', f'{reason}: joint state and wrench subscriptions moved to '
-                          'a new DDS participant')
+                          f'a new DDS participant (the old one {age:.1f} s old, its readers '
+                          f'matched to {matched[0]} and {matched[1]} writers)')
 
     def spin(self, executor, ok, service_period_s: float = 0.02) -> None:
         """Serve the input subscriptions at once and the rest through ``executor`` every
@@ -644,8 +661,8 @@ class ControllerNode(Node):
             # Deaf, not just refusing what comes (old copies, a bad state): nothing at all on
             # the state subscription for as long.
             now = time.monotonic()
-            if (now - self._state_msg_wall > limit and
-                    now - self._intake_built >= INTAKE_REBUILD_PERIOD_S):
+            if intake_rebuild_due(now - self._state_msg_wall, limit, now - self._intake_built,
+                                  self.state_sub.get_publisher_count()):
                 self.rebuild_intake(f'no joint state for {limit:.2f} s')
 
     def report(self) -> dict:
