@@ -169,10 +169,14 @@ class Watcher:
 
 
 def lag(w, stamp):
-    """Lag of the step from state ``stamp`` in control periods (None: no command matches)."""
+    """Lag of the step from state ``stamp`` in control periods (None: no command matches;
+    'missing': the watcher has not the command answering that state, lost on its way here,
+    so the step cannot be judged, and a similar older command must not pass for it)."""
     nxt = w.states.get(stamp + PERIOD_NS)
     if nxt is None:
         return None
+    if stamp not in w.computed:
+        return 'missing'
     applied = nxt[0]
     for j in range(0, 30):
         c = w.computed.get(stamp - j * PERIOD_NS)
@@ -193,6 +197,7 @@ def window(w, t0_ns, t1_ns):
         'steps': len(stamps),
         'forces': len(forces),
         'lag_hist': dict(collections.Counter('none' if v is None else v for v in lags)),
+        'judged': sum(1 for v in lags if v != 'missing'),     # steps with their command seen
         'lag0_fraction': (sum(1 for v in lags if v == 0) / len(lags)) if lags else 0.0,
         'fallbacks': sum(1 for c in computed if c[1] != 'ok'),
         'contact_phase': sum(1 for c in computed if c[2] == 'contact'),
@@ -261,12 +266,14 @@ def assert_in_step_and_on_task(w, t_fault_end_ns, label, extra=''):
     # Every step of the 0.5 s in lockstep with an answer in time, by the bridge's count ...
     assert counted['missed_commands'] == 0 and counted['safe_steps'] == 0, msg
     assert counted['watchdog_steps'] == 0 and counted['control_steps'] >= 100, msg
-    # ... and at lag 0 in every state the watcher has (all 100 unless it lost some).
-    assert fig['steps'] >= WATCHER_MIN_SHARE * 100, msg
-    assert fig['lag_hist'] == {0: fig['steps']}, msg
+    # ... and at lag 0 in every step the watcher has with its command (all 100 unless it
+    # lost some).
+    judged = fig['judged']
+    assert judged >= WATCHER_MIN_SHARE * 100, msg
+    assert fig['lag_hist'].get(0, 0) == judged, msg
     assert fig['fallbacks'] == 0, msg
     assert fig['forces'] == fig['steps'], f'wrenches missing in the window: {msg}'
-    assert fig['contact_phase'] == fig['steps'], f'not in contact in every step: {msg}'
+    assert fig['contact_phase'] == judged, f'not in contact in every step: {msg}'
     assert abs(fig['force_min'] / F_DESIRED - 1) <= ON_TASK_TOLERANCE, msg
     assert abs(fig['force_max'] / F_DESIRED - 1) <= ON_TASK_TOLERANCE, msg
     assert_finite_and_within_limits(w, label)
@@ -314,8 +321,11 @@ def back_in_step(w, t_end_ns, proc, limit_s=SIGSTOP_RECOVERY_S):
     while t0 - t_end_ns <= limit_s * 1e9:
         if not w.until(lambda: w.sim_ns >= t0 + half + PERIOD_NS, 60, proc):
             break
+        w.until(lambda: any(b.get('time_s', 0) * 1e9 >= t0 + half for b in w.bridge), 5.0)
         fig = window(w, t0, t0 + half)
-        if fig['steps'] >= 90 and fig['lag_hist'] == {0: fig['steps']}:
+        fig['bridge_counted'] = bridge_counts(w, t0, t0 + half)
+        if fig['judged'] >= 90 and fig['lag_hist'].get(0, 0) == fig['judged'] and \
+                fig['bridge_counted']['missed_commands'] == 0:
             return t0, fig
         t0 += half
     return None, fig
@@ -386,8 +396,12 @@ def test_joint_state_flood_and_rogue_commands(tmp_path):
         # answer to its state (lag 0) but for those in which the starved controller's answer
         # came too late and the bridge held the arm (FLOOD_LAG0_MISS_MAX).
         assert during['steps'] >= FLOOD_MIN_STEPS, extra
-        assert during['lag_hist'].get(0, 0) >= (1 - FLOOD_LAG0_MISS_MAX) * during['steps'], \
+        assert during['lag_hist'].get(0, 0) >= (1 - FLOOD_LAG0_MISS_MAX) * during['judged'], \
             extra
+        # The steps the bridge held for a late answer, by its own count (the watcher may not
+        # have those answers).
+        held = bridge_counts(w, t_start, t_end)['missed_commands']
+        assert held is not None and held <= FLOOD_LAG0_MISS_MAX * during['steps'], extra
         assert during['fallbacks'] == 0 and during['max_abs_dq'] < 2.0, extra
         assert last and last[0]['source_changes'] == 0, extra   # never taken over
         flood_steps = [s for s in w.states if t_start <= s < t_end]
@@ -560,9 +574,9 @@ def test_bridge_restart_back_in_step(tmp_path):
                 msg = f'{t0} {fig} {first}; bridge counted {counted}; bridge {w.bridge[-1:]}'
                 assert counted['control_steps'] >= 200, msg
                 assert counted['safe_steps'] == 0 and counted['watchdog_steps'] == 0, msg
-                assert first['steps'] >= WATCHER_MIN_SHARE * (200 if t0 == 0 else 100), msg
+                assert first['judged'] >= WATCHER_MIN_SHARE * (200 if t0 == 0 else 100), msg
                 assert first['lag_hist'].get(0, 0) + min(first['lag_hist'].get(1, 0), missed) \
-                    == first['steps'], msg
+                    == first['judged'], msg
                 assert first['fallbacks'] == 0, msg
                 # Its approach hits the wall as a first impact does: within the bound to the
                 # precision every impact is held to (README: 0.3 %; measured 1.0019).
