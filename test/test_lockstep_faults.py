@@ -225,25 +225,40 @@ BRIDGE_COUNTS = ('missed_commands', 'safe_steps', 'watchdog_steps', 'control_ste
 
 
 def bridge_counts(w, t0_ns, t1_ns, keys=BRIDGE_COUNTS):
-    """What the bridge itself counted between sim times t0 and t1, from its status (every
-    0.1 s of wall time): the last status at or before t0 (zeros without one) to the first at
-    or after t1 (else its last), so the span covers the window and may exceed it."""
+    """What the bridge itself counted inside sim times [t0, t1], from its status (every 0.1 s
+    of wall time): the first status at or after t0 to the last at or before t1, with the
+    share of the window that span covers ('span'); None without two such statuses. A span
+    reaching outside the window would count a fault's safe steps just before it."""
     seen = [(round(s['time_s'] * 1e9), s) for s in w.bridge
             if 'time_s' in s and all(k in s for k in keys)]
-    before = [st for t, st in seen if t <= t0_ns][-1:]
-    after = [st for t, st in seen if t >= t1_ns][:1] or [st for _, st in seen[-1:]]
-    if not after:
-        return dict.fromkeys(keys)
-    return {k: after[0][k] - (before[0][k] if before else 0) for k in keys}
+    inside = [(t, st) for t, st in seen if t0_ns <= t <= t1_ns]
+    if len(inside) < 2:
+        return dict.fromkeys(keys + ('span',))
+    (ta, a), (tb, b) = inside[0], inside[-1]
+    return {**{k: b[k] - a[k] for k in keys}, 'span': (tb - ta) / (t1_ns - t0_ns)}
 
 
-# The watcher's own share of a window's states: under a load of 4-9 on the 2 cores its
-# reliable readers lost states for good (158 of 200, 86 of 400, 0 of 100 in three windows,
-# where the bridge's status printed with two of them counted no missed command: the writer's
-# history had moved on before the repair).
-# Lag 0 in every step is the bridge's count (no command missed, no safe or watchdog step);
-# the watcher checks the lag, the force and the limits on every state it has, at least this
-# share of them.
+def await_window(w, t0_ns, t1_ns, timeout_s=8.0, commands=True):
+    """Wait until the watcher holds every state, wrench and command of [t0, t1) and a state
+    after it. Its readers are reliable: a sample its shared-memory port dropped under load
+    comes when the writer repairs it after its next heartbeat (seconds with Fast DDS's
+    defaults), after the test has run past the window."""
+    first = -(-t0_ns // PERIOD_NS) * PERIOD_NS
+    grid = range(first, t1_ns + PERIOD_NS, PERIOD_NS)
+
+    def complete():
+        return all(s in w.states for s in grid) and all(
+            s in w.force and (not commands or s in w.commands) for s in grid if s < t1_ns)
+    return w.until(complete, timeout_s)
+
+
+# What the watcher judges: under a load of 4-9 on the 2 cores (a fresh-clone CI run and these
+# modules beside it) it judged windows before lost samples had been repaired (158 of 200, 86
+# of 400, 0 of 100 states; 157 of 200 commands), and a similar older command then passed for
+# a lost one as lag 1 or 2. It waits for the window (await_window); lag 0 in every step is
+# also the bridge's count inside the window (no command missed, no safe or watchdog step), and
+# the watcher's lag, force and limits hold on every step it has with its command, at least
+# this share of the window.
 WATCHER_MIN_SHARE = 0.5
 
 
@@ -256,16 +271,16 @@ def assert_in_step_and_on_task(w, t_fault_end_ns, label, extra=''):
     # window after the flood had all its states and none of its wrenches: it waits for them
     # (10 s at most; if they never come, the check below fails with the figures). The callers
     # have run past the window, so its states are in.
-    stamps = [s for s in w.states if t0 <= s < t0 + 500_000_000]
-    w.until(lambda: bool(stamps) and all(s in w.force for s in stamps), 10.0)
+    await_window(w, t0, t0 + 500_000_000)
     w.until(lambda: any(b.get('time_s', 0) * 1e9 >= t0 + 500_000_000 for b in w.bridge), 10.0)
     fig = window(w, t0, t0 + 500_000_000)
     counted = bridge_counts(w, t0, t0 + 500_000_000)
     last = [b for b in w.bridge if 'commands_ignored' in b][-1:] or w.bridge[-1:]
     msg = f'{label}: {fig}; bridge counted {counted}; bridge {last}; {extra}'
     # Every step of the 0.5 s in lockstep with an answer in time, by the bridge's count ...
+    assert counted['span'] is not None and counted['span'] >= WATCHER_MIN_SHARE, msg
     assert counted['missed_commands'] == 0 and counted['safe_steps'] == 0, msg
-    assert counted['watchdog_steps'] == 0 and counted['control_steps'] >= 100, msg
+    assert counted['watchdog_steps'] == 0, msg
     # ... and at lag 0 in every step the watcher has with its command (all 100 unless it
     # lost some).
     judged = fig['judged']
@@ -323,9 +338,9 @@ def back_in_step(w, t_end_ns, proc, limit_s=SIGSTOP_RECOVERY_S):
             break
         w.until(lambda: any(b.get('time_s', 0) * 1e9 >= t0 + half for b in w.bridge), 5.0)
         fig = window(w, t0, t0 + half)
-        fig['bridge_counted'] = bridge_counts(w, t0, t0 + half)
+        counted = fig['bridge_counted'] = bridge_counts(w, t0, t0 + half)
         if fig['judged'] >= 90 and fig['lag_hist'].get(0, 0) == fig['judged'] and \
-                fig['bridge_counted']['missed_commands'] == 0:
+                counted['span'] is not None and counted['missed_commands'] == 0:
             return t0, fig
         t0 += half
     return None, fig
@@ -494,6 +509,8 @@ def test_controller_restart_on_the_wall_is_bumpless(tmp_path):
                 t_restart = first
                 assert w.run_sim(2.0, 60, bridge), window(w, t_restart, w.sim_ns)
                 w.until(lambda: False, 0.3)
+                await_window(w, t_restart - PERIOD_NS, t_restart + 399 * PERIOD_NS,
+                             commands=False)
                 fig = _restart_figures(w, t_restart - PERIOD_NS)
                 # The bridge's safe hold (gravity and damping) stops the push, so the arm may
                 # have left the wall by a hair when the new controller starts. It then starts
@@ -525,6 +542,7 @@ def test_controller_reset_on_the_wall_is_bumpless(tmp_path):
         t_reset = w.sim_ns
         assert w.run_sim(2.0, 60, bridge)
         w.until(lambda: False, 0.3)
+        await_window(w, t_reset - PERIOD_NS, t_reset + 399 * PERIOD_NS, commands=False)
         fig = _restart_figures(w, t_reset - PERIOD_NS)
         print('controller reset:', fig)
         again = [ev for ev in w.impacts if ev['t_s'] * 1e9 >= t_reset - PERIOD_NS]
@@ -559,6 +577,7 @@ def test_bridge_restart_back_in_step(tmp_path):
                 # its reader matched the new bridge's writer only after the bridge's first
                 # second (the window from 0 held no state), so the window starts at its first.
                 t0 = min(w.states, default=0)
+                await_window(w, t0, t0 + 1_000_000_000)
                 first = window(w, t0, t0 + 1_000_000_000)
                 fig['impact_ratios'] = _impact_ratios(w.impacts)
                 print('bridge restart:', fig, first)
@@ -572,7 +591,7 @@ def test_bridge_restart_back_in_step(tmp_path):
                 counted = bridge_counts(w, t0, t0 + 1_000_000_000)
                 missed = counted['missed_commands']
                 msg = f'{t0} {fig} {first}; bridge counted {counted}; bridge {w.bridge[-1:]}'
-                assert counted['control_steps'] >= 200, msg
+                assert counted['span'] is not None and counted['span'] >= 0.5, msg
                 assert counted['safe_steps'] == 0 and counted['watchdog_steps'] == 0, msg
                 assert first['judged'] >= WATCHER_MIN_SHARE * (200 if t0 == 0 else 100), msg
                 assert first['lag_hist'].get(0, 0) + min(first['lag_hist'].get(1, 0), missed) \
