@@ -501,12 +501,14 @@ def test_controller_restart_on_the_wall_is_bumpless(tmp_path):
             w.until(lambda: False, 0.5)   # the killed one's last statuses still in flight
             t_kill = w.sim_ns
 
-            def answered():   # by the new controller (the old one's last status may be late)
-                return [s for s in w.computed if s > t_kill]
+            def taken():
+                # States whose step applied the new controller's answer: the bridge has taken
+                # it (under load the watcher saw its first answers 1.8 s before the bridge
+                # did, and the bridge's safe hold was still on 1 s after them).
+                return [s for s in w.computed if s > t_kill and lag(w, s) == 0]
             with node_process(CTL, args, tmp_path / 'ctl2.log') as ctl2:
-                assert w.until(answered, 60, ctl2), 'the new controller never answered'
-                first = min(answered())
-                t_restart = first
+                assert w.until(taken, 60, ctl2), 'the new controller was never taken'
+                t_restart = min(taken())
                 assert w.run_sim(2.0, 60, bridge), window(w, t_restart, w.sim_ns)
                 w.until(lambda: False, 0.3)
                 await_window(w, t_restart - PERIOD_NS, t_restart + 399 * PERIOD_NS,
