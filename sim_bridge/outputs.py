@@ -26,6 +26,9 @@ IMPACTS_TOPIC = '/sim_bridge/impacts'
 STATUS_TOPIC = '/sim_bridge/status'
 # How long a /joint_states reader without input marks is waited for at the start.
 CONTROLLER_MARK_WAIT_S = 2.0
+# ... and one whose node's name is not known yet (rmw's placeholder below), at most this long.
+CONTROLLER_NAME_WAIT_S = 10.0
+UNKNOWN_NODE_NAME = '_NODE_NAME_UNKNOWN_'
 PUBLISHER_DEPTH = 1000   # samples kept for reliable redelivery per topic
 
 
@@ -119,9 +122,15 @@ class BridgeOutputs:
             return False
         marks = [input_marks(self._node, i.node_name, i.node_namespace) for i in infos]
         matched = [i.node_name for i, m in zip(infos, marks) if 'matched' in m]
+        # A reader whose node is not known yet (its endpoint discovered before its node's
+        # graph information: '_NODE_NAME_UNKNOWN_') may be a controller whose marks are not in
+        # view yet: waited for like a pending one, for at most CONTROLLER_NAME_WAIT_S.
+        unnamed = any(i.node_name == UNKNOWN_NODE_NAME for i in infos)
         now = time.monotonic()
         self._controller_seen = self._controller_seen or now
-        if not matched and (any(marks) or now - self._controller_seen < CONTROLLER_MARK_WAIT_S):
+        seen_s = now - self._controller_seen
+        if not matched and (any(marks) or seen_s < CONTROLLER_MARK_WAIT_S or
+                            (unnamed and seen_s < CONTROLLER_NAME_WAIT_S)):
             return False
         if self.controller_start is None:
             self.controller_start = (f'{matched[0]} marked its inputs matched' if matched else
