@@ -51,6 +51,15 @@ done
 if [ "${1:-}" = test ]; then
   shift
   cd "$root"
-  exec "$venv/bin/python" -m pytest -q "$@"
+  # The fast tier (no node processes) runs on up to 4 worker processes, a module per worker
+  # (pytest-xdist), unless the arguments name their own -n; the full suite stays in one process
+  # (its loop tests time their processes against each other).
+  workers=()
+  case " $* " in
+    *' --fast '*)
+      case " $* " in *' -n '*|*' -n='*|*' --numprocesses'*) ;;
+        *) workers=(-n auto --maxprocesses 4 --dist loadfile) ;; esac ;;
+  esac
+  exec "$venv/bin/python" -m pytest -q "${workers[@]}" "$@"
 fi
 exec "$venv/bin/python" -m impact_qp.cli "$@"

@@ -69,7 +69,7 @@ class BridgeOutputs:
         self.pub_status = node.create_publisher(String, STATUS_TOPIC, reliable)
         self._need = min_subscribers
         self._subscriber = wait_for_subscriber
-        self._controller_seen = 0.0    # when a reader without the mark came into view
+        self._controller_seen = 0.0    # when the first reader came into view (any kind)
         self.controller_start = None   # why the start state went out (for the report)
         self._wrench_msg = WrenchStamped()
         self._joint_msg = JointState()

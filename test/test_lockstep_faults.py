@@ -252,6 +252,12 @@ def await_window(w, t0_ns, t1_ns, timeout_s=8.0, commands=True):
     return w.until(complete, timeout_s)
 
 
+def await_bridge_status(w, t_ns, timeout_s):
+    """Wait until the watcher holds a bridge status at or after sim time ``t_ns`` (the
+    bridge's counts of a window end there); False if none came within ``timeout_s``."""
+    return w.until(lambda: any(b.get('time_s', 0) * 1e9 >= t_ns for b in w.bridge), timeout_s)
+
+
 # What the watcher judges: under a load of 4-9 on the 2 cores (a fresh-clone CI run and these
 # modules beside it) it judged windows before lost samples had been repaired (158 of 200, 86
 # of 400, 0 of 100 states; 157 of 200 commands), and a similar older command then passed for
@@ -272,7 +278,7 @@ def assert_in_step_and_on_task(w, t_fault_end_ns, label, extra=''):
     # (10 s at most; if they never come, the check below fails with the figures). The callers
     # have run past the window, so its states are in.
     await_window(w, t0, t0 + 500_000_000)
-    w.until(lambda: any(b.get('time_s', 0) * 1e9 >= t0 + 500_000_000 for b in w.bridge), 10.0)
+    await_bridge_status(w, t0 + 500_000_000, 10.0)
     fig = window(w, t0, t0 + 500_000_000)
     counted = bridge_counts(w, t0, t0 + 500_000_000)
     last = [b for b in w.bridge if 'commands_ignored' in b][-1:] or w.bridge[-1:]
@@ -337,7 +343,7 @@ def back_in_step(w, t_end_ns, proc, limit_s=SIGSTOP_RECOVERY_S):
     while t0 - t_end_ns <= limit_s * 1e9:
         if not w.until(lambda: w.sim_ns >= t0 + half + PERIOD_NS, 60, proc):
             break
-        w.until(lambda: any(b.get('time_s', 0) * 1e9 >= t0 + half for b in w.bridge), 5.0)
+        await_bridge_status(w, t0 + half, 5.0)
         fig = window(w, t0, t0 + half)
         counted = fig['bridge_counted'] = bridge_counts(w, t0, t0 + half)
         if fig['judged'] >= 90 and fig['lag_hist'].get(0, 0) == fig['judged'] and \
