@@ -1,10 +1,11 @@
 # SPDX-License-Identifier: BSD-3-Clause
 """When the controller moves its inputs to a new DDS participant (docs/reliability.md)."""
 
+import numpy as np
 import pytest
 
 from impact_qp.nodes.controller import (INTAKE_DISCOVERY_GRACE_S, INTAKE_REBUILD_PERIOD_S,
-                                        intake_rebuild_due)
+                                        STALL_S, ControllerNode, intake_rebuild_due)
 
 LIMIT = 1.0     # the stale-state limit [s]
 
@@ -20,3 +21,38 @@ LIMIT = 1.0     # the stale-state limit [s]
 def test_a_participant_still_discovering_is_not_rebuilt(silent, age, writers, due):
     assert intake_rebuild_due(silent, LIMIT, age, writers) is due
     assert INTAKE_REBUILD_PERIOD_S < INTAKE_DISCOVERY_GRACE_S
+
+
+class _Node:
+    """The fields ControllerNode.note_stall reads and writes, without a ROS node."""
+
+    def __init__(self, last_state):
+        self._alive_wall = None
+        self._state_msg_wall = last_state
+        self.counters = {'stalls': 0}
+        self.logged = []
+
+    def warn_limited(self, key, message):
+        self.logged.append(message)
+
+
+def test_a_frozen_node_counts_its_silence_from_the_resume_not_from_the_last_state():
+    """A stop of 2 s: right after the SIGCONT the last state is 2 s old, over the stale limit,
+    and rebuilding the intake then would make the loop wait for a new participant's discovery
+    (bench/stall_recovery.py: back in up to 3.5 s with it, within 0.89 s without). The
+    silence that makes the intake deaf starts again at the resume."""
+    note = ControllerNode.note_stall
+    node = _Node(last_state=100.0)
+    assert note(node, 100.0) is False                          # the first pass
+    assert note(node, 100.0 + STALL_S * 0.9) is False          # a slow pass, not frozen
+    assert node._state_msg_wall == 100.0
+    resumed = 102.45                                           # 2.0 s frozen
+    assert note(node, resumed) is True
+    assert node.counters['stalls'] == 1 and 'did not run for 2.0 s' in node.logged[0]
+    assert node._state_msg_wall == resumed
+    assert not intake_rebuild_due(resumed - node._state_msg_wall, LIMIT, 10.0, 1)
+    # Still no state for the stale limit after the resume: deaf, rebuilt then.
+    later = resumed + LIMIT + 0.05
+    passes = np.arange(resumed + 0.02, later, 0.02).tolist() + [later]   # the loop's 20 ms
+    assert not any(note(node, now) for now in passes)
+    assert intake_rebuild_due(later - node._state_msg_wall, LIMIT, 10.0, 1)

@@ -268,28 +268,42 @@ def await_bridge_status(w, t_ns, timeout_s):
 WATCHER_MIN_SHARE = 0.5
 
 
-def assert_in_step_and_on_task(w, t_fault_end_ns, label, extra=''):
-    """From 1 s of sim time after the fault, for 0.5 s: lag 0, no fallback, and the arm on
-    task: in contact in every step, the wall force within f* ± ON_TASK_TOLERANCE."""
-    t0 = t_fault_end_ns + 1_000_000_000
+# A window the watcher lost too much of (its share below WATCHER_MIN_SHARE) grows by 0.5 s at
+# a time, up to this long: every step it holds must pass and the bridge's counts cover all of
+# it, so a longer window only adds steps that must hold. Under a load of 9-10 on the 2 cores
+# the watcher held 30 and 48 of a window's 100 states (the bridge counted no missed command).
+ON_TASK_WINDOW_MAX_S = 3.0
 
-    # States and wrenches reach the watcher on two subscriptions. Twice in fresh CI runs the
-    # window after the flood had all its states and none of its wrenches: it waits for them
-    # (10 s at most; if they never come, the check below fails with the figures). The callers
-    # have run past the window, so its states are in.
-    await_window(w, t0, t0 + 500_000_000)
-    await_bridge_status(w, t0 + 500_000_000, 10.0)
-    fig = window(w, t0, t0 + 500_000_000)
-    counted = bridge_counts(w, t0, t0 + 500_000_000)
+
+def assert_in_step_and_on_task(w, t_fault_end_ns, label, extra=''):
+    """From 1 s of sim time after the fault, for 0.5 s (longer if the watcher lost samples,
+    ON_TASK_WINDOW_MAX_S): lag 0, no fallback, and the arm on task: in contact in every step,
+    the wall force within f* ± ON_TASK_TOLERANCE."""
+    t0 = t_fault_end_ns + 1_000_000_000
+    half = 500_000_000
+    t1 = t0 + half
+    while True:
+        # States and wrenches reach the watcher on two subscriptions. Twice in fresh CI runs
+        # the window after the flood had all its states and none of its wrenches: it waits
+        # for them (8 s at most; if they never come, the checks below fail with the figures).
+        w.until(lambda: w.sim_ns >= t1 + PERIOD_NS, 60)
+        await_window(w, t0, t1)
+        await_bridge_status(w, t1, 10.0)
+        fig = window(w, t0, t1)
+        if fig['judged'] >= WATCHER_MIN_SHARE * 100 or t1 - t0 >= ON_TASK_WINDOW_MAX_S * 1e9:
+            break
+        t1 += half
+    fig['window_s'] = (t1 - t0) * 1e-9
+    counted = bridge_counts(w, t0, t1)
     last = [b for b in w.bridge if 'commands_ignored' in b][-1:] or w.bridge[-1:]
     msg = f'{label}: {fig}; bridge counted {counted}; bridge {last}; {extra}'
-    # Every step of the 0.5 s in lockstep with an answer in time, by the bridge's count ...
+    # Every step of the window in lockstep with an answer in time, by the bridge's count ...
     # (statuses come every 0.1 s of wall time: a fast run may have fewer than two inside)
     if counted['span'] is not None:
         assert counted['missed_commands'] == 0 and counted['safe_steps'] == 0, msg
         assert counted['watchdog_steps'] == 0, msg
-    # ... and at lag 0 in every step the watcher has with its command (all 100 unless it
-    # lost some).
+    # ... and at lag 0 in every step the watcher has with its command (all of them unless it
+    # lost some; at least half a 0.5 s window's 100).
     judged = fig['judged']
     assert judged >= WATCHER_MIN_SHARE * 100, msg
     assert fig['lag_hist'].get(0, 0) == judged, msg
@@ -324,28 +338,36 @@ def loop_on_the_wall(tmp_path):
         w.close()
 
 
-# After SIGCONT the controller is normally back in step in the first window (1 s). A stop of
-# a second or more makes the other processes' Fast DDS shared-memory watchdogs mark the
-# stopped process's ports as broken; when it runs again, it and its writers rebuild them, and
-# sometimes the controller then gets no state for about 3 s while the bridge publishes
-# (docs/reliability.md: 3-4 of 30 stops of 2.5 s; once 147 s before the controller moved its
-# inputs to a new participant after a stall). The loop must be back in step within this much
-# sim time; the bridge holds the arm in real time meanwhile.
-SIGSTOP_RECOVERY_S = 8.0
+# After SIGCONT the controller is back in step in the first window, 1 s after it: the
+# loop's first state answered at lag 0 came 0.05 s after the SIGCONT at the median and
+# 0.89 s at most in 30 stops of 2 s under load (bench/stall_recovery.py,
+# docs/reliability.md). The stopped process's shared-memory ports are rebuilt meanwhile; the
+# controller's inputs stay on their participant (moving them at once to a new one made the
+# loop wait for its discovery: up to 3.5 s, 9 of 30 stops over 1 s, before the change).
+SIGSTOP_RECOVERY_S = 1.0
 
 
 def back_in_step(w, t_end_ns, proc, limit_s=SIGSTOP_RECOVERY_S):
     """(start [ns] and figures) of the first 0.5 s window, from 1 s after ``t_end_ns`` on in
-    0.5 s steps, with lag 0 in every step; (None, last figures) if none within ``limit_s``."""
+    0.5 s steps, with lag 0 in every step and no command the bridge counted missed; (None,
+    last figures) if none starts within ``limit_s``. A window the watcher lost more than 10 of
+    100 steps of grows at its end (ON_TASK_WINDOW_MAX_S), never at its start."""
     half = 500_000_000
     t0 = t_end_ns + 1_000_000_000
     fig = {}
     while t0 - t_end_ns <= limit_s * 1e9:
-        if not w.until(lambda: w.sim_ns >= t0 + half + PERIOD_NS, 60, proc):
-            break
-        await_bridge_status(w, t0 + half, 5.0)
-        fig = window(w, t0, t0 + half)
-        counted = fig['bridge_counted'] = bridge_counts(w, t0, t0 + half)
+        t1 = t0 + half
+        while True:
+            if not w.until(lambda: w.sim_ns >= t1 + PERIOD_NS, 60, proc):
+                return None, fig
+            await_window(w, t0, t1)
+            await_bridge_status(w, t1, 5.0)
+            fig = window(w, t0, t1)
+            if fig['judged'] >= 90 or t1 - t0 >= ON_TASK_WINDOW_MAX_S * 1e9:
+                break
+            t1 += half
+        fig['window_s'] = (t1 - t0) * 1e-9
+        counted = fig['bridge_counted'] = bridge_counts(w, t0, t1)
         if fig['judged'] >= 90 and fig['lag_hist'].get(0, 0) == fig['judged'] and \
                 not counted['missed_commands']:
             return t0, fig
@@ -354,8 +376,9 @@ def back_in_step(w, t_end_ns, proc, limit_s=SIGSTOP_RECOVERY_S):
 
 
 def test_sigstop_controller_three_times_back_in_step(tmp_path):
-    """SIGSTOP/SIGCONT of the controller for 2 s, three times: back in step each time, within
-    SIGSTOP_RECOVERY_S (1 s in a quiet run), and on task once the last one is over."""
+    """SIGSTOP/SIGCONT of the controller for 2 s, three times: back in step each time in the
+    first window (SIGSTOP_RECOVERY_S, 1 s after the SIGCONT), and on task once the last one is
+    over."""
     with loop_on_the_wall(tmp_path) as (w, bridge, ctl):
         recovered = []
         for i in range(3):

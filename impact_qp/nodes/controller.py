@@ -70,15 +70,20 @@ TIME_BASE_RESET_S = 1.0
 # long enough to empty a deep backlog (a flood, a stall), short enough that timers and services
 # still run under a flood faster than the take.
 STATE_DRAIN_BUDGET_S = 0.05
+# A loop that did not run for this long was frozen (SIGSTOP, a debugger, swap): the other
+# processes' shared-memory watchdogs have marked its port as broken and rebuild it, which
+# usually takes well under a second and now and then leaves it deaf. The input subscriptions
+# then stay where they are; the deafness clock below starts again at the resume. (Moving them
+# to a new participant at once, as an earlier form did, made every stop wait for that
+# participant's discovery: 30 stops of 2 s, loaded, came back in 1.4-3.3 s in 9 of 30 with it
+# and within 1.02 s in 30 of 30 without, docs/reliability.md.)
+STALL_S = 0.5
 # The input subscriptions are moved to a new DDS participant (impact_qp.nodes.fastwait.Intake)
-# when the node's loop finds it did not run for this long (the process was frozen: its
-# shared-memory port is being rebuilt, which can leave it deaf) ...
-STALL_REBUILD_S = 0.5
-# ... and while no state comes (the watchdog's stale state), at most this often, once its
-# readers have matched a writer (deaf); readers that have not are still being discovered, which
-# a rebuild starts again: that waits until the participant is INTAKE_DISCOVERY_GRACE_S old (on
-# a 2-core machine loaded 6-9 deep, a stall rebuild was followed by two more 2 s apart
-# and the controller got no state for over 2 s after a flood).
+# while no state comes (the watchdog's stale state) for the stale limit, at most this often,
+# once its readers have matched a writer (deaf); readers that have not are still being
+# discovered, which a rebuild starts again: that waits until the participant is
+# INTAKE_DISCOVERY_GRACE_S old (on a 2-core machine loaded 6-9 deep, a stall rebuild was
+# followed by two more 2 s apart and the controller got no state for over 2 s after a flood).
 INTAKE_REBUILD_PERIOD_S = 2.0
 INTAKE_DISCOVERY_GRACE_S = 6.0
 
@@ -179,6 +184,7 @@ class ControllerNode(Node):
         self.intake = Intake(self.get_name() + '_intake', subscribe,
                              self.context.get_domain_id())
         self._intake_built = self._state_msg_wall = time.monotonic()
+        self._alive_wall = None      # the loop or the watchdog last ran (note_stall)
         # The watchdog runs on the steady clock: with use_sim_time a sim-time timer would stop
         # exactly when it is needed (the bridge, and so /clock, died).
         self.watchdog = self.create_timer(0.05, self.on_watchdog,
@@ -228,7 +234,7 @@ class ControllerNode(Node):
             'stale_commands': 0, 'unknown_joint_names': 0, 'waiting_for_subscribers': 0,
             'states_skipped': 0, 'stale_states': 0, 'duplicate_states': 0, 'reanswered': 0,
             'time_base_resets': 0, 'waiting_for_wrench': 0, 'bumpless_starts': 0,
-            'intake_rebuilds': 0}
+            'intake_rebuilds': 0, 'stalls': 0}
         self.step_times = DurationHistogram()      # constant memory, however long the run
         self.published = {'commands': 0, 'status': 0, 'step_status': 0}
         # Wall time of the answered states' phases, summed [s] (report: ms per answer):
@@ -390,7 +396,7 @@ class ControllerNode(Node):
         self._answer(msg)
 
     def rebuild_intake(self, reason: str) -> None:
-        """Move the input subscriptions to a new participant (see STALL_REBUILD_S)."""
+        """Move the input subscriptions to a new participant (INTAKE_REBUILD_PERIOD_S)."""
         matched = (self.state_sub.get_publisher_count(), self.wrench_sub.get_publisher_count())
         age = time.monotonic() - self._intake_built
         self._unmark_inputs()
@@ -401,17 +407,27 @@ class ControllerNode(Node):
                           f'a new DDS participant (the old one {age:.1f} s old, its readers '
                           f'matched to {matched[0]} and {matched[1]} writers)')
 
+    def note_stall(self, now: float) -> bool:
+        """Called by the loop and the watchdog each time they run: True if neither ran for
+        STALL_S (the process was frozen). The silence that makes the intake deaf is then
+        counted from ``now``, when the node can listen again, not from the last state."""
+        gap = 0.0 if self._alive_wall is None else now - self._alive_wall
+        self._alive_wall = now if self._alive_wall is None else max(self._alive_wall, now)
+        if gap <= STALL_S:
+            return False
+        self._state_msg_wall = max(self._state_msg_wall, now)
+        self.counters['stalls'] += 1
+        self.warn_limited('stall', f'the node did not run for {gap:.1f} s (frozen): its '
+                          'inputs stay on their DDS participant unless no state comes for the '
+                          'stale limit from now')
+        return True
+
     def spin(self, executor, ok, service_period_s: float = 0.02) -> None:
         """Serve the input subscriptions at once and the rest through ``executor`` every
-        period; after a stall of the loop (STALL_REBUILD_S) rebuild the intake first."""
+        period, noting a stall of the loop (STALL_S) first."""
         last_poll = 0.0
-        last = time.monotonic()
         while ok():
-            now = time.monotonic()      # a stop anywhere in the last pass shows here
-            if now - last > STALL_REBUILD_S:
-                self.rebuild_intake(f'the node did not run for {now - last:.1f} s')
-                now = time.monotonic()
-            last = now
+            self.note_stall(time.monotonic())   # a stop anywhere in the last pass shows here
             got = self.intake.wait(service_period_s)
             if not got and self._held_state is not None:
                 # A state that came before the outputs were matched or the first wrench came:
@@ -643,6 +659,7 @@ class ControllerNode(Node):
             node.destroy_publisher(pub)
 
     def on_watchdog(self) -> None:
+        self.note_stall(time.monotonic())
         self._mark_inputs_matched()
         if self.counters['states'] == 0:
             return
