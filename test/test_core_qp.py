@@ -241,10 +241,9 @@ def test_solves_stay_within_the_iteration_budget_even_when_infeasible():
     print(f'infeasible states: {failures}/200 failed, worst solve {worst_time * 1e3:.2f} ms, '
           f'{worst_iter} iterations')
     assert failures >= 150
+    # The iteration bound is what bounds the time (the wall-clock figure printed above
+    # depends on the machine's load, which a test must not hold).
     assert worst_iter <= 20 * 10
-    # The iteration bound is what bounds the time; the wall-clock figure depends on the
-    # machine's load, so it gets a wide margin (see the README for measured figures).
-    assert worst_time < 0.050
 
 
 def test_repeated_state_at_the_same_time_is_not_an_impact():
