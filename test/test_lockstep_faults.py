@@ -480,6 +480,7 @@ def _restart_figures(w, t_restart, steps=400):
     return {'max_step_change_over_limit': [round(float(v), 3) for v in worst],
             'force_max': max(forces) if forces else None,
             'force_max_over_f_desired': max(forces) / F_DESIRED if forces else None,
+            'force_min': min(forces) if forces else None,
             'steps': len(stamps)}
 
 
@@ -568,14 +569,36 @@ def test_controller_restart_on_the_wall_is_bumpless(tmp_path):
         w.close()
 
 
+def bumpless_starts(w):
+    """The controller's count of bumpless starts in the newest full status the watcher has."""
+    full = [s for s in w.status if 'counters' in s]
+    return full[-1]['counters'].get('bumpless_starts', 0) if full else 0
+
+
+def reset_seen_at(w, before):
+    """Sim time [ns] of the first full status counting more than ``before`` bumpless starts:
+    the step that made the start (its count changed, so that step published one); None before
+    there is one."""
+    for s in w.status:
+        if 't' in s and s.get('counters', {}).get('bumpless_starts', 0) > before:
+            return round(s['t'] * 1e9)
+    return None
+
+
 def test_controller_reset_on_the_wall_is_bumpless(tmp_path):
     """~/reset of the controller pressing on the wall: no slam, still on task."""
     with loop_on_the_wall(tmp_path) as (w, bridge, ctl):
         client = w.node.create_client(Trigger, '/impact_qp_controller/reset')
         assert client.wait_for_service(10.0)
+        before = bumpless_starts(w)
         future = client.call_async(Trigger.Request())
         assert w.until(future.done, 10, ctl) and future.result().success
-        t_reset = w.sim_ns
+        # The reset takes effect at the controller's next state. Under load the watcher's
+        # newest state was 0.8 s behind the loop when the response came (the reset's
+        # transient then fell in the window judged "1 s after" it): the loop's time of the
+        # reset is that of the full status of its first step (a bumpless start publishes one).
+        assert w.until(lambda: reset_seen_at(w, before) is not None, 10, ctl), w.status[-1:]
+        t_reset = reset_seen_at(w, before)
         assert w.run_sim(2.0, 60, bridge)
         w.until(lambda: False, 0.3)
         await_window(w, t_reset - PERIOD_NS, t_reset + 399 * PERIOD_NS, commands=False)

@@ -566,7 +566,7 @@ class ControllerNode(Node):
         impact_qp.status)."""
         key = self._status_key()
         held = (out.status, out.qp_status, out.phase, out.tau_clipped,
-                self.core.impacts_detected, key)
+                self.core.impacts_detected, self.counters['bumpless_starts'], key)
         since = out.t - self._status_t
         if held != self._status_held or not 0.0 <= since < self.core.config.status_period_s:
             self.status_pub.publish(String(data=self.status_json(out, key)))
