@@ -29,8 +29,10 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 
-def flood(rate_hz: float, seconds: float, report: str) -> int:
-    """Flood /joint_states and send rogue commands; see the module docstring."""
+def flood(rate_hz: float, seconds: float, report: str, min_states: int = 0) -> int:
+    """Flood /joint_states and send rogue commands; see the module docstring. The flood goes
+    on after ``seconds`` (up to three times as long) until it sent ``min_states`` states: on a
+    loaded machine the publisher reaches a fraction of ``rate_hz``."""
     rclpy.init()
     node = rclpy.create_node('fault_flood')
     recent = collections.deque(maxlen=20)
@@ -49,7 +51,8 @@ def flood(rate_hz: float, seconds: float, report: str) -> int:
     start = last = time.monotonic()
     credit = 0.0
     next_rogue = start
-    while time.monotonic() - start < seconds:
+    while time.monotonic() - start < seconds or (
+            counts['states'] < min_states and time.monotonic() - start < 3 * seconds):
         now = time.monotonic()
         rclpy.spin_once(node, timeout_sec=0.0)
         credit += rate_hz * (now - last)
@@ -181,5 +184,6 @@ if __name__ == '__main__':
     if sys.argv[1] == 'stops':
         sys.exit(stops(sys.argv[2], int(sys.argv[3]), sys.argv[4], sys.argv[5:]))
     if sys.argv[1] == 'flood':
-        sys.exit(flood(float(sys.argv[2]), float(sys.argv[3]), sys.argv[4]))
+        sys.exit(flood(float(sys.argv[2]), float(sys.argv[3]), sys.argv[4],
+                       int(sys.argv[5]) if len(sys.argv) > 5 else 0))
     sys.exit(f'unknown command {sys.argv[1:]}')

@@ -86,6 +86,8 @@ STALL_S = 0.5
 # followed by two more 2 s apart and the controller got no state for over 2 s after a flood).
 INTAKE_REBUILD_PERIOD_S = 2.0
 INTAKE_DISCOVERY_GRACE_S = 6.0
+# Before the first state: the readers matched this long ago and nothing came (see on_watchdog).
+FIRST_STATE_GRACE_S = 10.0
 
 _STOP = {'requested': False}
 
@@ -649,6 +651,7 @@ class ControllerNode(Node):
             node, pending = self._inputs_mark
             self._inputs_mark = (node, node.create_publisher(Empty, INPUTS_MATCHED_TOPIC, 1))
             self._inputs_matched = True
+            self._matched_wall = time.monotonic()
             with contextlib.suppress(Exception):
                 node.destroy_publisher(pending)
 
@@ -659,9 +662,19 @@ class ControllerNode(Node):
             node.destroy_publisher(pub)
 
     def on_watchdog(self) -> None:
-        self.note_stall(time.monotonic())
+        now = time.monotonic()
+        self.note_stall(now)
         self._mark_inputs_matched()
         if self.counters['states'] == 0:
+            # Not one state yet, though the readers have matched the simulator's writers: it
+            # sends its start state as soon as it sees them matched (or, running already, its
+            # states at its rate), unless it still waits for another subscriber. After
+            # FIRST_STATE_GRACE_S of that the participant is replaced (a controller started
+            # beside a running bridge, after another was SIGKILLed, heard nothing for 60 s).
+            quiet_s = now - max(getattr(self, '_matched_wall', now), self._state_msg_wall)
+            if self._inputs_matched and quiet_s >= FIRST_STATE_GRACE_S:
+                self.rebuild_intake(f'no joint state at all {FIRST_STATE_GRACE_S:g} s after '
+                                    'the readers matched')
             return
         cfg = self.core.config
         # Wall-clock watchdog: the state is stale after stale_state_periods control periods,
