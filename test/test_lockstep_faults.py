@@ -585,13 +585,17 @@ def bumpless_starts(w):
 
 
 def reset_seen_at(w, before):
-    """Sim time [ns] of the first full status counting more than ``before`` bumpless starts:
-    the step that made the start (its count changed, so that step published one); None before
-    there is one."""
-    for s in w.status:
-        if 't' in s and s.get('counters', {}).get('bumpless_starts', 0) > before:
-            return round(s['t'] * 1e9)
-    return None
+    """(t0, t1) [ns] bracketing the controller's reset step, from its full statuses: t1 the
+    first counting more than ``before`` bumpless starts (the reset's step publishes one, so t1
+    is that step unless the watcher lost it), t0 the last before it counting no more (the
+    reset lies in (t0, t1]); None before there is one."""
+    full = sorted((round(s['t'] * 1e9), s['counters'].get('bumpless_starts', 0))
+                  for s in w.status if 't' in s and 'counters' in s)
+    t1 = next((t for t, n in full if n > before), None)
+    if t1 is None:
+        return None
+    t0 = max((t for t, n in full if n <= before and t < t1), default=t1 - PERIOD_NS)
+    return t0, t1
 
 
 def test_controller_reset_on_the_wall_is_bumpless(tmp_path):
@@ -600,6 +604,7 @@ def test_controller_reset_on_the_wall_is_bumpless(tmp_path):
         client = w.node.create_client(Trigger, '/impact_qp_controller/reset')
         assert client.wait_for_service(10.0)
         before = bumpless_starts(w)
+        assert before >= 1, w.status[-1:]     # the start's, seen in a full status
         future = client.call_async(Trigger.Request())
         assert w.until(future.done, 10, ctl) and future.result().success
         # The reset takes effect at the controller's next state. Under load the watcher's
@@ -607,13 +612,15 @@ def test_controller_reset_on_the_wall_is_bumpless(tmp_path):
         # transient then fell in the window judged "1 s after" it): the loop's time of the
         # reset is that of the full status of its first step (a bumpless start publishes one).
         assert w.until(lambda: reset_seen_at(w, before) is not None, 10, ctl), w.status[-1:]
-        t_reset = reset_seen_at(w, before)
+        # Figures from the last step known before it (they must hold the reset's step), the
+        # on-task window from 1 s after the first step known after it.
+        t_before, t_reset = reset_seen_at(w, before)
         assert w.run_sim(2.0, 60, bridge)
         w.until(lambda: False, 0.3)
-        await_window(w, t_reset - PERIOD_NS, t_reset + 399 * PERIOD_NS, commands=False)
-        fig = _restart_figures(w, t_reset - PERIOD_NS)
+        await_window(w, t_before, t_before + 400 * PERIOD_NS, commands=False)
+        fig = _restart_figures(w, t_before)
         print('controller reset:', fig)
-        again = [ev for ev in w.impacts if ev['t_s'] * 1e9 >= t_reset - PERIOD_NS]
+        again = [ev for ev in w.impacts if ev['t_s'] * 1e9 >= t_before]
         fig['impact_ratios'] = _impact_ratios(again)
         _assert_bumpless(fig, 'controller reset')
         assert_in_step_and_on_task(w, t_reset, 'after the controller reset',
