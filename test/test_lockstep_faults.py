@@ -73,6 +73,7 @@ class Watcher:
         self.states = {}       # stamp -> (effort, velocity), joint order of the bridge
         self.force = {}        # stamp -> normal force of the wall on the tip [N]
         self.commands = {}     # stamp of the state answered -> commanded effort
+        self.sources = {}      # stamp of the state answered -> the answering controller's id
         self.full = []         # (t [ns], status, phase) of every full controller status
         self.status, self.bridge = [], []
         self.node.create_subscription(JointState, '/joint_states', self._on_state, 1000)
@@ -108,6 +109,7 @@ class Watcher:
 
     def _on_command(self, msg):
         self.commands[_ns(msg.header.stamp)] = np.array(msg.effort)
+        self.sources[_ns(msg.header.stamp)] = msg.header.frame_id   # the controller's id
 
     @property
     def computed(self):
@@ -137,6 +139,7 @@ class Watcher:
 
     def forget_commands(self):
         self.commands.clear()
+        self.sources.clear()
         self.full.clear()
         self._computed_key = None
 
@@ -541,9 +544,14 @@ def test_controller_restart_on_the_wall_is_bumpless(tmp_path):
                 stop(ctl, signal.SIGKILL)
             w.until(lambda: False, 0.5)   # the killed one's last statuses still in flight
             t_kill = w.sim_ns
+            old = set(w.sources.values())    # the killed controller's source id
+            assert len(old) == 1, old
 
-            def answered():   # by the new controller (the old one's last status may be late)
-                return [s for s in w.computed if s > t_kill]
+            def answered():
+                # By the new controller: after the kill and from another source (under a load
+                # of 12 the watcher's newest state was seconds behind the loop at the kill, and
+                # the old controller's late commands passed for the new one's).
+                return [s for s in w.computed if s > t_kill and w.sources.get(s) not in old]
             with node_process(CTL, args, tmp_path / 'ctl2.log') as ctl2:
                 assert w.until(answered, 60, ctl2), 'the new controller never answered'
                 first = min(answered())
