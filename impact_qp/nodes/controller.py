@@ -75,8 +75,8 @@ STATE_DRAIN_BUDGET_S = 0.05
 # usually takes well under a second and now and then leaves it deaf. The input subscriptions
 # then stay where they are; the deafness clock below starts again at the resume. (Moving them
 # to a new participant at once, as an earlier form did, made every stop wait for that
-# participant's discovery: 30 stops of 2 s, loaded, came back in 1.4-3.3 s in 9 of 30 with it
-# and within 1.02 s in 30 of 30 without, docs/reliability.md.)
+# participant's discovery: of 30 stops of 2 s at a load of 6-7, 9 came back after more than
+# 1 s, up to 3.5 s, with it and none without, bench/stall_recovery.py, docs/reliability.md.)
 STALL_S = 0.5
 # The input subscriptions are moved to a new DDS participant (impact_qp.nodes.fastwait.Intake)
 # while no state comes (the watchdog's stale state) for the stale limit, at most this often,
