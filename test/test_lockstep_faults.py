@@ -278,26 +278,35 @@ WATCHER_MIN_SHARE = 0.5
 ON_TASK_WINDOW_MAX_S = 3.0
 
 
+def grown_window(w, t0, enough, status_timeout_s, proc=None):
+    """(figures, end [ns]) of the window from ``t0``: 0.5 s, grown at its end 0.5 s at a time
+    up to ON_TASK_WINDOW_MAX_S until ``enough(figures)``, each try once the watcher holds the
+    window's samples (await_window) and a bridge status at its end; (None, end) if the loop
+    stopped stepping first."""
+    t1 = t0 + 500_000_000
+    while True:
+        if not w.until(lambda: w.sim_ns >= t1 + PERIOD_NS, 60, proc):
+            return None, t1
+        await_window(w, t0, t1)
+        await_bridge_status(w, t1, status_timeout_s)
+        fig = window(w, t0, t1)
+        if enough(fig) or t1 - t0 >= ON_TASK_WINDOW_MAX_S * 1e9:
+            fig['window_s'] = (t1 - t0) * 1e-9
+            return fig, t1
+        t1 += 500_000_000
+
+
 def assert_in_step_and_on_task(w, t_fault_end_ns, label, extra=''):
     """From 1 s of sim time after the fault, for 0.5 s (longer if the watcher lost samples,
     ON_TASK_WINDOW_MAX_S): lag 0, no fallback, and the arm on task: in contact in every step,
     the wall force within f* ± ON_TASK_TOLERANCE."""
     t0 = t_fault_end_ns + 1_000_000_000
-    half = 500_000_000
-    t1 = t0 + half
-    while True:
-        # States and wrenches reach the watcher on two subscriptions. Twice in fresh CI runs
-        # the window after the flood had all its states and none of its wrenches: it waits
-        # for them (8 s at most; if they never come, the checks below fail with the figures).
-        w.until(lambda: w.sim_ns >= t1 + PERIOD_NS, 60)
-        await_window(w, t0, t1)
-        await_bridge_status(w, t1, 10.0)
-        fig = window(w, t0, t1)
-        if min(fig['judged'], fig['forces']) >= WATCHER_MIN_SHARE * 100 or \
-                t1 - t0 >= ON_TASK_WINDOW_MAX_S * 1e9:
-            break
-        t1 += half
-    fig['window_s'] = (t1 - t0) * 1e-9
+    # States and wrenches reach the watcher on two subscriptions. Twice in fresh CI runs the
+    # window after the flood had all its states and none of its wrenches: it waits for them
+    # (8 s at most; if they never come, the checks below fail with the figures).
+    fig, t1 = grown_window(
+        w, t0, lambda f: min(f['judged'], f['forces']) >= WATCHER_MIN_SHARE * 100, 10.0)
+    assert fig is not None, f'{label}: the loop stopped stepping; {extra}'
     counted = bridge_counts(w, t0, t1)
     last = [b for b in w.bridge if 'commands_ignored' in b][-1:] or w.bridge[-1:]
     msg = f'{label}: {fig}; bridge counted {counted}; bridge {last}; {extra}'
@@ -363,17 +372,10 @@ def back_in_step(w, t_end_ns, proc, limit_s=SIGSTOP_RECOVERY_S):
     t0 = t_end_ns + 1_000_000_000
     fig = {}
     while t0 - t_end_ns <= limit_s * 1e9:
-        t1 = t0 + half
-        while True:
-            if not w.until(lambda: w.sim_ns >= t1 + PERIOD_NS, 60, proc):
-                return None, fig
-            await_window(w, t0, t1)
-            await_bridge_status(w, t1, 5.0)
-            fig = window(w, t0, t1)
-            if fig['judged'] >= 90 or t1 - t0 >= ON_TASK_WINDOW_MAX_S * 1e9:
-                break
-            t1 += half
-        fig['window_s'] = (t1 - t0) * 1e-9
+        grown, t1 = grown_window(w, t0, lambda f: f['judged'] >= 90, 5.0, proc)
+        if grown is None:
+            return None, fig
+        fig = grown
         counted = fig['bridge_counted'] = bridge_counts(w, t0, t1)
         if fig['judged'] >= 90 and fig['lag_hist'].get(0, 0) == fig['judged'] and \
                 not counted['missed_commands']:
