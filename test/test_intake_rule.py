@@ -10,16 +10,22 @@ from impact_qp.nodes.controller import (INTAKE_DISCOVERY_GRACE_S, INTAKE_REBUILD
 LIMIT = 1.0     # the stale-state limit [s]
 
 
-@pytest.mark.parametrize('silent, age, writers, due', [
-    (0.5, 10.0, 1, False),                               # states come: never
-    (1.5, INTAKE_REBUILD_PERIOD_S - 0.1, 1, False),      # deaf, but rebuilt just now
-    (1.5, INTAKE_REBUILD_PERIOD_S, 1, True),             # deaf to a matched writer: rebuild
-    (1.5, INTAKE_REBUILD_PERIOD_S, 0, False),            # still discovering: let it finish
-    (1.5, INTAKE_DISCOVERY_GRACE_S - 0.1, 0, False),
-    (1.5, INTAKE_DISCOVERY_GRACE_S, 0, True),            # nothing found for that long
+@pytest.mark.parametrize('silent, age, matched, due', [
+    (0.5, 10.0, 10.0, False),                            # states come: never
+    (1.5, INTAKE_REBUILD_PERIOD_S - 0.1, 10.0, False),   # deaf, but rebuilt just now
+    (1.5, INTAKE_REBUILD_PERIOD_S, 10.0, True),          # deaf to a matched writer: rebuild
+    (1.5, INTAKE_REBUILD_PERIOD_S, None, False),         # still discovering: let it finish
+    (1.5, INTAKE_DISCOVERY_GRACE_S - 0.1, None, False),
+    (1.5, INTAKE_DISCOVERY_GRACE_S, None, True),         # nothing found for that long
+    # Matched on the reader's side a moment ago: the writer's side may learn of it at its
+    # next announcement (seconds on one host); a rebuild would start discovery again.
+    (2.4, INTAKE_REBUILD_PERIOD_S + 0.4, 0.3, False),
+    (2.4, INTAKE_REBUILD_PERIOD_S + 0.4, LIMIT, False),
+    (2.4, INTAKE_REBUILD_PERIOD_S + 0.4, LIMIT + 0.05, True),
+    (INTAKE_DISCOVERY_GRACE_S, INTAKE_DISCOVERY_GRACE_S, 0.3, True),
 ])
-def test_a_participant_still_discovering_is_not_rebuilt(silent, age, writers, due):
-    assert intake_rebuild_due(silent, LIMIT, age, writers) is due
+def test_a_participant_still_discovering_is_not_rebuilt(silent, age, matched, due):
+    assert intake_rebuild_due(silent, LIMIT, age, matched) is due
     assert INTAKE_REBUILD_PERIOD_S < INTAKE_DISCOVERY_GRACE_S
 
 
@@ -50,9 +56,32 @@ def test_a_frozen_node_counts_its_silence_from_the_resume_not_from_the_last_stat
     assert note(node, resumed) is True
     assert node.counters['stalls'] == 1 and 'did not run for 2.0 s' in node.logged[0]
     assert node._state_msg_wall == resumed
-    assert not intake_rebuild_due(resumed - node._state_msg_wall, LIMIT, 10.0, 1)
+    assert not intake_rebuild_due(resumed - node._state_msg_wall, LIMIT, 10.0, 10.0)
     # Still no state for the stale limit after the resume: deaf, rebuilt then.
     later = resumed + LIMIT + 0.05
     passes = np.arange(resumed + 0.02, later, 0.02).tolist() + [later]   # the loop's 20 ms
     assert not any(note(node, now) for now in passes)
-    assert intake_rebuild_due(later - node._state_msg_wall, LIMIT, 10.0, 1)
+    assert intake_rebuild_due(later - node._state_msg_wall, LIMIT, 10.0, 10.0)
+
+
+class _Reader:
+    writers = 0
+
+    def get_publisher_count(self):
+        return self.writers
+
+
+def test_the_state_reader_counts_as_matched_from_its_first_writer_on():
+    """What the watchdog hands the rule on each pass: how long the reader has had a writer,
+    from the pass that first saw one; a writer lost starts it again."""
+    node = type('N', (), {})()
+    node.state_sub, node._reader_matched_wall = _Reader(), None
+    matched = ControllerNode._state_reader_matched_s
+    assert matched(node, 10.0) is None
+    node.state_sub.writers = 1
+    assert matched(node, 10.5) == 0.0
+    assert matched(node, 12.0) == pytest.approx(1.5)
+    node.state_sub.writers = 0
+    assert matched(node, 12.05) is None
+    node.state_sub.writers = 2
+    assert matched(node, 13.0) == 0.0 and matched(node, 13.25) == pytest.approx(0.25)

@@ -80,10 +80,16 @@ STATE_DRAIN_BUDGET_S = 0.05
 STALL_S = 0.5
 # The input subscriptions are moved to a new DDS participant (impact_qp.nodes.fastwait.Intake)
 # while no state comes (the watchdog's stale state) for the stale limit, at most this often,
-# once its readers have matched a writer (deaf); readers that have not are still being
-# discovered, which a rebuild starts again: that waits until the participant is
-# INTAKE_DISCOVERY_GRACE_S old (on a 2-core machine loaded 6-9 deep, a stall rebuild was
-# followed by two more 2 s apart and the controller got no state for over 2 s after a flood).
+# once its state reader has had a writer for longer than the stale limit (deaf). A reader that
+# matched only just now may not be matched on the writer's side yet: discovery on one host
+# takes up to 3.5 s (of 40 rebuilds beside a writer at 2 Hz, 22 got their first sample after
+# more than 1 s), and each side learns of the other at its own announcement. Rebuilding it
+# then starts discovery again: of 25 runs of test_controller_node, 2 failed with three
+# rebuilds in a row 2.3-3.0 s apart, each of a reader matched for under a second. A reader
+# that has not matched is still being discovered, which a rebuild starts again too: that
+# waits until the participant is INTAKE_DISCOVERY_GRACE_S old (on a 2-core machine loaded 6-9
+# deep, a stall rebuild was followed by two more 2 s apart and the controller got no state
+# for over 2 s after a flood).
 INTAKE_REBUILD_PERIOD_S = 2.0
 INTAKE_DISCOVERY_GRACE_S = 6.0
 # Before the first state: the readers matched this long ago and nothing came (see on_watchdog).
@@ -92,13 +98,16 @@ FIRST_STATE_GRACE_S = 10.0
 _STOP = {'requested': False}
 
 
-def intake_rebuild_due(silent_s: float, limit_s: float, age_s: float, writers: int) -> bool:
+def intake_rebuild_due(silent_s: float, limit_s: float, age_s: float,
+                       matched_s: Optional[float]) -> bool:
     """The watchdog's rule: rebuild the input participant after ``silent_s`` without any
     state (over the stale limit), at most every INTAKE_REBUILD_PERIOD_S of its ``age_s``, and
-    only once its state reader has matched ``writers`` (deaf) or it is
-    INTAKE_DISCOVERY_GRACE_S old (no writer found: discovery would start again)."""
+    only once its state reader has had a writer for ``matched_s`` over the stale limit (deaf;
+    None: no writer) or it is INTAKE_DISCOVERY_GRACE_S old (no writer found: discovery would
+    start again)."""
+    deaf = matched_s is not None and matched_s > limit_s
     return (silent_s > limit_s and age_s >= INTAKE_REBUILD_PERIOD_S and
-            (writers > 0 or age_s >= INTAKE_DISCOVERY_GRACE_S))
+            (deaf or age_s >= INTAKE_DISCOVERY_GRACE_S))
 
 
 def _on_signal(signum, frame) -> None:
@@ -178,6 +187,8 @@ class ControllerNode(Node):
             # The pending mark first, so that it is in the graph when the readers are.
             self._inputs_mark = (node, node.create_publisher(Empty, INPUTS_PENDING_TOPIC, 1))
             self._inputs_matched = False
+            self._matched_wall = None        # both readers matched a writer (the mark)
+            self._reader_matched_wall = None  # the state reader has had a writer since
             self.state_sub = node.create_subscription(JointState, state_topic,
                                                       self.on_joint_state, state_qos)
             self.wrench_sub = node.create_subscription(WrenchStamped, wrench_topic,
@@ -661,17 +672,26 @@ class ControllerNode(Node):
         with contextlib.suppress(Exception):
             node.destroy_publisher(pub)
 
+    def _state_reader_matched_s(self, now: float) -> Optional[float]:
+        """How long the state reader of the current intake has had a writer (None: none)."""
+        if not self.state_sub.get_publisher_count():
+            self._reader_matched_wall = None
+        elif self._reader_matched_wall is None:
+            self._reader_matched_wall = now
+        return None if self._reader_matched_wall is None else now - self._reader_matched_wall
+
     def on_watchdog(self) -> None:
         now = time.monotonic()
         self.note_stall(now)
         self._mark_inputs_matched()
+        matched_s = self._state_reader_matched_s(now)   # every pass: since when, not whether
         if self.counters['states'] == 0:
             # Not one state yet, though the readers have matched the simulator's writers: it
             # sends its start state as soon as it sees them matched (or, running already, its
             # states at its rate), unless it still waits for another subscriber. After
             # FIRST_STATE_GRACE_S of that the participant is replaced (a controller started
             # beside a running bridge, after another was SIGKILLed, heard nothing for 60 s).
-            quiet_s = now - max(getattr(self, '_matched_wall', now), self._state_msg_wall)
+            quiet_s = now - max(self._matched_wall or now, self._state_msg_wall)
             if self._inputs_matched and quiet_s >= FIRST_STATE_GRACE_S:
                 self.rebuild_intake(f'no joint state at all {FIRST_STATE_GRACE_S:g} s after '
                                     'the readers matched')
@@ -692,7 +712,7 @@ class ControllerNode(Node):
             # the state subscription for as long.
             now = time.monotonic()
             if intake_rebuild_due(now - self._state_msg_wall, limit, now - self._intake_built,
-                                  self.state_sub.get_publisher_count()):
+                                  matched_s):
                 self.rebuild_intake(f'no joint state for {limit:.2f} s')
 
     def report(self) -> dict:
