@@ -40,7 +40,7 @@ class DirectRun:
 def run_direct(config: ControllerConfig, duration: float = 3.0, physics_rate: float = 1000.0,
                world_options: Optional[Dict] = None,
                bumpless_from: Union[None, np.ndarray, Callable[..., np.ndarray]] = None,
-               world_config=None) -> DirectRun:
+               world_config=None, reset_at: Optional[float] = None) -> DirectRun:
     """Run the controller against a :class:`sim_bridge.world.SimWorld` for ``duration`` s.
 
     ``bumpless_from``: start as the node does after a (re)start, continuous with this joint
@@ -48,7 +48,9 @@ def run_direct(config: ControllerConfig, duration: float = 3.0, physics_rate: fl
     the torque the bridge holds the arm with before the first command, as the ROS path
     does); None: the paper's start. ``world_config``: a complete
     :class:`sim_bridge.world.WorldConfig` (then ``world_options`` and ``physics_rate`` are
-    not used)."""
+    not used). ``reset_at``: at the first step from this sim time on, reset the controller
+    as the node's ``~/reset`` does (back to the approach phase, a bumpless start from the
+    torque the arm receives, here the last command)."""
     from sim_bridge.world import SimWorld, WorldConfig
     opts = dict(robot=config.robot, wall_normal=tuple(config.wall_normal),
                 physics_rate_hz=physics_rate)
@@ -69,6 +71,10 @@ def run_direct(config: ControllerConfig, duration: float = 3.0, physics_rate: fl
         for _ in range(steps):
             q, dq = world.state()
             force, _torque = world.contact_wrench()
+            if reset_at is not None and world.time >= reset_at - 1e-9:
+                ctl.reset()
+                ctl.start_bumpless(ctl.last_tau)
+                reset_at = None
             out: StepOutput = ctl.step(world.time, q, dq, force)
             rows['t'].append(world.time)
             rows['q'].append(q)

@@ -58,3 +58,26 @@ def test_without_a_start_torque_the_paper_start_is_unchanged():
     lim = run.controller.model.limits.tau_max
     # the paper's start jumps (what the window is for): measured 1.0 x limit on shoulder_lift
     assert _step_changes(run, lim)[0].max() > 0.5
+
+
+def test_a_reset_pressing_on_the_wall_keeps_the_force():
+    """~/reset while the arm presses on the wall (the node's reset, on the direct path): the
+    first step after it has no previous QP force, and its admittance set point is f*, not
+    zero. With a zero set point the force dropped for one step to 45.90 N (0.81 f*) and
+    then overshot to 59.15 N; now it moves by at most 0.009 N (stabilization, seed 0). The
+    bound is 0.1 N, about 11 times that; the largest deviation in the 0.3 s before the reset
+    is printed beside it."""
+    cfg = scenario_config('stabilization.yaml', robust=True)     # the shipped default
+    t_reset = 2.0
+    run = run_direct(cfg, 2.5, world_options=dict(seed=0), reset_at=t_reset)
+    f_star = cfg.desired_force
+    before = (run.t >= t_reset - 0.3) & (run.t < t_reset)
+    after = run.t >= t_reset
+    dev_before = np.abs(run.normal_force[before] - f_star).max()
+    dev_after = np.abs(run.normal_force[after] - f_star).max()
+    print(f'largest |f - f*|: {dev_before:.4f} N in the 0.3 s before the reset, '
+          f'{dev_after:.4f} N after it (min {run.normal_force[after].min():.3f} N)')
+    assert run.phase[int(np.argmax(after))] == 'contact'
+    assert dev_before <= 0.1
+    assert dev_after <= 0.1, run.normal_force[after][:5]
+    assert run.controller.counters['qp_failures'] == 0

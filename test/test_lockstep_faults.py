@@ -500,13 +500,14 @@ def _restart_figures(w, t_restart, steps=400):
 
 # Largest per-step change of the applied torque (over the limit) after a restart or reset, and
 # the force peak, as measured here (docs/reliability.md) and held with a margin of about twice
-# the run-to-run spread seen: controller restart 0.10-0.12 (held at 0.2), reset 0.046-0.05
-# (0.1), bridge restart 0.36 (0.5, its new approach starts from rest at q0).
+# the run-to-run spread seen: controller restart 0.10-0.12 (held at 0.2), reset 0.000 (0.02,
+# since its first step's admittance set point is f*; 0.046-0.05 before, with the one-step dip
+# below), bridge restart 0.36 (0.5, its new approach starts from rest at q0).
 # The largest change between consecutive applied torques [× the limit]. A new controller that
 # finds the arm off the wall re-approaches it under the robust default's bumpless window, which
 # widens to 0.5 tau_max where the narrow one is infeasible (measured 0.38 in a full-suite run;
 # 0.10 when it starts in contact).
-STEP_CHANGE_MAX = {'controller restart': 0.5, 'controller reset': 0.1, 'bridge restart': 0.5}
+STEP_CHANGE_MAX = {'controller restart': 0.5, 'controller reset': 0.02, 'bridge restart': 0.5}
 # A start in contact: the force peak after it [× f*] (measured 1.02-1.04).
 ON_WALL_FORCE_PEAK_MAX = 1.15
 # A start off the wall: its re-contact is an impact within this fraction of the whole-arm
@@ -515,6 +516,10 @@ ON_WALL_FORCE_PEAK_MAX = 1.15
 # full-suite run 2.06: the re-contact is an impact, and its force spike is the impact's).
 RECONTACT_RATIO_MAX = 0.1
 RECONTACT_FORCE_PEAK_MAX = 2.5
+# A reset on the wall: every wrench of the 400 steps from the last one before it within this
+# fraction of f* (measured 56.9997-57.0003 N, 0.001 %; a zero admittance set point at the
+# reset's step dropped it to 45.6 N, 0.80 f*, for one step).
+RESET_FORCE_TOLERANCE = 0.01
 
 
 def _assert_bumpless(fig, label, on_wall=True):
@@ -633,6 +638,8 @@ def test_controller_reset_on_the_wall_is_bumpless(tmp_path):
         again = [ev for ev in w.impacts if ev['t_s'] * 1e9 >= t_before]
         fig['impact_ratios'] = _impact_ratios(again)
         _assert_bumpless(fig, 'controller reset')
+        assert abs(fig['force_min'] / F_DESIRED - 1) <= RESET_FORCE_TOLERANCE, fig
+        assert abs(fig['force_max_over_f_desired'] - 1) <= RESET_FORCE_TOLERANCE, fig
         assert_in_step_and_on_task(w, t_reset, 'after the controller reset',
                                    f'reset {fig}')
         assert ctl.poll() is None and bridge.poll() is None

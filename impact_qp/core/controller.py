@@ -277,7 +277,9 @@ class ImpactController:
         self.wall_reach: Optional[float] = None
         self.reference: Optional[DynamicsState] = None
         self._prev: Optional[dict] = None
-        self._f_qp = np.zeros(3)
+        # No contact force inferred since the reset: the admittance's set point is f* until
+        # the first step infers one (see _feed_admittance).
+        self._f_qp: Optional[np.ndarray] = None
         self._contact_since: Optional[float] = None
         self._admittance: Optional[T.AdmittanceTask] = None
         self._task_cache = {}
@@ -485,8 +487,10 @@ class ImpactController:
         gate = (self._contact_since is not None and
                 t - self._contact_since >= cfg.contact_gate_s)
         # Set point: f_QP inferred at the previous step while touching (Sec. IV-C); f* itself
-        # while the tip is off the wall (f_QP is then zero), so the arm comes back to it.
-        use_qp = 'force' in cfg.contact_tasks and touching
+        # while the tip is off the wall (f_QP is then zero), so the arm comes back to it, and
+        # at the first step after a reset, which has no previous step: a zero set point there
+        # (reset on the wall) pulled the arm back for a step, to 0.80 f* (test_bumpless.py).
+        use_qp = 'force' in cfg.contact_tasks and touching and self._f_qp is not None
         target = self._f_qp if use_qp else cfg.desired_force * self._n
         adm.update_force(f_meas, target, cfg.dt, gate)
 
