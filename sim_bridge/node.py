@@ -205,14 +205,25 @@ class SimBridgeNode(Node):
         return self.drive.command is not None
 
     def subscribers_ready(self) -> bool:
-        """The outputs' handshake done, the viewer's status inputs matched and, with a
-        handshake, a controller (a /joint_states reader besides the awaited node) in view.
+        """A command publisher matched, the outputs' handshake done, the viewer's status inputs
+        matched and, with a handshake, a controller (a /joint_states reader besides the
+        awaited node) in view.
 
-        The controller is looked for first: the outputs' check then counts its readers among
-        those in view, each of which must be matched (a reader that came into view between
-        the two checks would otherwise get a state its writer did not send it)."""
-        return (self.outputs.controller_in_view() and self.outputs.subscribers_ready() and
-                self.viewer.inputs_matched())
+        The start state goes out only once this bridge's command reader has matched a
+        controller's writer: an answer published before that is lost, and the start state's
+        next copy comes a second later (START_REPUBLISH_PERIOD_S). A bridge restarted beside a
+        running controller had its first answer 3 s late that way, while the controller,
+        hearing a copy a second, took itself for deaf and moved its inputs. The controller is
+        looked for before the outputs: their check then counts its readers among those in
+        view, each of which must be matched (a reader that came into view between the two
+        checks would otherwise get a state its writer did not send it)."""
+        return (self.command_writers() > 0 and self.outputs.controller_in_view() and
+                self.outputs.subscribers_ready() and self.viewer.inputs_matched())
+
+    def command_writers(self) -> int:
+        """Publishers matched on the command topics (bare, and stamped with the effort drive)."""
+        subs = [self.sub_cmd] + ([self.sub_joint_cmd] if self.sub_joint_cmd else [])
+        return sum(sub.get_publisher_count() for sub in subs)
 
     def state_readers(self) -> int:
         return self.outputs.pub_joints.get_subscription_count()

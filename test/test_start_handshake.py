@@ -2,7 +2,8 @@
 """The start state's handshake on the reader's side (impact_qp.nodes.graph): the controller
 marks its inputs pending, then matched once its state and wrench readers have both matched a
 writer; the bridge sends the start state to a reader marked matched, waits while one is
-marked pending, and takes a reader without marks after CONTROLLER_MARK_WAIT_S.
+marked pending, takes a reader without marks after CONTROLLER_MARK_WAIT_S, and waits for its
+own command reader to match a controller's writer (an answer it cannot receive is lost).
 
 Without it a best-effort reader lost the start state (its writer had matched it before it
 matched the writer) in 5 of 14 loaded experiment runs, and the bag held it twice.
@@ -25,7 +26,7 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
-from std_msgs.msg import Empty, String  # noqa: E402
+from std_msgs.msg import Empty, Float64MultiArray, String  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
@@ -33,6 +34,7 @@ if str(ROOT) not in sys.path:
 
 from impact_qp.nodes.graph import (INPUTS_MATCHED_TOPIC, INPUTS_PENDING_TOPIC,  # noqa: E402
                                    input_marks)
+from sim_bridge.node import EFFORT_TOPIC  # noqa: E402
 from sim_bridge.outputs import CONTROLLER_MARK_WAIT_S, WRENCH_TOPIC  # noqa: E402
 
 INTAKE = 'impact_qp_controller_intake'     # the controller's input node (nodes/fastwait.py)
@@ -93,10 +95,13 @@ def test_controller_marks_its_inputs_matched_once_both_readers_have_a_writer(gra
 
 
 @contextlib.contextmanager
-def bridge_and_controller(tmp_path, controller_name):
+def bridge_and_controller(tmp_path, controller_name, commands=True):
     """A bridge with a handshake, the node it waits for (collecting /joint_states) and a
-    controller's node with nothing on it yet: (bridge process, states, controller node)."""
+    controller's node with only its command publisher on it (none if not ``commands``):
+    (bridge process, states, controller node)."""
     recorder, controller = Graph(AWAITED), Graph(controller_name)
+    if commands:
+        controller.node.create_publisher(Float64MultiArray, EFFORT_TOPIC, 10)
     reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
     states = []
     recorder.node.create_subscription(JointState, '/joint_states', states.append, reliable)
@@ -145,3 +150,18 @@ def test_bridge_takes_a_reader_without_marks_after_the_wait(tmp_path):
     # The bridge can see the reader no earlier than it was made.
     assert waited >= CONTROLLER_MARK_WAIT_S
     assert start_state_for(tmp_path).startswith('foreign_controller in view for')
+
+
+def test_bridge_waits_for_a_command_writer_before_the_start_state(tmp_path):
+    """A controller marked matched, but no command publisher the bridge has matched yet (a
+    bridge restarted beside a running controller, before discovery is done): its answer
+    would be lost, and the start state waits; it goes out once the writer has matched."""
+    with bridge_and_controller(tmp_path, 'quiet_controller', commands=False) as (
+            first_state, node):
+        node.create_publisher(Empty, INPUTS_MATCHED_TOPIC, 1)
+        node.create_subscription(JointState, '/joint_states', lambda m: None,
+                                 QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
+        assert not first_state(2 * CONTROLLER_MARK_WAIT_S + 1.0)
+        node.create_publisher(Float64MultiArray, EFFORT_TOPIC, 10)
+        assert first_state(30), (tmp_path / 'bridge.log').read_text()
+    assert start_state_for(tmp_path) == 'quiet_controller marked its inputs matched'

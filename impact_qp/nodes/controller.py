@@ -82,14 +82,14 @@ STALL_S = 0.5
 # while no state comes (the watchdog's stale state) for the stale limit, at most this often,
 # once its state reader has had a writer for longer than the stale limit (deaf). A reader that
 # matched only just now may not be matched on the writer's side yet: discovery on one host
-# takes up to 3.5 s (of 40 rebuilds beside a writer at 2 Hz, 22 got their first sample after
-# more than 1 s), and each side learns of the other at its own announcement. Rebuilding it
-# then starts discovery again: of 25 runs of test_controller_node, 2 failed with three
-# rebuilds in a row 2.3-3.0 s apart, each of a reader matched for under a second. A reader
-# that has not matched is still being discovered, which a rebuild starts again too: that
-# waits until the participant is INTAKE_DISCOVERY_GRACE_S old (on a 2-core machine loaded 6-9
-# deep, a stall rebuild was followed by two more 2 s apart and the controller got no state
-# for over 2 s after a flood).
+# takes up to 3.5 s (of 30 rebuilds beside a writer at 2 Hz, 19 got their first sample after
+# more than 1 s: bench/intake_discovery.py), and each side learns of the other at its own
+# announcement. Rebuilding it then starts discovery again: of 25 runs of
+# test_controller_node, 2 failed with three rebuilds in a row 2.3-3.0 s apart, each of a
+# reader matched for under a second. A reader that has not matched is still being discovered,
+# which a rebuild starts again too: that waits until the participant is
+# INTAKE_DISCOVERY_GRACE_S old (on a 2-core machine loaded 6-9 deep, a stall rebuild was
+# followed by two more 2 s apart and the controller got no state for over 2 s after a flood).
 INTAKE_REBUILD_PERIOD_S = 2.0
 INTAKE_DISCOVERY_GRACE_S = 6.0
 # Before the first state: the readers matched this long ago and nothing came (see on_watchdog).
