@@ -353,14 +353,15 @@ def loop_on_the_wall(tmp_path):
         w.close()
 
 
-# After SIGCONT the controller is back in step in the first or second window, 1 or 1.5 s
-# after it: the loop's first state answered at lag 0 came within 0.89 s of the SIGCONT in
-# 30 of 30 stops of 2 s at a load of 6-7 on the 2 cores, and within 1.08 s (2 of 30 over 1 s)
-# at a load of 11 (bench/stall_recovery.py, docs/reliability.md). The stopped process's
-# shared-memory ports are rebuilt meanwhile; the controller's inputs stay on their
-# participant (moving them at once to a new one, as before, made the loop wait for its
-# discovery: up to 3.5 s, 4-9 of 30 stops over 1 s in the same two windows).
-SIGSTOP_RECOVERY_S = 1.5
+# After SIGCONT the controller is back in step in the first window, 1 s after it: in 20 runs
+# of this module beside a fresh-clone CI run (load average up to 6 on the 2 cores, commit
+# 5fa94fc), 60 of 60 stops were; the loop's first state answered at lag 0 came within 0.89 s
+# of the SIGCONT in 30 of 30 stops of 2 s at a load of 6-7, and within 1.08 s (2 of 30 over
+# 1 s) at a load of 11 (bench/stall_recovery.py, docs/reliability.md): a machine loaded that
+# deep can fail this. The stopped process's shared-memory ports are rebuilt meanwhile; the
+# controller's inputs stay on their participant (moving them at once to a new one, as
+# before, made the loop wait for its discovery: up to 3.5 s, 4-9 of 30 stops over 1 s).
+SIGSTOP_RECOVERY_S = 1.0
 
 
 def back_in_step(w, t_end_ns, proc, limit_s=SIGSTOP_RECOVERY_S):
@@ -386,7 +387,7 @@ def back_in_step(w, t_end_ns, proc, limit_s=SIGSTOP_RECOVERY_S):
 
 def test_sigstop_controller_three_times_back_in_step(tmp_path):
     """SIGSTOP/SIGCONT of the controller for 2 s, three times: back in step each time in a
-    window starting within SIGSTOP_RECOVERY_S (1.5 s) of the SIGCONT, and on task once the
+    window starting within SIGSTOP_RECOVERY_S (1 s) of the SIGCONT, and on task once the
     last one is over."""
     with loop_on_the_wall(tmp_path) as (w, bridge, ctl):
         recovered = []
