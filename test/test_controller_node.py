@@ -42,11 +42,9 @@ class Probe:
         # The stamped answers, by the stamp of the state they answer: the stale-state watchdog
         # also publishes (bare and stamped) commands, which must not pass for an answer.
         self.answers = {}
+        self.answer_stamps = []       # every stamped command's stamp, in arrival order
         self.answers_sub = self.node.create_subscription(
-            JointState, '/effort_controller/joint_commands',
-            lambda m: self.answers.__setitem__(
-                m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec, list(m.effort)),
-            100)
+            JointState, '/effort_controller/joint_commands', self._on_answer, 100)
         self.status_sub = self.node.create_subscription(
             String, '/impact_qp_controller/status',
             lambda m: self.status.append(json.loads(m.data)), 100)
@@ -54,6 +52,11 @@ class Probe:
         self.wrench_pub = self.node.create_publisher(
             WrenchStamped, '/force_torque_sensor_broadcaster/wrench', 10)
         self.stamp = 0
+
+    def _on_answer(self, msg):
+        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        self.answers[stamp] = list(msg.effort)
+        self.answer_stamps.append(stamp)
 
     def close(self):
         self.node.destroy_node()
@@ -269,6 +272,25 @@ def test_old_states_of_the_same_source_never_start_a_new_time_base(controller):
     assert probe.spin_until(lambda: any(s.get('t') == 0.1 for s in probe.status[n:]), 5.0), \
         probe.status[n:]
     assert last_counters(probe)['time_base_resets'] == before['time_base_resets'] + 1
+
+
+def test_an_answer_without_a_next_state_goes_again_stamped_only(controller):
+    """A lockstep simulator waits for the answer: with no new state ANSWER_RESEND_S after it,
+    the stamped answer goes again, ANSWER_RESENDS_MAX times, the same command; the bare
+    command (matched by arrival order) is never doubled. Before the stale limit (1 s)."""
+    from impact_qp.nodes.controller import ANSWER_RESEND_S, ANSWER_RESENDS_MAX
+    probe, proc, _ = controller
+    cmd = probe.send_state()
+    before = last_counters(probe)['answers_resent']    # as of this answer
+    k, n = len(probe.answer_stamps), len(probe.commands)
+    stamp = probe.stamp
+    probe.spin_until(lambda: False, ANSWER_RESEND_S * (ANSWER_RESENDS_MAX + 2) + 0.2)
+    again = probe.answer_stamps[k:]
+    assert again == [stamp] * ANSWER_RESENDS_MAX, again
+    assert probe.answers[stamp] == pytest.approx(list(cmd), abs=0.0)
+    assert len(probe.commands) == n, 'a bare command went again'
+    probe.send_state()
+    assert last_counters(probe)['answers_resent'] == before + ANSWER_RESENDS_MAX
 
 
 def test_stale_state_gives_fallback_commands_then_resumes(controller):

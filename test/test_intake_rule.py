@@ -1,11 +1,13 @@
 # SPDX-License-Identifier: BSD-3-Clause
-"""When the controller moves its inputs to a new DDS participant (docs/reliability.md)."""
+"""The controller watchdog's rules: when it moves its inputs to a new DDS participant, and when
+it sends its last answer again (docs/reliability.md)."""
 
 import numpy as np
 import pytest
 
-from impact_qp.nodes.controller import (INTAKE_DISCOVERY_GRACE_S, INTAKE_REBUILD_PERIOD_S,
-                                        STALL_S, ControllerNode, intake_rebuild_due)
+from impact_qp.nodes.controller import (ANSWER_RESEND_S, INTAKE_DISCOVERY_GRACE_S,
+                                        INTAKE_REBUILD_PERIOD_S, STALL_S, ControllerNode,
+                                        answer_resend_due, intake_rebuild_due)
 
 LIMIT = 1.0     # the stale-state limit [s]
 
@@ -85,3 +87,13 @@ def test_the_state_reader_counts_as_matched_from_its_first_writer_on():
     assert matched(node, 12.05) is None
     node.state_sub.writers = 2
     assert matched(node, 13.0) == 0.0 and matched(node, 13.25) == pytest.approx(0.25)
+
+
+@pytest.mark.parametrize('since, state_since, left, due', [
+    (ANSWER_RESEND_S - 0.01, False, 2, False),   # the simulator is stepping
+    (ANSWER_RESEND_S, False, 2, True),           # it waits on an answer it has not got
+    (ANSWER_RESEND_S, True, 2, False),           # a state came since: that one is answered
+    (5.0, False, 0, False),                      # resends spent
+])
+def test_the_last_answer_goes_again_only_while_no_state_follows(since, state_since, left, due):
+    assert answer_resend_due(since, state_since, left) is due

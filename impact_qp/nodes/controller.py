@@ -63,6 +63,13 @@ WRENCH_TOPIC = '/force_torque_sensor_broadcaster/wrench'
 ACCEPTED_WRENCH_FRAMES = ('world', 'base_link', 'base', '')
 # An identical copy of the last answered state (a republish) is answered again at most this often.
 DUPLICATE_ANSWER_PERIOD_S = 0.04
+# No new state this long after an answer (a lockstep simulator waits for it): the stamped
+# answer goes again, at most ANSWER_RESENDS_MAX times. A reliable sample held back on its way
+# (in a CI run the answer reached the bridge only with the next sample on the same writer,
+# 1 s later, after the bridge's command timeout) is released by the next one; the bridge
+# takes a second answer to a stamp as a duplicate.
+ANSWER_RESEND_S = 0.1
+ANSWER_RESENDS_MAX = 2
 # A state older than the last answered one starts a new time base (a restarted simulator) only
 # once no newer-or-equal state has come for this long (wall time).
 TIME_BASE_RESET_S = 1.0
@@ -108,6 +115,12 @@ def intake_rebuild_due(silent_s: float, limit_s: float, age_s: float,
     deaf = matched_s is not None and matched_s > limit_s
     return (silent_s > limit_s and age_s >= INTAKE_REBUILD_PERIOD_S and
             (deaf or age_s >= INTAKE_DISCOVERY_GRACE_S))
+
+
+def answer_resend_due(since_answer_s: float, state_since: bool, resends_left: int) -> bool:
+    """The watchdog's rule for sending the last stamped answer again: ANSWER_RESEND_S after
+    it (or after its last resend) with no state message since, while resends are left."""
+    return since_answer_s >= ANSWER_RESEND_S and not state_since and resends_left > 0
 
 
 def _on_signal(signum, frame) -> None:
@@ -234,6 +247,8 @@ class ControllerNode(Node):
         self._answered_source = ''
         self._answered_wall = -math.inf
         self._answered_cmd = None                 # (tau, ddq) in model order
+        self._resent_wall = -math.inf             # the last answer or its last resend
+        self._resends_left = 0
         self._forward_wall = -math.inf            # last state not older than the answered one
         self._wrench_seen = False
         self._held_state: Optional[JointState] = None   # the state not answered yet (waiting)
@@ -247,7 +262,7 @@ class ControllerNode(Node):
             'stale_commands': 0, 'unknown_joint_names': 0, 'waiting_for_subscribers': 0,
             'states_skipped': 0, 'stale_states': 0, 'duplicate_states': 0, 'reanswered': 0,
             'time_base_resets': 0, 'waiting_for_wrench': 0, 'bumpless_starts': 0,
-            'intake_rebuilds': 0, 'stalls': 0}
+            'intake_rebuilds': 0, 'stalls': 0, 'answers_resent': 0}
         self.step_times = DurationHistogram()      # constant memory, however long the run
         self.published = {'commands': 0, 'status': 0, 'step_status': 0}
         # Wall time of the answered states' phases, summed [s] (report: ms per answer):
@@ -553,8 +568,9 @@ class ControllerNode(Node):
         self._answered_ns = t_ns
         self._answered_key = (tuple(msg.name), tuple(msg.position), tuple(msg.velocity))
         self._answered_source = msg.header.frame_id
-        self._answered_wall = now
+        self._answered_wall = self._resent_wall = now
         self._answered_cmd = (tau, ddq)
+        self._resends_left = ANSWER_RESENDS_MAX
         # The effort command first: the bridge steps on it while the status is encoded.
         t_publish = time.perf_counter()
         self.publish_command(tau, ddq, msg.header.stamp)
@@ -714,6 +730,17 @@ class ControllerNode(Node):
             if intake_rebuild_due(now - self._state_msg_wall, limit, now - self._intake_built,
                                   matched_s):
                 self.rebuild_intake(f'no joint state for {limit:.2f} s')
+        elif answer_resend_due(now - self._resent_wall, self._state_msg_wall > self._answered_wall,
+                               self._resends_left):
+            self.resend_answer(now)
+
+    def resend_answer(self, now: float) -> None:
+        """The last stamped answer again, as it was published (answer_resend_due): only the
+        stamped message, so bare commands, matched by arrival order, are never doubled."""
+        self._resends_left -= 1
+        self._resent_wall = now
+        self.joint_cmd_pub.publish(self._cmd_msg)
+        self.counters['answers_resent'] += 1
 
     def report(self) -> dict:
         return {
