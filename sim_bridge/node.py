@@ -324,11 +324,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     """Entry point: ``python -m sim_bridge.node --ros-args -p name:=value ...``."""
     args = list(sys.argv if argv is None else argv)
     # SIGINT/SIGTERM only set a flag the loops check: rclpy's own handler shuts the context
-    # down under a running call (an RCLError traceback instead of a clean exit).
-    if not init_rclpy(args, NODE_NAME, signal_handler_options=SignalHandlerOptions.NO):
-        return 2
+    # down under a running call (an RCLError traceback instead of a clean exit). Set before
+    # rclpy.init, which takes tens of milliseconds: a SIGTERM during it killed the process
+    # (exit -15, 1 of 100 stops in a loaded CI run).
     _STOP['requested'] = False
     previous = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    if not init_rclpy(args, NODE_NAME, signal_handler_options=SignalHandlerOptions.NO):
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        return 2
     node = None
     code = 0
     try:

@@ -767,10 +767,14 @@ def main(argv=None) -> int:
     """Entry point of ``ros2 run impact_qp controller`` and ``impact_qp controller``."""
     # SIGINT/SIGTERM only set a flag the loop checks: rclpy's own handler shuts the context
     # down under a running spin_once (RCLError 'the given context is not valid', exit 1).
-    if not init_rclpy(argv, NODE_NAME, signal_handler_options=SignalHandlerOptions.NO):
-        return 2
+    # Set before rclpy.init, which takes tens of milliseconds (a SIGTERM during it killed the
+    # bridge: exit -15, 1 of 100 stops in a loaded CI run).
     _STOP['requested'] = False
     previous = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    if not init_rclpy(argv, NODE_NAME, signal_handler_options=SignalHandlerOptions.NO):
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        return 2
     node = None
     code = 0
     try:

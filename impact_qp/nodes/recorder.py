@@ -253,15 +253,19 @@ class RecorderNode(Node):
 
 def main(argv: Optional[List[str]] = None) -> int:
     """Run the recorder until SIGINT or SIGTERM; return the exit code."""
-    if not init_rclpy(argv, NODE_NAME, signal_handler_options=SignalHandlerOptions.NO):
-        return 2
     stop = {'requested': False, 'signals': 0}
 
     def on_signal(signum: int, frame: Any) -> None:
         stop['requested'] = True
         stop['signals'] += 1
 
+    # Set before rclpy.init, which takes tens of milliseconds (a SIGTERM during it killed the
+    # bridge that way: exit -15, 1 of 100 stops in a loaded CI run).
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    if not init_rclpy(argv, NODE_NAME, signal_handler_options=SignalHandlerOptions.NO):
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        return 2
     node = None
     code = 0
     try:
