@@ -19,7 +19,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
-from impact_qp.nodes.graph import input_marks, outputs_ready
+from impact_qp.nodes.graph import flush_publishers, input_marks, outputs_ready
 
 WRENCH_TOPIC = '/force_torque_sensor_broadcaster/wrench'
 IMPACTS_TOPIC = '/sim_bridge/impacts'
@@ -87,15 +87,8 @@ class BridgeOutputs:
     def flush(self, timeout_s: float = 1.0) -> bool:
         """Wait until every matched reliable reader has acknowledged what was published (the
         last state and /clock of a run must reach the recorder before the process exits)."""
-        from rclpy.duration import Duration
-        ok = True
-        for pub in (self.pub_wrench, self.pub_joints, self.pub_clock, self.pub_impacts,
-                    self.pub_status):
-            try:
-                ok = pub.wait_for_all_acked(Duration(seconds=timeout_s)) and ok
-            except Exception:     # context gone, publisher destroyed: nothing left to wait on
-                ok = False
-        return ok
+        return flush_publishers((self.pub_wrench, self.pub_joints, self.pub_clock,
+                                 self.pub_impacts, self.pub_status), timeout_s)
 
     def subscribers_ready(self) -> bool:
         """Every publisher has min_subscribers matched subscriptions (DDS discovery done) and,

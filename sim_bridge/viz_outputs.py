@@ -37,6 +37,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.serialization import deserialize_message
 from std_msgs.msg import Float64MultiArray, String
 
+from impact_qp.nodes.graph import flush_publishers
 from impact_qp.status import decode_step, STEP_STATUS_TOPIC_NAME
 from impact_qp.viz.markers import MARKERS_TOPIC, MarkerBuilder, predicted_impulsive_force
 from sim_bridge.scene import SceneReader
@@ -184,13 +185,4 @@ class ViewerOutputs:
 
     def flush(self, timeout_s: float = 1.0) -> bool:
         """Wait until every matched reliable reader acknowledged the last markers."""
-        from rclpy.duration import Duration
-        ok = True
-        for pub in (self.pub_description, self.pub_markers):
-            if pub is None:
-                continue
-            try:
-                ok = pub.wait_for_all_acked(Duration(seconds=timeout_s)) and ok
-            except Exception:   # noqa: B902 - context gone: nothing left to wait on
-                ok = False
-        return ok
+        return flush_publishers((self.pub_description, self.pub_markers), timeout_s)

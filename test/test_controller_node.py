@@ -94,6 +94,20 @@ class Probe:
             assert time.monotonic() < end, 'no command and status answered'
         return np.array(self.answers[self.stamp])
 
+    def first_answer(self, proc, log):
+        """Wrench and state again until the controller answers, within 30 s.
+
+        The controller answers once it has a wrench and sees a subscriber on each of its
+        outputs; its side of discovery may lag the probe's, and a state it gets before then is
+        dropped (counted, not answered). The first step also builds the solver's workspace."""
+        for _ in range(15):
+            self.send_wrench((0.0, 0.0, 0.0))
+            try:
+                return self.send_state(timeout_s=2.0)
+            except AssertionError:
+                assert proc.poll() is None, log.read_text()
+        pytest.fail('no first answer in 30 s:\n' + log.read_text())
+
     def send_wrench(self, force, frame='world'):
         msg = WrenchStamped()
         msg.header.frame_id = frame
@@ -141,19 +155,7 @@ def controller(tmp_path_factory):
                                     probe.answers_sub.get_publisher_count() > 0 and
                                     probe.status_sub.get_publisher_count() > 0, 30,
                                     proc), log.read_text()
-            # The controller answers once it has a wrench and sees a subscriber on each of its
-            # outputs; its side of discovery may lag the probe's, and a state it gets before
-            # then is dropped (counted, not answered). So wrench and state go again until the
-            # first answer (the first step also builds the solver's workspace), within 30 s.
-            for attempt in range(15):
-                probe.send_wrench((0.0, 0.0, 0.0))
-                try:
-                    probe.send_state(timeout_s=2.0)
-                    break
-                except AssertionError:
-                    assert proc.poll() is None, log.read_text()
-            else:
-                pytest.fail('no first answer in 30 s:\n' + log.read_text())
+            probe.first_answer(proc, log)
             yield probe, proc, log
         finally:
             probe.close()

@@ -43,7 +43,8 @@ from impact_qp.core.config import CONTROLLER_PARAMS, ControllerConfig
 from impact_qp.core.controller import ImpactController, StepOutput
 from impact_qp.core.errors import ConfigurationError, ImpactQPError
 from impact_qp.nodes.fastwait import Intake, take_all, take_latest
-from impact_qp.nodes.graph import INPUTS_MATCHED_TOPIC, INPUTS_PENDING_TOPIC, outputs_ready
+from impact_qp.nodes.graph import (INPUTS_MATCHED_TOPIC, INPUTS_PENDING_TOPIC, flush_publishers,
+                                   outputs_ready)
 from impact_qp.nodes.params import declare_all, init_rclpy, install_callbacks, warn_unknown
 from impact_qp.stats import DurationHistogram
 from impact_qp.status import STEP_STATUS_TOPIC_NAME, step_fields, step_label
@@ -756,6 +757,12 @@ class ControllerNode(Node):
                           for k, v in self.answer_times.items()},
         }
 
+    def flush(self, timeout_s: float = 1.0) -> bool:
+        """Wait until every matched reliable reader has acknowledged the outputs, at most
+        ``timeout_s`` per topic: a recorder running behind gets the run's last commands."""
+        return flush_publishers((self.joint_cmd_pub, self.effort_pub, self.accel_pub,
+                                 self.status_pub, self.step_status_pub), timeout_s)
+
     def write_report(self) -> None:
         path = self.core.config.report_path
         if path:
@@ -794,6 +801,8 @@ def main(argv=None) -> int:
         # the context went away under a call while stopping: a stop, not a crash
     finally:
         if node is not None:
+            if rclpy.ok(context=node.context):
+                node.flush()
             try:
                 node.write_report()
             except OSError as exc:

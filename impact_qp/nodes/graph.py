@@ -52,3 +52,23 @@ def input_marks(node, node_name: str, node_namespace: str) -> Set[str]:
     marks = {INPUTS_PENDING_TOPIC[2:]: 'pending', INPUTS_MATCHED_TOPIC[2:]: 'matched'}
     return {marks[name[len(base):]] for name, _ in topics
             if name.startswith(base) and name[len(base):] in marks}
+
+
+def flush_publishers(publishers: Iterable, timeout_s: float = 1.0) -> bool:
+    """Wait until every matched reliable reader has acknowledged what each publisher sent,
+    at most ``timeout_s`` per publisher (``None`` entries skipped); True if all did.
+
+    The shutdown side of the handshake: a process that exits takes the samples its readers have
+    not acknowledged with it, so a recorder running behind would lose the run's last messages
+    (seen: the bag of a loaded 1 kHz run ended 85 commands short of the controller's count).
+    """
+    from rclpy.duration import Duration
+    ok = True
+    for pub in publishers:
+        if pub is None:
+            continue
+        try:
+            ok = pub.wait_for_all_acked(Duration(seconds=timeout_s)) and ok
+        except Exception:   # noqa: B902 - context gone, publisher destroyed: nothing to wait on
+            ok = False
+    return ok
