@@ -311,7 +311,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_options(p)
     p.add_argument('--seed', type=int, help='seed of the random wall position')
     p.add_argument('--wall-distance', type=float, help='fixed wall distance [m]')
-    p.add_argument('--domain-id', type=int, help='ROS_DOMAIN_ID (default: random 1-100)')
+    p.add_argument('--domain-id', type=int,
+                   help='ROS_DOMAIN_ID (default: one leased for the run, that no other '
+                   'impact_qp run on this host holds)')
     p.add_argument('--force', action='store_true', help='run even when the robot check '
                    '(impact_qp check-robot, printed first) predicts a failed run')
     p.set_defaults(func=cmd_experiment)

@@ -15,7 +15,6 @@ import difflib
 import json
 import math
 import os
-import random
 import signal
 import subprocess
 import sys
@@ -373,10 +372,21 @@ def run_experiment(scenario: str, mode: str, out: str, *, record: bool = True,
     run unless ``force``. With ``record`` and ``tf``, ``impact_qp bag-tf`` then writes /tf and
     /tf_static into the bag.
 
+    Without ``domain_id`` the run leases a ROS domain no other run on this host holds, for its
+    whole duration (:func:`impact_qp.study.engine.ros_domain`, as studies, sweeps and test runs
+    lease theirs). A random one, as before, once fell on a concurrent test run's domain: the
+    controller answered that run's states (stamped 4760 s) and the arm hit the wall at 0.71 m/s.
+
     Raises ExperimentError naming the node that died or timed out, with its log tail;
     :class:`impact_qp.check_robot.RobotCheckError` (with the check's exit code) for a predicted
     failure.
     """
+    if domain_id is None:
+        from impact_qp.study.engine import ros_domain
+        with ros_domain() as leased:
+            return run_experiment(scenario, mode, out, record=record, domain_id=leased,
+                                  timeout_s=timeout_s, quiet=quiet, tf=tf, check=check,
+                                  force=force, **param_options)
     out_dir = Path(out).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
     log_dir = out_dir / 'logs'
@@ -404,8 +414,7 @@ def run_experiment(scenario: str, mode: str, out: str, *, record: bool = True,
         shutil.rmtree(bag_dir)
 
     env = dict(os.environ)
-    env['ROS_DOMAIN_ID'] = str(domain_id if domain_id is not None else
-                               random.Random(os.getpid() ^ time.time_ns()).randint(1, 100))
+    env['ROS_DOMAIN_ID'] = str(domain_id)
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     env.setdefault('PYTHONUNBUFFERED', '1')
     os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')})

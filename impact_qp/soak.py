@@ -18,7 +18,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any, Dict, List
+from typing import Any, Dict, List, Optional
 
 import numpy as np
 
@@ -37,8 +37,19 @@ def rss_kib(pid: int) -> int:
 
 def run_soak(out: str, sim_minutes: float = 30.0, episode_s: float = 3.0,
              scenario: str = 'stabilization', mode: str = 'impact-aware', seed0: int = 1000,
-             **param_options) -> Dict[str, Any]:
-    """Run the soak; return (and write) its figures. Raises ExperimentError on a crash."""
+             domain_id: Optional[int] = None, **param_options) -> Dict[str, Any]:
+    """Run the soak; return (and write) its figures. Raises ExperimentError on a crash.
+
+    The ROS domain: ``domain_id``, else $IMPACT_QP_SOAK_DOMAIN, else one leased for the run
+    (:func:`impact_qp.study.engine.ros_domain`: no other run on this host holds it)."""
+    if domain_id is None:
+        if os.environ.get('IMPACT_QP_SOAK_DOMAIN'):
+            domain_id = int(os.environ['IMPACT_QP_SOAK_DOMAIN'])
+        else:
+            from impact_qp.study.engine import ros_domain
+            with ros_domain() as leased:
+                return run_soak(out, sim_minutes, episode_s, scenario, mode, seed0,
+                                domain_id=leased, **param_options)
     import rclpy
     from rcl_interfaces.srv import SetParameters
     from rclpy.node import Node
@@ -57,7 +68,7 @@ def run_soak(out: str, sim_minutes: float = 30.0, episode_s: float = 3.0,
     params_yaml = out_dir / 'params.yaml'
     params_yaml.write_text(params_file_text(params))
     env = dict(os.environ)
-    env['ROS_DOMAIN_ID'] = env.get('IMPACT_QP_SOAK_DOMAIN', str(100 - os.getpid() % 20))
+    env['ROS_DOMAIN_ID'] = str(domain_id)
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')})
     bound = float(np.min(params[CONTROLLER].get('impulsive_torque_max', [200.0])))

@@ -263,11 +263,22 @@ def test_old_states_of_the_same_source_never_start_a_new_time_base(controller):
     for i in range(15):                      # 1.5 s of copies of older states, same source
         probe.state_pub.publish(state(49_000_000_000 + i * 5_000_000, 'sim#1'))
         probe.spin_until(lambda: False, 0.1)
+
+    def came_and_dropped():
+        # Every copy that came was dropped: counted stale, or skipped as the older part of a
+        # backlog taken in one go (under load two copies can come together). The state reader
+        # is best effort, so a copy can also be lost on the way.
+        c = last_counters(probe)
+        came = c['states'] - before['states']
+        dropped = (c['stale_states'] - before['stale_states'] +
+                   c['states_skipped'] - before['states_skipped'])
+        return came, dropped, c
+    probe.spin_until(lambda: came_and_dropped()[0] >= 15, 3.0)
+    came, dropped, after = came_and_dropped()
     answered = [s['t'] for s in probe.status[m:] if 't' in s]
-    after = last_counters(probe)
     assert answered == [50.0], answered
     assert after['time_base_resets'] == before['time_base_resets'], after
-    assert after['stale_states'] >= before['stale_states'] + 15, after
+    assert came >= 10 and dropped == came, (came, dropped, after)
     # a new simulator process (another id) from t = 0.1 s: a new time base
     n = len(probe.status)
     probe.state_pub.publish(state(100_000_000, 'sim#2'))

@@ -57,3 +57,54 @@ def test_the_wall_normal_given_for_one_node_reaches_the_other(side):
     with pytest.raises(ConfigurationError, match='wall_normal differs'):
         build_parameters('feasibility', 'impact-aware', controller={'wall_normal': [0, -1, 0]},
                          bridge={'wall_normal': [-1, 0, 0]})
+
+
+class _Started(Exception):
+    """Raised where the experiment would start its processes, with their environment."""
+
+
+def test_an_experiment_runs_on_a_leased_domain_no_other_run_holds(tmp_path, monkeypatch):
+    """Without --domain-id, a domain no other run on this host holds, released at the end (a
+    random one once fell on a concurrent test run's domain: the controller answered that run's
+    states and the arm hit the wall at 0.71 m/s); with it, the one given."""
+    import fcntl
+    import os
+
+    from impact_qp import experiment as E
+    from impact_qp.study.engine import DOMAIN_LOCK_DIR, ROS_DOMAINS
+    for name in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE'):
+        monkeypatch.setenv(name, os.environ.get(name, ''))   # the run sets both: restored
+
+    class Processes:
+        def __init__(self, log_dir, env):
+            raise _Started(env['ROS_DOMAIN_ID'])
+    monkeypatch.setattr(E, 'Processes', Processes)
+
+    def lock(domain):
+        fh = open(os.path.join(DOMAIN_LOCK_DIR, f'{domain}.lock'), 'w')
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            fh.close()
+            return None
+        return fh
+    os.makedirs(DOMAIN_LOCK_DIR, exist_ok=True)
+    held = [fh for fh in (lock(d) for d in ROS_DOMAINS) if fh is not None]
+    try:
+        assert held, 'every domain is held by other runs'
+        free = int(os.path.basename(held[0].name).split('.')[0])
+        held.pop(0).close()            # the one domain left free by this test
+        with pytest.raises(_Started) as started:
+            E.run_experiment('stabilization', 'impact-aware', str(tmp_path), check=False,
+                             quiet=True)
+        assert int(str(started.value)) == free
+        again = lock(free)             # released when the run ended
+        assert again is not None
+        again.close()
+        with pytest.raises(_Started) as started:
+            E.run_experiment('stabilization', 'impact-aware', str(tmp_path), check=False,
+                             quiet=True, domain_id=free + 1000)
+        assert int(str(started.value)) == free + 1000
+    finally:
+        for fh in held:
+            fh.close()
