@@ -7,7 +7,9 @@ default: approach, impact, contact), then replays that sequence into proxsuite s
 rounds (a load change hits every variant alike). For each: the median µs of ``update`` and of
 ``solve``, the mean iterations, and the largest difference of x from the baseline's. The
 ``same QP again`` row replays one contact-phase QP over and over: zero iterations, so it is
-the floor of an update and a solve whose matrices changed. Run it from the checkout:
+the floor of an update and a solve whose matrices changed. The ``(22) substituted`` row solves
+the same QPs with δq̇ eliminated through the equality (22): fewer variables, no equalities.
+Run it from the checkout:
 
     .venv/bin/python bench/bench_qp_floor.py --rounds 10 --duration 2.0
 """
@@ -62,10 +64,31 @@ def without_rows(prob, drop):
     return H, g, A, b, np.ascontiguousarray(C[keep]), l[keep].copy(), u[keep].copy()
 
 
+def substituted(prob, n: int):
+    """The QP with (22) substituted: δq̇ = A_δ⁻¹ (b − A_r x_r), A_δ the equality rows' δq̇
+    columns and x_r = (q̈, λ) the variables left (n fewer, and no equalities). Returns that
+    problem and (Z, x0), with x = Z x_r + x0."""
+    H, g, A, b, C, l, u = prob
+    size = H.shape[0]
+    jump = np.arange(n, 2 * n)
+    rest = np.r_[0:n, 2 * n:size]
+    solve = np.linalg.solve(A[:, jump], np.c_[A[:, rest], b])
+    Z = np.zeros((size, rest.size))
+    Z[rest, np.arange(rest.size)] = 1.0
+    Z[jump] = -solve[:, :-1]
+    x0 = np.zeros(size)
+    x0[jump] = solve[:, -1]
+    cx0 = C @ x0
+    reduced = (np.ascontiguousarray(Z.T @ H @ Z), Z.T @ (H @ x0 + g), None, None,
+               np.ascontiguousarray(C @ Z), l - cx0, u - cx0)
+    return reduced, (Z, x0)
+
+
 class Variant:
-    def __init__(self, name, problems, backend=Q._PRIMAL_DUAL, trim_z=False):
-        self.name, self.problems, self.trim_z = name, problems, trim_z
-        n, n_eq, n_in = problems[0][0].shape[0], problems[0][2].shape[0], problems[0][4].shape[0]
+    def __init__(self, name, problems, backend=Q._PRIMAL_DUAL, trim_z=False, lift=None):
+        self.name, self.problems, self.trim_z, self.lift = name, problems, trim_z, lift
+        n, n_in = problems[0][0].shape[0], problems[0][4].shape[0]
+        n_eq = 0 if problems[0][2] is None else problems[0][2].shape[0]
         solver = Q.ProxQPSolver(n, n_eq, n_in)
         qp = solver._new_qp() if backend is Q._PRIMAL_DUAL else \
             DENSE.QP(n, n_eq, n_in, False, Q._DENSE_HESSIAN, backend)
@@ -97,7 +120,11 @@ class Variant:
             self.t_update.append(t1 - t0)
             self.t_solve.append(t2 - t1)
             self.iters.append(qp.results.info.iter)
-            self.xs.append(np.array(qp.results.x))
+            x = np.array(qp.results.x)
+            if self.lift is not None:          # back to the full x: Z x_r + x0
+                Z, x0 = self.lift[(self.k - 1) % len(problems)]
+                x = Z @ x + x0
+            self.xs.append(x)
 
 
 def main(argv=None) -> int:
@@ -114,12 +141,16 @@ def main(argv=None) -> int:
           f'{proxsuite.__version__}', flush=True)
     drop = free_rows(seq)
     dropped = [without_rows(p, drop) for p in seq]
+    n_joints = dims[1]                       # (22) as an equality: one row per joint
+    subs = [substituted(p, n_joints) for p in seq]
     variants = [Variant('as the controller sets it up', seq),
                 Variant('the same, again (noise check)', seq),
                 Variant('multipliers below 1e-30 zeroed before solve', seq, trim_z=True),
                 Variant(f'rows free on both sides dropped ({dropped[0][4].shape[0]} rows)',
                         dropped),
                 Variant('primal LDLT backend', seq, backend=DENSE.DenseBackend.PrimalLDLT),
+                Variant(f'(22) substituted ({subs[0][0][0].shape[0]} variables, no '
+                        'equalities)', [r for r, _ in subs], lift=[z for _, z in subs]),
                 Variant('same QP again (contact phase, 0 iterations)', [seq[-1]])]
     block = 50
     for _ in range(args.rounds):
@@ -130,7 +161,7 @@ def main(argv=None) -> int:
     print(f'{"":48s} {"update":>8s} {"solve":>8s} {"sum":>8s} {"iters":>6s} {"max|dx|":>9s}')
     for v in variants:
         tu, ts = 1e6 * np.array(v.t_update), 1e6 * np.array(v.t_solve)
-        if v.problems is seq or v.problems is dropped:
+        if v.problems is seq or v.problems is dropped or v.lift is not None:
             dx = max(float(np.max(np.abs(a - b))) for a, b in zip(v.xs, base.xs))
             dx_text = f'{dx:9.1e}'
         else:
