@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import random
 import signal
 import subprocess
 import sys
@@ -201,10 +200,11 @@ def bench_lockstep(control_rate_hz: float, sim_seconds: float, robot: str = 'ur5
                    interface: str = 'minimal') -> Optional[dict]:
     """Run bridge + trivial controller (+ recorder for ``node+bag``) for ``sim_seconds`` of sim
     time; return the bridge report."""
-    domain = random.randint(101, 200)
-    env = _env(domain)
+    from impact_qp.study.engine import ros_domain
     record = interface == 'node+bag'
-    with tempfile.TemporaryDirectory() as tmp:
+    # a domain no other run on this host holds (a random one can fall on a running one's)
+    with ros_domain() as domain, tempfile.TemporaryDirectory() as tmp:
+        env = _env(domain)
         report = Path(tmp) / 'report.json'
         procs = []
         bridge_args = []
