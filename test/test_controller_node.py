@@ -7,6 +7,7 @@ publishes no NaN, keeps the torque within the limits and counts the event in its
 
 import json
 import math
+import struct
 import time
 
 import numpy as np
@@ -209,6 +210,24 @@ def test_bad_joint_state_is_answered_safely_and_counted(controller, case):
     assert probe.status[-1]['status'].startswith('fallback')
     cmd = probe.send_state()                      # and it recovers on the next good state
     assert probe.status[-1]['status'] == 'ok' and finite_and_bounded(cmd)
+
+
+def test_unreadable_bytes_on_joint_states_are_counted_and_skipped(controller):
+    """Bytes that are no JointState (a foreign writer) reach the controller's serialized
+    reader: rejected and counted, never answered; the next good state is answered."""
+    probe, proc, log = controller
+    before = last_counters(probe)['bad_state']
+    # A readable header, newer than the good state that follows (so that it is the first one
+    # tried, alone or in one backlog with it), then a string length that cannot be.
+    stamp = probe.stamp + 5_000_001
+    garbage = b'\x00\x01\x00\x00' + struct.pack('<iI', *divmod(stamp, 1_000_000_000)) + \
+        b'\xf0\xff\xff\xff' + b'\x00' * 16
+    probe.state_pub.publish(garbage)
+    probe.spin_until(lambda: False, 0.2)
+    cmd = probe.send_state()
+    assert finite_and_bounded(cmd) and probe.status[-1]['status'] == 'ok'
+    assert last_counters(probe)['bad_state'] == before + 1, log.read_text()[-2000:]
+    assert stamp not in probe.answers and proc.poll() is None
 
 
 @pytest.mark.parametrize('force,frame', [((math.nan, 0, 0), 'world'),

@@ -97,3 +97,25 @@ def test_the_state_reader_counts_as_matched_from_its_first_writer_on():
 ])
 def test_the_last_answer_goes_again_only_while_no_state_follows(since, state_since, left, due):
     assert answer_resend_due(since, state_since, left) is due
+
+
+@pytest.mark.parametrize('sec, nanosec', [(0, 0), (12, 345_678_901), (-3, 999_999_999),
+                                          (2_000_000_000, 1)])
+def test_the_stamp_read_from_a_serialized_state_is_its_header_stamp(sec, nanosec):
+    """The controller orders a backlog by the stamps read from the bytes: each must be the
+    message's own, in either byte order; bytes that cannot hold a header give None."""
+    import struct
+
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import JointState
+
+    from impact_qp.nodes.controller import cdr_header_stamp_ns
+    msg = JointState(name=['a', 'b'], position=[1.0, 2.0])
+    msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nanosec
+    msg.header.frame_id = 'source'
+    data = serialize_message(msg)
+    assert cdr_header_stamp_ns(data) == sec * 1_000_000_000 + nanosec
+    big_endian = b'\x00\x00\x00\x00' + struct.pack('>iI', sec, nanosec) + data[12:]
+    assert cdr_header_stamp_ns(big_endian) == sec * 1_000_000_000 + nanosec
+    for bad in (data[:11], b'', b'\x01' + data[1:], b'\x00\x07' + data[2:]):
+        assert cdr_header_stamp_ns(bad) is None

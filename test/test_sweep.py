@@ -20,6 +20,10 @@ def _sweep(tmp_path, name, duration, capsys):
     run_sweep('feasibility', ['impact-aware'], 1, str(out), jobs=1, duration=duration)
     printed = capsys.readouterr().out
     rows = list(csv.DictReader(open(out / 'sweep.csv')))
+    log = out / 'impact-aware_seed0' / 'experiment.log'
+    # A run that did not end with an outcome shows why (its status and its log's end).
+    assert rows[0]['status'] == 'ok', (rows[0]['status'],
+                                       log.read_text()[-3000:] if log.is_file() else '')
     aggregate = json.loads((out / 'sweep.json').read_text())['aggregate']['impact-aware']
     return rows, aggregate, printed
 

@@ -23,6 +23,7 @@ import math
 import os
 import secrets
 import signal
+import struct
 import sys
 import time
 from typing import Dict, List, Optional
@@ -34,6 +35,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Empty, Float64MultiArray, MultiArrayDimension, String
@@ -151,6 +153,24 @@ def _stamp_ns(stamp) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
+def cdr_header_stamp_ns(data: bytes) -> Optional[int]:
+    """The ``header.stamp`` [ns] of a serialized message that starts with a std_msgs/Header
+    (XCDR1: a 4-byte encapsulation header, then int32 sec and uint32 nanosec in the byte
+    order its second byte names), or None if the bytes cannot hold one."""
+    if len(data) < 12 or data[0] != 0 or data[1] not in (0, 1):
+        return None
+    sec, nanosec = struct.unpack_from('<iI' if data[1] else '>iI', data, 4)
+    return sec * 1_000_000_000 + nanosec
+
+
+def _raw_stamp_key(msg) -> float:
+    """Sort key of a queued state, raw or deserialized: its stamp, -inf if unreadable."""
+    if isinstance(msg, (bytes, bytearray, memoryview)):
+        stamp = cdr_header_stamp_ns(bytes(msg[:12]))
+        return -math.inf if stamp is None else stamp
+    return _stamp_ns(msg.header.stamp)
+
+
 class ControllerNode(Node):
     """Thin ROS wrapper of the impact-aware controller."""
 
@@ -204,7 +224,7 @@ class ControllerNode(Node):
             self._matched_wall = None        # both readers matched a writer (the mark)
             self._reader_matched_wall = None  # the state reader has had a writer since
             self.state_sub = node.create_subscription(JointState, state_topic,
-                                                      self.on_joint_state, state_qos)
+                                                      self.on_joint_state, state_qos, raw=True)
             self.wrench_sub = node.create_subscription(WrenchStamped, wrench_topic,
                                                        self.on_wrench, wrench_qos)
             return [(self.state_sub, self.on_joint_state), (self.wrench_sub, self.on_wrench)]
@@ -402,19 +422,34 @@ class ControllerNode(Node):
             return None
         return effort if np.all(np.isfinite(effort)) else None
 
-    def on_joint_state(self, msg: JointState) -> None:
-        """Answer the newest queued state (a backlog after a stall or a flood is skipped)."""
+    def on_joint_state(self, msg) -> None:
+        """Answer the newest queued state (a backlog after a stall or a flood is skipped).
+
+        The state reader takes serialized messages: the copies a backlog or a flood skips are
+        judged by the stamp read from their bytes (:func:`cdr_header_stamp_ns`, about 5 us a
+        take against 35 us for a message) and only the answered one is deserialized."""
         self._t_callback = time.perf_counter()
         self._state_msg_wall = time.monotonic()
         backlog = take_all(self.state_sub, max_count=1_000_000, budget_s=STATE_DRAIN_BUDGET_S)
         self.counters['states'] += 1 + len(backlog)
-        if backlog:
-            candidates = [msg] + backlog
-            newest = max(range(len(candidates)),
-                         key=lambda i: (_stamp_ns(candidates[i].header.stamp), i))
-            self.counters['states_skipped'] += len(candidates) - 1
-            msg = candidates[newest]
-        self._answer_with_latest_wrench(msg)
+        candidates = [msg] + backlog
+        self.counters['states_skipped'] += len(candidates) - 1
+        # newest first (the later of equal stamps first); unreadable bytes last
+        order = sorted(range(len(candidates)), reverse=True,
+                       key=lambda i: (_raw_stamp_key(candidates[i]), i))
+        for i in order:
+            state = candidates[i]
+            if isinstance(state, (bytes, bytearray, memoryview)):
+                try:
+                    state = deserialize_message(bytes(state), JointState)
+                except Exception as exc:  # noqa: B902 - any failure of foreign bytes
+                    self.counters['bad_state'] += 1
+                    self.warn_limited('state', f'joint state rejected: not a readable '
+                                      f'sensor_msgs/JointState ({len(candidates[i])} bytes: '
+                                      f'{exc})')
+                    continue
+            self._answer_with_latest_wrench(state)
+            return
 
     def _answer_with_latest_wrench(self, msg: JointState) -> None:
         """Answer ``msg`` with the newest wrench taken first: the bridge publishes a step's
