@@ -794,7 +794,7 @@ class ControllerNode(Node):
 
     def flush(self, timeout_s: float = 1.0) -> bool:
         """Wait until every matched reliable reader has acknowledged the outputs, at most
-        ``timeout_s`` per topic: a recorder running behind gets the run's last commands."""
+        ``timeout_s`` in all: a recorder running behind gets the run's last commands."""
         return flush_publishers((self.joint_cmd_pub, self.effort_pub, self.accel_pub,
                                  self.status_pub, self.step_status_pub), timeout_s)
 

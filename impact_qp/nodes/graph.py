@@ -12,6 +12,7 @@ one is matched too (a reliable publisher then delivers everything it publishes f
 
 from __future__ import annotations
 
+import time
 from typing import Iterable, Set
 
 
@@ -56,19 +57,25 @@ def input_marks(node, node_name: str, node_namespace: str) -> Set[str]:
 
 def flush_publishers(publishers: Iterable, timeout_s: float = 1.0) -> bool:
     """Wait until every matched reliable reader has acknowledged what each publisher sent,
-    at most ``timeout_s`` per publisher (``None`` entries skipped); True if all did.
+    at most ``timeout_s`` for all of them together (``None`` entries skipped); True if all
+    did.
 
     The shutdown side of the handshake: a process that exits takes the samples its readers have
     not acknowledged with it, so a recorder running behind would lose the run's last messages
     (seen: the bag of a loaded 1 kHz run ended 85 commands short of the controller's count).
+    A reader whose process has just exited stays matched until its participant's lease ends
+    and never acknowledges: one bound for all publishers keeps such a stop at ``timeout_s``
+    rather than that per publisher (the experiment's 10 s grace before SIGKILL).
     """
     from rclpy.duration import Duration
     ok = True
+    deadline = time.monotonic() + timeout_s
     for pub in publishers:
         if pub is None:
             continue
+        left = max(0.0, deadline - time.monotonic())
         try:
-            ok = pub.wait_for_all_acked(Duration(seconds=timeout_s)) and ok
+            ok = pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))) and ok
         except Exception:   # noqa: B902 - context gone, publisher destroyed: nothing to wait on
             ok = False
     return ok
