@@ -407,14 +407,16 @@ def test_sigstop_controller_three_times_back_in_step(tmp_path):
 
 
 # The flood slows the bridge (it shares the 2 cores with the flood, the controller and the
-# watcher): 10 s of flood are 450-600 steps on a quiet machine and were 288 on a loaded fresh
-# CI machine. That is throughput, which a test must not hold; what it holds is that the loop
-# kept stepping: fewer than this would be about a third of the slowest rate measured.
+# watcher): 10 s of flood were 362-2059 steps in 20 runs beside fresh-clone CI runs (commit
+# 40f925d; 288-754 while the controller deserialized every copy). That is throughput, which a
+# test must not hold; what it holds is that the loop kept stepping.
 FLOOD_MIN_STEPS = 100
 # Steps of the flood not at lag 0 (a late answer: the bridge holds the arm) at most this
-# fraction: 5 of 321 and 101 of 754 in two runs with both cores loaded by other work (0 of 597
-# on a quiet machine), held at about twice the larger.
-FLOOD_LAG0_MISS_MAX = 0.3
+# fraction: 1-6 of 342-2057 judged steps in those 20 runs (at most 0.6 %; 0.654 of one
+# window at commit 5c4d1d0, before the controller took its states serialized, when the flood
+# starved it into the bridge's watchdog), held at about eight times the worst. The bridge's own
+# count of held steps in the window is below its whole-test count, at most 22.
+FLOOD_LAG0_MISS_MAX = 0.05
 # Rogue stamped commands the bridge counted as ignored, at least this many: the path was
 # exercised. What share of those sent reaches the bridge is the host's (878 of 1000 and 976
 # of 990 with other work on both cores, 506 of 726 beside a fresh-clone CI run at a load of
