@@ -322,3 +322,18 @@ def test_a_light_arm_whose_impulse_task_cannot_start_gets_the_weight_that_does()
     again = check_robot(dict(ctl, w_impulse=suggested), brg)
     assert again.exit_code == 0, again.lines()
     assert _finding(again, 'impulse_start').status == 'ok'
+
+
+def test_a_contact_point_behind_the_whole_tip_link_is_a_finding_not_a_crash():
+    # 3 cm behind tool0: every collision point of wrist 3 lies ahead of the contact point, so
+    # the link geometry keeps no point of it (it raised ValueError building that empty body).
+    result = _run('ur5', contact_offset=[0.0, 0.0, -0.03])
+    assert [f.check for f in result.failures] == ['contact_offset', 'leading_links'], \
+        result.lines()
+    assert result.exit_code == CHECK_EXIT_CODES['contact_offset']
+    finding = _finding(result, 'leading_links')
+    assert 'the simulator: wrist_3_link, ee_link cross the wall at the contact point' in \
+        finding.text
+    # the controller's model has no wrist 3 body left; wrist 2 is the closest, 4.8 mm behind
+    assert 'wrist_3_link' not in result.data['link_margins']
+    assert result.data['link_margins']['wrist_2_link'] == pytest.approx(0.0048, abs=2e-4)

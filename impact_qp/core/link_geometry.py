@@ -161,9 +161,11 @@ class LinkGeometry:
                 entry[1].append(np.full(int(keep.sum()), radius))
                 if link not in entry[2]:
                     entry[2].append(link)
+        # A joint whose every point was left out (all of it ahead of the contact point: the
+        # tool) has no body.
         self.bodies: List[Body] = [
             Body(joint=j, name='+'.join(v[2]), points=np.concatenate(v[0]),
-                 radius=np.concatenate(v[1])) for j, v in sorted(by_joint.items())]
+                 radius=np.concatenate(v[1])) for j, v in sorted(by_joint.items()) if v[0]]
         self._masks: Optional[np.ndarray] = None    # per body: the joints that move it
 
     @property
