@@ -127,6 +127,7 @@ def stops(module: str, count: int, report: str, args) -> int:
     """Fork ``count`` children running the node; stop each with a signal (see docstring)."""
     import importlib
     import os
+    import select
     import signal
     import tempfile
     main = importlib.import_module(module).main
@@ -135,8 +136,10 @@ def stops(module: str, count: int, report: str, args) -> int:
     for i in range(count):
         sig = signal.SIGINT if i % 2 == 0 else signal.SIGTERM
         log = tempfile.TemporaryFile()
+        started_r, started_w = os.pipe()
         pid = os.fork()
         if pid == 0:   # the child: the node, its output into the log
+            os.close(started_r)
             os.setpgrp()
             os.dup2(log.fileno(), 1)
             os.dup2(log.fileno(), 2)
@@ -144,6 +147,12 @@ def stops(module: str, count: int, report: str, args) -> int:
             faulthandler.register(signal.SIGUSR1, all_threads=True)
             code = 1
             try:
+                # The delay counts from here, the node's main: a signal the parent sent while
+                # a loaded host had not run the child that far came before any handler of the
+                # node, and a SIGINT that a shell's background job inherits as ignored was
+                # lost (the node then ran on: 1 of 100 stops killed after 20 s).
+                os.write(started_w, b'1')
+                os.close(started_w)
                 code = main(['node'] + [a.replace('{i}', str(i)) for a in args])
             except BaseException:
                 import traceback
@@ -152,6 +161,9 @@ def stops(module: str, count: int, report: str, args) -> int:
                 sys.stdout.flush()
                 sys.stderr.flush()
                 os._exit(code if isinstance(code, int) else 1)
+        os.close(started_w)
+        select.select([started_r], [], [], 20.0)
+        os.close(started_r)
         time.sleep(rng.uniform(0.05, 0.6))
         os.kill(pid, sig)
         deadline = time.monotonic() + 20.0

@@ -3,7 +3,8 @@
 
 Each node is started (forked from a process that imported it once, to keep 100 starts within
 a few minutes) and stopped 100 times, alternately with SIGINT and SIGTERM, at a random moment
-0.05-0.6 s after the start: during construction, discovery or the running loop.
+0.05-0.6 s after its main started (the child says so on a pipe): during construction,
+discovery or the running loop.
 """
 
 import collections
