@@ -163,14 +163,6 @@ def cdr_header_stamp_ns(data: bytes) -> Optional[int]:
     return sec * 1_000_000_000 + nanosec
 
 
-def _raw_stamp_key(msg) -> float:
-    """Sort key of a queued state, raw or deserialized: its stamp, -inf if unreadable."""
-    if isinstance(msg, (bytes, bytearray, memoryview)):
-        stamp = cdr_header_stamp_ns(bytes(msg[:12]))
-        return -math.inf if stamp is None else stamp
-    return _stamp_ns(msg.header.stamp)
-
-
 class ControllerNode(Node):
     """Thin ROS wrapper of the impact-aware controller."""
 
@@ -422,32 +414,33 @@ class ControllerNode(Node):
             return None
         return effort if np.all(np.isfinite(effort)) else None
 
-    def on_joint_state(self, msg) -> None:
+    def on_joint_state(self, msg: bytes) -> None:
         """Answer the newest queued state (a backlog after a stall or a flood is skipped).
 
         The state reader takes serialized messages: the copies a backlog or a flood skips are
-        judged by the stamp read from their bytes (:func:`cdr_header_stamp_ns`, about 5 us a
-        take against 35 us for a message) and only the answered one is deserialized."""
+        judged by the stamp read from their bytes (:func:`cdr_header_stamp_ns`; the take's cost
+        against a deserialized one: bench/bench_state_take.py) and only the answered one is
+        deserialized. Bytes that are no JointState are counted and the next newest is tried."""
         self._t_callback = time.perf_counter()
         self._state_msg_wall = time.monotonic()
         backlog = take_all(self.state_sub, max_count=1_000_000, budget_s=STATE_DRAIN_BUDGET_S)
         self.counters['states'] += 1 + len(backlog)
         candidates = [msg] + backlog
         self.counters['states_skipped'] += len(candidates) - 1
-        # newest first (the later of equal stamps first); unreadable bytes last
-        order = sorted(range(len(candidates)), reverse=True,
-                       key=lambda i: (_raw_stamp_key(candidates[i]), i))
-        for i in order:
-            state = candidates[i]
-            if isinstance(state, (bytes, bytearray, memoryview)):
-                try:
-                    state = deserialize_message(bytes(state), JointState)
-                except Exception as exc:  # noqa: B902 - any failure of foreign bytes
-                    self.counters['bad_state'] += 1
-                    self.warn_limited('state', f'joint state rejected: not a readable '
-                                      f'sensor_msgs/JointState ({len(candidates[i])} bytes: '
-                                      f'{exc})')
-                    continue
+        # (stamp, arrival): the newest, the later of equal stamps; unreadable headers last
+        keyed = [(-math.inf if stamp is None else stamp, i)
+                 for i, stamp in enumerate(map(cdr_header_stamp_ns, candidates))]
+        while keyed:
+            best = max(keyed)
+            data = candidates[best[1]]
+            try:
+                state = deserialize_message(bytes(data), JointState)
+            except Exception as exc:  # noqa: B902 - any failure of foreign bytes
+                self.counters['bad_state'] += 1
+                self.warn_limited('state', f'joint state rejected: not a readable '
+                                  f'sensor_msgs/JointState ({len(data)} bytes: {exc})')
+                keyed.remove(best)
+                continue
             self._answer_with_latest_wrench(state)
             return
 
