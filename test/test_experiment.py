@@ -222,9 +222,11 @@ def test_stabilization_regulates_the_contact_force(stabilization):
 
 def test_one_state_per_sim_time_and_no_fallback_at_the_normal_end(stabilization):
     """The bag holds /joint_states once per stamp, the start state included (the bridge sends
-    it once the controller has marked its inputs matched: without the mark it was lost and
-    sent again a second later in 5 of 14 loaded runs), and the controller is stopped when
-    the bridge ends, before its stale-state watchdog commands a fallback."""
+    it once the controller has marked its inputs matched and its outputs' handshake done:
+    without the mark it was lost and sent again a second later in 5 of 14 loaded runs; with a
+    mark on the readers alone, it waited once for the recorder past that second), and the
+    controller is stopped when the bridge ends, before its stale-state watchdog commands a
+    fallback."""
     import collections
     out, s = stabilization
     states = read_bag_topics(out / 'bag', ['/joint_states'])['/joint_states']
@@ -233,7 +235,13 @@ def test_one_state_per_sim_time_and_no_fallback_at_the_normal_end(stabilization)
     print(f'/joint_states: {len(states)} messages, {copies[first]} at t = 0')
     report = json.loads((out / 'bridge_report.json').read_text())
     assert 'marked its inputs matched' in report['start_state_for'], report['start_state_for']
-    assert max(copies.values()) == 1
+    # What a second copy came from: the net's timeout (a lost or unanswered state) or a reader
+    # matched after the first; the controller's counters say whether it waited.
+    counters = json.loads((out / 'controller_report.json').read_text())['counters']
+    why = {'republished': report['republished'], **{k: counters[k] for k in (
+        'waiting_for_subscribers', 'waiting_for_wrench', 'duplicate_states', 'reanswered',
+        'intake_rebuilds', 'stalls')}}
+    assert max(copies.values()) == 1, why
     log = (out / 'logs' / 'controller.log').read_text()
     assert 'no joint state' not in log and 'fallback' not in log
     assert s['fallback_steps'] == 0

@@ -94,6 +94,36 @@ def test_controller_marks_its_inputs_matched_once_both_readers_have_a_writer(gra
         assert '/' + INTAKE + INPUTS_PENDING_TOPIC[1:] not in names
 
 
+def test_controller_marks_matched_only_once_its_outputs_handshake_is_done(graph, tmp_path):
+    """With wait_for_subscriber, the mark waits for that node on every output too: a state
+    sent on the readers' mark alone waited for the recorder, and after a second the simulator
+    sent its start state again (two copies at t = 0 in a fresh-clone CI run's bag)."""
+    late = 'late_recorder'
+    args = ['--ros-args', '-p', 'min_subscribers:=1', '-p', f'wait_for_subscriber:={late}']
+    with node_process('impact_qp.nodes.controller', args, tmp_path / 'controller.log') as proc:
+        def marks():
+            return input_marks(graph.node, INTAKE, '/')
+        log = tmp_path / 'controller.log'
+        assert graph.spin(60, lambda: bool(marks()), proc), log.read_text()
+        state_pub = graph.node.create_publisher(JointState, '/joint_states', 10)
+        wrench_pub = graph.node.create_publisher(WrenchStamped, WRENCH_TOPIC, 10)
+        assert graph.spin(30, lambda: state_pub.get_subscription_count() >= 1 and
+                          wrench_pub.get_subscription_count() >= 1, proc)
+        # Both readers matched, no recorder on the outputs: pending for as long as that lasts.
+        assert not graph.spin(2.0, lambda: marks() != {'pending'}, proc), marks()
+        recorder = Graph(late)
+        try:
+            for msg_type, topic in ((JointState, '/effort_controller/joint_commands'),
+                                    (Float64MultiArray, EFFORT_TOPIC),
+                                    (Float64MultiArray, '/acceleration_controller/commands'),
+                                    (String, '/impact_qp_controller/status'),
+                                    (Float64MultiArray, '/impact_qp_controller/step_status')):
+                recorder.node.create_subscription(msg_type, topic, lambda m: None, 10)
+            assert graph.spin(30, lambda: marks() == {'matched'}, proc), marks()
+        finally:
+            recorder.close()
+
+
 @contextlib.contextmanager
 def bridge_and_controller(tmp_path, controller_name, commands=True):
     """A bridge with a handshake, the node it waits for (collecting /joint_states) and a

@@ -551,19 +551,17 @@ class ControllerNode(Node):
             self.publish_fallback('bad_state', msg.header.stamp, self._effort_of(msg))
             return
         t = t_ns * 1e-9
-        need, wait_for = self.core.config.min_subscribers, self.core.config.wait_for_subscriber
-        if not self._outputs_ready and (need or wait_for) and not outputs_ready(
-                self, (self.joint_cmd_pub, self.effort_pub, self.accel_pub, self.status_pub,
-                       self.step_status_pub), need, wait_for):
+        if not self._outputs_matched():
+            cfg = self.core.config
             self.counters['waiting_for_subscribers'] += 1
             self.last_state_wall = now   # states arrive: not stale, just waiting
-            self.warn_limited('subs', f'waiting for {need} subscriber(s)' +
-                              (f' including {wait_for}' if wait_for else '') +
+            self.warn_limited('subs', f'waiting for {cfg.min_subscribers} subscriber(s)' +
+                              (f' including {cfg.wait_for_subscriber}'
+                               if cfg.wait_for_subscriber else '') +
                               ' on every output topic before answering (min_subscribers, '
                               'wait_for_subscriber)')
             self._held_state = msg    # answered once they are (the simulator sends it once)
             return
-        self._outputs_ready = True           # matched once: never waits again
         if not self._wrench_seen:
             # The phase (approach or contact) depends on the force: never start without it.
             self.counters['waiting_for_wrench'] += 1
@@ -696,14 +694,30 @@ class ControllerNode(Node):
         response.message = 'controller reset: approach phase, references from the next state'
         return response
 
+    def _outputs_matched(self) -> bool:
+        """The outputs' handshake (min_subscribers, wait_for_subscriber) is done: every output
+        publisher has matched its subscribers. Checked until it holds once, then never again
+        (a recorder that leaves later does not stop the loop)."""
+        need, wait_for = self.core.config.min_subscribers, self.core.config.wait_for_subscriber
+        if not self._outputs_ready and (not (need or wait_for) or outputs_ready(
+                self, (self.joint_cmd_pub, self.effort_pub, self.accel_pub, self.status_pub,
+                       self.step_status_pub), need, wait_for)):
+            self._outputs_ready = True
+        return self._outputs_ready
+
     def _mark_inputs_matched(self) -> None:
-        """Once the state and wrench readers have each matched a writer, replace the input
-        node's pending mark by the matched one (impact_qp.nodes.graph): the simulator sends
-        its start state once it sees it, and a best-effort reader that has matched its writer
-        receives it. A rebuilt input node starts pending again."""
+        """Once the state and wrench readers have each matched a writer and the outputs'
+        handshake is done, replace the input node's pending mark by the matched one
+        (impact_qp.nodes.graph): the simulator sends its start state once it sees it, a
+        best-effort reader that has matched its writer receives it, and the controller answers
+        it at once. Marked on the readers alone, a state that came before the recorder had
+        matched the outputs waited for it, and past a second the simulator sent its start
+        state again (a bag with two copies at t = 0 in a fresh-clone CI run). A rebuilt input
+        node starts pending again."""
         if self._inputs_matched:
             return
-        if self.state_sub.get_publisher_count() and self.wrench_sub.get_publisher_count():
+        if self.state_sub.get_publisher_count() and self.wrench_sub.get_publisher_count() \
+                and self._outputs_matched():
             node, pending = self._inputs_mark
             self._inputs_mark = (node, node.create_publisher(Empty, INPUTS_MATCHED_TOPIC, 1))
             self._inputs_matched = True
