@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import math
 import os
-import signal
 import sys
 import time
 from typing import List, Optional, Sequence
@@ -28,14 +27,13 @@ from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
 from impact_qp.core.errors import ConfigurationError, ImpactQPError
 from impact_qp.nodes.fastwait import SubscriptionWaiter
-from impact_qp.nodes.params import NodeParameters, init_rclpy
+from impact_qp.nodes.params import NodeParameters, node_main
 from sim_bridge.drive import Drive
 from sim_bridge.lockstep import (AnswerMatcher, CommandIntake, CommandLedger, LockstepLoop,
                                  StopRequested)
@@ -323,36 +321,27 @@ class SimBridgeNode(Node):
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Entry point: ``python -m sim_bridge.node --ros-args -p name:=value ...``."""
     args = list(sys.argv if argv is None else argv)
-    # SIGINT/SIGTERM only set a flag the loops check: rclpy's own handler shuts the context
-    # down under a running call (an RCLError traceback instead of a clean exit). Set before
-    # rclpy.init, which takes tens of milliseconds: a SIGTERM during it killed the process
-    # (exit -15, 1 of 100 stops in a loaded CI run).
+    # SIGINT/SIGTERM only set a flag the loops check (node_main).
     _STOP['requested'] = False
-    previous = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    if not init_rclpy(args, NODE_NAME, signal_handler_options=SignalHandlerOptions.NO):
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-        return 2
-    node = None
-    code = 0
-    try:
-        try:
-            node = SimBridgeNode()
-        except (ConfigurationError, ImpactQPError) as exc:
-            get_logger(NODE_NAME).fatal(f'invalid configuration: {exc}')
+    with node_main(args, NODE_NAME, _on_signal) as started:
+        if not started:
             return 2
-        code = node.run()
-    except (KeyboardInterrupt, ExternalShutdownException, StopRequested):
+        node = None
         code = 0
-    finally:
-        if node is not None:
-            node.world.close()
-            node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    return code
+        try:
+            try:
+                node = SimBridgeNode()
+            except (ConfigurationError, ImpactQPError) as exc:
+                get_logger(NODE_NAME).fatal(f'invalid configuration: {exc}')
+                return 2
+            code = node.run()
+        except (KeyboardInterrupt, ExternalShutdownException, StopRequested):
+            code = 0
+        finally:
+            if node is not None:
+                node.world.close()
+                node.destroy_node()
+        return code
 
 
 if __name__ == '__main__':

@@ -15,6 +15,8 @@ The nodes run in this process (real rclpy nodes, real parameter services over DD
 core behind the parameters can be inspected directly.
 """
 
+import os
+import signal
 import subprocess
 import sys
 import time
@@ -39,7 +41,7 @@ from impact_qp.core.controller import ImpactController  # noqa: E402
 from impact_qp.core.errors import ConfigurationError  # noqa: E402
 from impact_qp.experiment import build_parameters  # noqa: E402
 from impact_qp.nodes.controller import ControllerNode  # noqa: E402
-from impact_qp.nodes.params import init_rclpy  # noqa: E402
+from impact_qp.nodes.params import init_rclpy, node_main  # noqa: E402
 from sim_bridge.node import SimBridgeNode  # noqa: E402
 
 URDF_TAU = [150.0, 150.0, 150.0, 28.0, 28.0, 28.0]          # UR5 effort limits [Nm]
@@ -434,3 +436,30 @@ def test_allow_unknown_passes_the_names_on(tmp_path):
     # Every name the scenario files and the runner itself set is known.
     for scenario in ('feasibility', 'stabilization', 'max-impulse'):
         build_parameters(scenario, 'generic')
+
+
+def test_node_main_routes_stops_to_the_node_and_restores_the_handlers_whatever_ends_it():
+    """The three nodes' mains share node_main: SIGINT/SIGTERM call the node's handler from
+    before rclpy.init to the end of the block; then rclpy is down and the handlers are back,
+    after bad arguments (nothing started) and after an exception alike."""
+    stops = []
+
+    def on_signal(signum, frame):
+        stops.append(signum)
+
+    before = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    with node_main(['test', '--ros-args', '-p'], 'test', on_signal) as started:
+        assert not started
+        assert signal.getsignal(signal.SIGTERM) is on_signal
+    assert {sig: signal.getsignal(sig) for sig in before} == before
+    with pytest.raises(RuntimeError, match='the node failed'):
+        with node_main(['test'], 'test', on_signal) as started:
+            assert started and rclpy.ok()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                os.kill(os.getpid(), sig)
+            time.sleep(0.05)
+            assert stops == [signal.SIGINT, signal.SIGTERM]
+            assert rclpy.ok()       # a stop is the node's to act on, not rclpy's
+            raise RuntimeError('the node failed')
+    assert not rclpy.ok()
+    assert {sig: signal.getsignal(sig) for sig in before} == before

@@ -22,7 +22,6 @@ import json
 import math
 import os
 import secrets
-import signal
 import struct
 import sys
 import time
@@ -36,7 +35,6 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
-from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Empty, Float64MultiArray, MultiArrayDimension, String
 from std_srvs.srv import Trigger
@@ -47,7 +45,7 @@ from impact_qp.core.errors import ConfigurationError, ImpactQPError
 from impact_qp.nodes.fastwait import Intake, take_all, take_latest
 from impact_qp.nodes.graph import (INPUTS_MATCHED_TOPIC, INPUTS_PENDING_TOPIC, flush_publishers,
                                    outputs_ready)
-from impact_qp.nodes.params import declare_all, init_rclpy, install_callbacks, warn_unknown
+from impact_qp.nodes.params import declare_all, install_callbacks, node_main, warn_unknown
 from impact_qp.stats import DurationHistogram
 from impact_qp.status import STEP_STATUS_TOPIC_NAME, step_fields, step_label
 
@@ -814,48 +812,39 @@ class ControllerNode(Node):
 
 def main(argv=None) -> int:
     """Entry point of ``ros2 run impact_qp controller`` and ``impact_qp controller``."""
-    # SIGINT/SIGTERM only set a flag the loop checks: rclpy's own handler shuts the context
-    # down under a running spin_once (RCLError 'the given context is not valid', exit 1).
-    # Set before rclpy.init, which takes tens of milliseconds (a SIGTERM during it killed the
-    # bridge: exit -15, 1 of 100 stops in a loaded CI run).
+    # SIGINT/SIGTERM only set a flag the loop checks (node_main).
     _STOP['requested'] = False
-    previous = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    if not init_rclpy(argv, NODE_NAME, signal_handler_options=SignalHandlerOptions.NO):
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-        return 2
-    node = None
-    code = 0
-    try:
-        node = ControllerNode()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        context = node.context
-        node.spin(executor, lambda: not _STOP['requested'] and rclpy.ok(context=context))
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except ImpactQPError as exc:
-        print(f'{NODE_NAME}: configuration error: {exc}', file=sys.stderr)
-        code = 2
-    except Exception:
-        if not _STOP['requested'] and rclpy.ok():
-            raise
-        # the context went away under a call while stopping: a stop, not a crash
-    finally:
-        if node is not None:
-            if rclpy.ok(context=node.context):
-                node.flush()
-            try:
-                node.write_report()
-            except OSError as exc:
-                print(f'{NODE_NAME}: cannot write report: {exc}', file=sys.stderr)
-            node.intake.close()
-            node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    return code
+    with node_main(argv, NODE_NAME, _on_signal) as started:
+        if not started:
+            return 2
+        node = None
+        code = 0
+        try:
+            node = ControllerNode()
+            executor = SingleThreadedExecutor()
+            executor.add_node(node)
+            context = node.context
+            node.spin(executor, lambda: not _STOP['requested'] and rclpy.ok(context=context))
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        except ImpactQPError as exc:
+            print(f'{NODE_NAME}: configuration error: {exc}', file=sys.stderr)
+            code = 2
+        except Exception:
+            if not _STOP['requested'] and rclpy.ok():
+                raise
+            # the context went away under a call while stopping: a stop, not a crash
+        finally:
+            if node is not None:
+                if rclpy.ok(context=node.context):
+                    node.flush()
+                try:
+                    node.write_report()
+                except OSError as exc:
+                    print(f'{NODE_NAME}: cannot write report: {exc}', file=sys.stderr)
+                node.intake.close()
+                node.destroy_node()
+        return code
 
 
 if __name__ == '__main__':

@@ -12,8 +12,10 @@ other type mismatch is rejected with a message naming the parameter and the expe
 from __future__ import annotations
 
 import array
+import contextlib
 import copy
 import difflib
+import signal
 import sys
 from pathlib import Path
 from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Sequence
@@ -24,6 +26,7 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
                                 ParameterType, SetParametersResult)
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.signals import SignalHandlerOptions
 
 from impact_qp.core.errors import ConfigurationError
 from impact_qp.core.params import ParamSpec, by_name, validate_all
@@ -318,6 +321,31 @@ def warn_unknown(node: Node, args: Optional[Sequence[str]] = None) -> List[str]:
     for message in messages:
         node.get_logger().warning(message)
     return messages
+
+
+@contextlib.contextmanager
+def node_main(argv, node_name: str, on_signal: Callable[[int, Any], None]):
+    """The set-up and tear-down a node's ``main`` shares: SIGINT and SIGTERM call
+    ``on_signal``, then rclpy is initialised without its own handlers (init_rclpy); yields
+    whether it was. When the block ends, whatever ends it, rclpy is shut down if still up and
+    the previous handlers are back.
+
+    ``on_signal`` should only set a flag the node's loop checks: rclpy's handler shuts the
+    context down under a running call (an RCLError traceback instead of a clean exit). It is
+    set before rclpy.init, which takes tens of milliseconds: a SIGTERM during it killed the
+    bridge (exit -15, 1 of 100 stops in a loaded CI run).
+    """
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        started = init_rclpy(argv, node_name, signal_handler_options=SignalHandlerOptions.NO)
+        try:
+            yield started
+        finally:
+            if started and rclpy.ok():
+                rclpy.shutdown()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def init_rclpy(argv, node_name: str, **kwargs) -> bool:

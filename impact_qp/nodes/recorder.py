@@ -15,7 +15,6 @@ SIGKILL, ``impact_qp bag-recover my_bag`` repairs it.
 """
 
 import importlib
-import signal
 import sys
 import time
 from typing import Any, Callable, Dict, List, Optional, Sequence, Set, Tuple
@@ -26,11 +25,10 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import (
     DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
-from rclpy.signals import SignalHandlerOptions
 
 from impact_qp.bag import BagError, BagWriter, format_qos_profiles
 from impact_qp.core.params import ParamSpec, _p
-from impact_qp.nodes.params import NodeParameters, init_rclpy
+from impact_qp.nodes.params import NodeParameters, node_main
 
 NODE_NAME = 'impact_qp_recorder'
 DEFAULT_EXCLUDE = ['/rosout', '/parameter_events']
@@ -259,52 +257,44 @@ def main(argv: Optional[List[str]] = None) -> int:
         stop['requested'] = True
         stop['signals'] += 1
 
-    # Set before rclpy.init, which takes tens of milliseconds (a SIGTERM during it killed the
-    # bridge that way: exit -15, 1 of 100 stops in a loaded CI run).
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    if not init_rclpy(argv, NODE_NAME, signal_handler_options=SignalHandlerOptions.NO):
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-        return 2
-    node = None
-    code = 0
-    try:
-        node = RecorderNode()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        last = node.received
-        while rclpy.ok() and not stop['requested']:
-            executor.spin_once(timeout_sec=0.1)
-            if node.received != last:
-                # Messages are flowing: let a few queue up, the callbacks take them in one go.
-                # This divides the executor's per-wake-up cost (~0.25 ms) among them.
-                last = node.received
-                time.sleep(BATCH_SLEEP)
-        # Drain what is already queued, until the subscriptions are quiet for 0.25 s.
-        deadline = time.monotonic() + DRAIN_TIMEOUT
-        quiet_since = time.monotonic()
-        last = node.received
-        while rclpy.ok() and stop['signals'] < 2 and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.02)
-            if node.received != last:
-                last = node.received
-                quiet_since = time.monotonic()
-            elif time.monotonic() - quiet_since > 0.25:
-                break
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (BagError, ValueError) as err:
-        print(f'{NODE_NAME}: error: {err}', file=sys.stderr)
-        code = 1
-    finally:
-        if node is not None:
-            node.close()
-            node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    return code
+    with node_main(argv, NODE_NAME, on_signal) as started:
+        if not started:
+            return 2
+        node = None
+        code = 0
+        try:
+            node = RecorderNode()
+            executor = SingleThreadedExecutor()
+            executor.add_node(node)
+            last = node.received
+            while rclpy.ok() and not stop['requested']:
+                executor.spin_once(timeout_sec=0.1)
+                if node.received != last:
+                    # Messages are flowing: let a few queue up, the callbacks take them in one
+                    # go. This divides the executor's per-wake-up cost (~0.25 ms) among them.
+                    last = node.received
+                    time.sleep(BATCH_SLEEP)
+            # Drain what is already queued, until the subscriptions are quiet for 0.25 s.
+            deadline = time.monotonic() + DRAIN_TIMEOUT
+            quiet_since = time.monotonic()
+            last = node.received
+            while rclpy.ok() and stop['signals'] < 2 and time.monotonic() < deadline:
+                executor.spin_once(timeout_sec=0.02)
+                if node.received != last:
+                    last = node.received
+                    quiet_since = time.monotonic()
+                elif time.monotonic() - quiet_since > 0.25:
+                    break
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        except (BagError, ValueError) as err:
+            print(f'{NODE_NAME}: error: {err}', file=sys.stderr)
+            code = 1
+        finally:
+            if node is not None:
+                node.close()
+                node.destroy_node()
+        return code
 
 
 if __name__ == '__main__':
