@@ -33,7 +33,7 @@ from std_srvs.srv import SetBool, Trigger
 
 from impact_qp.core.errors import ConfigurationError, ImpactQPError
 from impact_qp.nodes.fastwait import SubscriptionWaiter
-from impact_qp.nodes.params import NodeParameters, node_main
+from impact_qp.nodes.params import NodeParameters, node_entry
 from sim_bridge.drive import Drive
 from sim_bridge.lockstep import (AnswerMatcher, CommandIntake, CommandLedger, LockstepLoop,
                                  StopRequested)
@@ -54,11 +54,7 @@ JOINT_COMMAND_TOPIC = '/effort_controller/joint_commands'
 ACCELERATION_TOPIC = '/acceleration_controller/commands'
 MAX_REPORTED_IMPACTS = 10000   # impacts kept for the exit report (all are published)
 
-_STOP = {'requested': False}
-
-
-def _on_signal(signum, frame) -> None:
-    _STOP['requested'] = True
+_STOP = {'requested': False, 'signals': 0}
 
 
 class SimBridgeNode(Node):
@@ -318,30 +314,26 @@ class SimBridgeNode(Node):
             print(f'[{level.upper()}] [{NODE_NAME}]: {message}', file=sys.stderr)
 
 
+@node_entry(NODE_NAME, _STOP)
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    """Entry point: ``python -m sim_bridge.node --ros-args -p name:=value ...``."""
-    args = list(sys.argv if argv is None else argv)
-    # SIGINT/SIGTERM only set a flag the loops check (node_main).
-    _STOP['requested'] = False
-    with node_main(args, NODE_NAME, _on_signal) as started:
-        if not started:
-            return 2
-        node = None
-        code = 0
+    """Entry point: ``python -m sim_bridge.node --ros-args -p name:=value ...``
+    (SIGINT/SIGTERM set _STOP, which the loops check: node_entry)."""
+    node = None
+    code = 0
+    try:
         try:
-            try:
-                node = SimBridgeNode()
-            except (ConfigurationError, ImpactQPError) as exc:
-                get_logger(NODE_NAME).fatal(f'invalid configuration: {exc}')
-                return 2
-            code = node.run()
-        except (KeyboardInterrupt, ExternalShutdownException, StopRequested):
-            code = 0
-        finally:
-            if node is not None:
-                node.world.close()
-                node.destroy_node()
-        return code
+            node = SimBridgeNode()
+        except (ConfigurationError, ImpactQPError) as exc:
+            get_logger(NODE_NAME).fatal(f'invalid configuration: {exc}')
+            return 2
+        code = node.run()
+    except (KeyboardInterrupt, ExternalShutdownException, StopRequested):
+        code = 0
+    finally:
+        if node is not None:
+            node.world.close()
+            node.destroy_node()
+    return code
 
 
 if __name__ == '__main__':

@@ -41,7 +41,7 @@ from impact_qp.core.controller import ImpactController  # noqa: E402
 from impact_qp.core.errors import ConfigurationError  # noqa: E402
 from impact_qp.experiment import build_parameters  # noqa: E402
 from impact_qp.nodes.controller import ControllerNode  # noqa: E402
-from impact_qp.nodes.params import init_rclpy, node_main  # noqa: E402
+from impact_qp.nodes.params import init_rclpy, node_entry  # noqa: E402
 from sim_bridge.node import SimBridgeNode  # noqa: E402
 
 URDF_TAU = [150.0, 150.0, 150.0, 28.0, 28.0, 28.0]          # UR5 effort limits [Nm]
@@ -438,28 +438,28 @@ def test_allow_unknown_passes_the_names_on(tmp_path):
         build_parameters(scenario, 'generic')
 
 
-def test_node_main_routes_stops_to_the_node_and_restores_the_handlers_whatever_ends_it():
-    """The three nodes' mains share node_main: SIGINT/SIGTERM call the node's handler from
-    before rclpy.init to the end of the block; then rclpy is down and the handlers are back,
-    after bad arguments (nothing started) and after an exception alike."""
-    stops = []
+def test_node_entry_routes_stops_to_the_node_and_restores_the_handlers_whatever_ends_it():
+    """The three nodes' mains share node_entry: SIGINT/SIGTERM set the node's stop flag and
+    count from before rclpy.init to the end of main; then rclpy is down and the handlers are
+    back, after bad arguments (exit 2, nothing run) and after an exception alike."""
+    stop = {'requested': True, 'signals': 5}      # a previous run's: reset at the call
+    seen = []
 
-    def on_signal(signum, frame):
-        stops.append(signum)
+    @node_entry('test', stop)
+    def main(argv=None):
+        seen.append((dict(stop), rclpy.ok()))
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            os.kill(os.getpid(), sig)
+        time.sleep(0.05)
+        seen.append((dict(stop), rclpy.ok()))   # a stop is the node's to act on, not rclpy's
+        raise RuntimeError('the node failed')
 
     before = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
-    with node_main(['test', '--ros-args', '-p'], 'test', on_signal) as started:
-        assert not started
-        assert signal.getsignal(signal.SIGTERM) is on_signal
+    assert main(['test', '--ros-args', '-p']) == 2 and seen == []
     assert {sig: signal.getsignal(sig) for sig in before} == before
     with pytest.raises(RuntimeError, match='the node failed'):
-        with node_main(['test'], 'test', on_signal) as started:
-            assert started and rclpy.ok()
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                os.kill(os.getpid(), sig)
-            time.sleep(0.05)
-            assert stops == [signal.SIGINT, signal.SIGTERM]
-            assert rclpy.ok()       # a stop is the node's to act on, not rclpy's
-            raise RuntimeError('the node failed')
+        main(['test'])
+    assert seen == [({'requested': False, 'signals': 0}, True),
+                    ({'requested': True, 'signals': 2}, True)]
     assert not rclpy.ok()
     assert {sig: signal.getsignal(sig) for sig in before} == before

@@ -45,7 +45,7 @@ from impact_qp.core.errors import ConfigurationError, ImpactQPError
 from impact_qp.nodes.fastwait import Intake, take_all, take_latest
 from impact_qp.nodes.graph import (INPUTS_MATCHED_TOPIC, INPUTS_PENDING_TOPIC, flush_publishers,
                                    outputs_ready)
-from impact_qp.nodes.params import declare_all, install_callbacks, node_main, warn_unknown
+from impact_qp.nodes.params import declare_all, install_callbacks, node_entry, warn_unknown
 from impact_qp.stats import DurationHistogram
 from impact_qp.status import STEP_STATUS_TOPIC_NAME, step_fields, step_label
 
@@ -103,7 +103,7 @@ INTAKE_DISCOVERY_GRACE_S = 6.0
 # Before the first state: the readers matched this long ago and nothing came (see on_watchdog).
 FIRST_STATE_GRACE_S = 10.0
 
-_STOP = {'requested': False}
+_STOP = {'requested': False, 'signals': 0}
 
 
 def intake_rebuild_due(silent_s: float, limit_s: float, age_s: float,
@@ -122,10 +122,6 @@ def answer_resend_due(since_answer_s: float, state_since: bool, resends_left: in
     """The watchdog's rule for sending the last stamped answer again: ANSWER_RESEND_S after
     it (or after its last resend) with no state message since, while resends are left."""
     return since_answer_s >= ANSWER_RESEND_S and not state_since and resends_left > 0
-
-
-def _on_signal(signum, frame) -> None:
-    _STOP['requested'] = True
 
 
 _STATUS_ARRAYS = ('tau', 'ddq', 'predicted_dq_jump', 'predicted_dtau', 'f_qp', 'f_measured')
@@ -810,41 +806,38 @@ class ControllerNode(Node):
                 json.dump(self.report(), fh, indent=1)
 
 
+@node_entry(NODE_NAME, _STOP)
 def main(argv=None) -> int:
-    """Entry point of ``ros2 run impact_qp controller`` and ``impact_qp controller``."""
-    # SIGINT/SIGTERM only set a flag the loop checks (node_main).
-    _STOP['requested'] = False
-    with node_main(argv, NODE_NAME, _on_signal) as started:
-        if not started:
-            return 2
-        node = None
-        code = 0
-        try:
-            node = ControllerNode()
-            executor = SingleThreadedExecutor()
-            executor.add_node(node)
-            context = node.context
-            node.spin(executor, lambda: not _STOP['requested'] and rclpy.ok(context=context))
-        except (KeyboardInterrupt, ExternalShutdownException):
-            pass
-        except ImpactQPError as exc:
-            print(f'{NODE_NAME}: configuration error: {exc}', file=sys.stderr)
-            code = 2
-        except Exception:
-            if not _STOP['requested'] and rclpy.ok():
-                raise
-            # the context went away under a call while stopping: a stop, not a crash
-        finally:
-            if node is not None:
-                if rclpy.ok(context=node.context):
-                    node.flush()
-                try:
-                    node.write_report()
-                except OSError as exc:
-                    print(f'{NODE_NAME}: cannot write report: {exc}', file=sys.stderr)
-                node.intake.close()
-                node.destroy_node()
-        return code
+    """Entry point of ``ros2 run impact_qp controller`` and ``impact_qp controller``
+    (SIGINT/SIGTERM set _STOP, which the loop checks: node_entry)."""
+    node = None
+    code = 0
+    try:
+        node = ControllerNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        context = node.context
+        node.spin(executor, lambda: not _STOP['requested'] and rclpy.ok(context=context))
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ImpactQPError as exc:
+        print(f'{NODE_NAME}: configuration error: {exc}', file=sys.stderr)
+        code = 2
+    except Exception:
+        if not _STOP['requested'] and rclpy.ok():
+            raise
+        # the context went away under a call while stopping: a stop, not a crash
+    finally:
+        if node is not None:
+            if rclpy.ok(context=node.context):
+                node.flush()
+            try:
+                node.write_report()
+            except OSError as exc:
+                print(f'{NODE_NAME}: cannot write report: {exc}', file=sys.stderr)
+            node.intake.close()
+            node.destroy_node()
+    return code
 
 
 if __name__ == '__main__':

@@ -12,9 +12,9 @@ other type mismatch is rejected with a message naming the parameter and the expe
 from __future__ import annotations
 
 import array
-import contextlib
 import copy
 import difflib
+import functools
 import signal
 import sys
 from pathlib import Path
@@ -323,29 +323,42 @@ def warn_unknown(node: Node, args: Optional[Sequence[str]] = None) -> List[str]:
     return messages
 
 
-@contextlib.contextmanager
-def node_main(argv, node_name: str, on_signal: Callable[[int, Any], None]):
-    """The set-up and tear-down a node's ``main`` shares: SIGINT and SIGTERM call
-    ``on_signal``, then rclpy is initialised without its own handlers (init_rclpy); yields
-    whether it was. When the block ends, whatever ends it, rclpy is shut down if still up and
-    the previous handlers are back.
+def node_entry(node_name: str, stop: Dict[str, Any]):
+    """Decorator for a node's ``main(argv) -> int``: what the three nodes' entry points share.
 
-    ``on_signal`` should only set a flag the node's loop checks: rclpy's handler shuts the
-    context down under a running call (an RCLError traceback instead of a clean exit). It is
-    set before rclpy.init, which takes tens of milliseconds: a SIGTERM during it killed the
-    bridge (exit -15, 1 of 100 stops in a loaded CI run).
+    SIGINT and SIGTERM set ``stop['requested']`` and count ``stop['signals']`` (both reset
+    at each call), for the node's loop to check; rclpy is initialised without its own
+    handlers (init_rclpy) and the decorated function runs, or, for bad arguments, main returns
+    2. Whatever ends it, rclpy is shut down if still up and the previous handlers are back.
+
+    rclpy's handler would shut the context down under a running call (an RCLError traceback
+    instead of a clean exit). Ours is set before rclpy.init, which takes tens of milliseconds:
+    a SIGTERM during it killed the bridge (exit -15, 1 of 100 stops in a loaded CI run).
     """
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        started = init_rclpy(argv, node_name, signal_handler_options=SignalHandlerOptions.NO)
-        try:
-            yield started
-        finally:
-            if started and rclpy.ok():
-                rclpy.shutdown()
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    def on_signal(signum: int, frame: Any) -> None:
+        stop['requested'] = True
+        stop['signals'] += 1
+
+    def decorate(run: Callable[[Optional[Sequence[str]]], int]):
+        @functools.wraps(run)
+        def main(argv: Optional[Sequence[str]] = None) -> int:
+            stop['requested'], stop['signals'] = False, 0
+            previous = {sig: signal.signal(sig, on_signal)
+                        for sig in (signal.SIGINT, signal.SIGTERM)}
+            try:
+                if not init_rclpy(argv, node_name,
+                                  signal_handler_options=SignalHandlerOptions.NO):
+                    return 2
+                try:
+                    return run(argv)
+                finally:
+                    if rclpy.ok():
+                        rclpy.shutdown()
+            finally:
+                for sig, handler in previous.items():
+                    signal.signal(sig, handler)
+        return main
+    return decorate
 
 
 def init_rclpy(argv, node_name: str, **kwargs) -> bool:

@@ -28,7 +28,7 @@ from rclpy.qos import (
 
 from impact_qp.bag import BagError, BagWriter, format_qos_profiles
 from impact_qp.core.params import ParamSpec, _p
-from impact_qp.nodes.params import NodeParameters, node_main
+from impact_qp.nodes.params import NodeParameters, node_entry
 
 NODE_NAME = 'impact_qp_recorder'
 DEFAULT_EXCLUDE = ['/rosout', '/parameter_events']
@@ -249,52 +249,49 @@ class RecorderNode(Node):
             f'bag {self.writer.path} closed, {sum(counts.values())} messages ({summary})')
 
 
+# Set by SIGINT/SIGTERM (node_entry): the first ends the recording, a second the drain.
+_STOP: Dict[str, Any] = {'requested': False, 'signals': 0}
+
+
+@node_entry(NODE_NAME, _STOP)
 def main(argv: Optional[List[str]] = None) -> int:
-    """Run the recorder until SIGINT or SIGTERM; return the exit code."""
-    stop = {'requested': False, 'signals': 0}
-
-    def on_signal(signum: int, frame: Any) -> None:
-        stop['requested'] = True
-        stop['signals'] += 1
-
-    with node_main(argv, NODE_NAME, on_signal) as started:
-        if not started:
-            return 2
-        node = None
-        code = 0
-        try:
-            node = RecorderNode()
-            executor = SingleThreadedExecutor()
-            executor.add_node(node)
-            last = node.received
-            while rclpy.ok() and not stop['requested']:
-                executor.spin_once(timeout_sec=0.1)
-                if node.received != last:
-                    # Messages are flowing: let a few queue up, the callbacks take them in one
-                    # go. This divides the executor's per-wake-up cost (~0.25 ms) among them.
-                    last = node.received
-                    time.sleep(BATCH_SLEEP)
-            # Drain what is already queued, until the subscriptions are quiet for 0.25 s.
-            deadline = time.monotonic() + DRAIN_TIMEOUT
-            quiet_since = time.monotonic()
-            last = node.received
-            while rclpy.ok() and stop['signals'] < 2 and time.monotonic() < deadline:
-                executor.spin_once(timeout_sec=0.02)
-                if node.received != last:
-                    last = node.received
-                    quiet_since = time.monotonic()
-                elif time.monotonic() - quiet_since > 0.25:
-                    break
-        except (KeyboardInterrupt, ExternalShutdownException):
-            pass
-        except (BagError, ValueError) as err:
-            print(f'{NODE_NAME}: error: {err}', file=sys.stderr)
-            code = 1
-        finally:
-            if node is not None:
-                node.close()
-                node.destroy_node()
-        return code
+    """Run the recorder until SIGINT or SIGTERM; return the exit code (a second signal
+    cuts the drain short: node_entry counts them)."""
+    node = None
+    code = 0
+    try:
+        node = RecorderNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        last = node.received
+        while rclpy.ok() and not _STOP['requested']:
+            executor.spin_once(timeout_sec=0.1)
+            if node.received != last:
+                # Messages are flowing: let a few queue up, the callbacks take them in one
+                # go. This divides the executor's per-wake-up cost (~0.25 ms) among them.
+                last = node.received
+                time.sleep(BATCH_SLEEP)
+        # Drain what is already queued, until the subscriptions are quiet for 0.25 s.
+        deadline = time.monotonic() + DRAIN_TIMEOUT
+        quiet_since = time.monotonic()
+        last = node.received
+        while rclpy.ok() and _STOP['signals'] < 2 and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.02)
+            if node.received != last:
+                last = node.received
+                quiet_since = time.monotonic()
+            elif time.monotonic() - quiet_since > 0.25:
+                break
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (BagError, ValueError) as err:
+        print(f'{NODE_NAME}: error: {err}', file=sys.stderr)
+        code = 1
+    finally:
+        if node is not None:
+            node.close()
+            node.destroy_node()
+    return code
 
 
 if __name__ == '__main__':
