@@ -396,11 +396,18 @@ def test_acceleration_interface_realtime(ros, tmp_dir, ur5):
         msg = driver.next_state(bridge, after=first)
         t_wall = time.monotonic()
         t_sim = _stamp_s(msg.header.stamp)
-        while time.monotonic() - t_wall < 1.0:
+        while time.monotonic() - t_wall < 2.0:
             accel.publish(Float64MultiArray(data=[0.0] * 6))
             msg = driver.next_state(bridge, after=msg)
         rate = (_stamp_s(msg.header.stamp) - t_sim) / (time.monotonic() - t_wall)
-        assert 0.7 < rate < 1.3, rate
+        # Never ahead of the wall clock: one tick per control period, run back to back only to
+        # catch up (up to 10 periods behind: lockstep.run_realtime), so over 2 s at most those
+        # 10 periods and the two end states' latencies (2 periods) ahead, 6 %; measured
+        # 0.9986-1.0049. Behind it only while the process does not run (a loaded machine: 10
+        # periods behind, the bridge resynchronises and loses that time); 0.6 allows 0.8 s of
+        # that in the 2 s.
+        print(f'sim time / wall time over 2 s: {rate:.4f}')
+        assert 0.6 < rate <= 1.06, rate
         assert np.abs(np.array(msg.velocity)).max() < 1e-3
         assert np.abs(np.array(msg.position) - q0).max() < 1e-3
         # The effort field is the inverse-dynamics torque: gravity holding the arm.
