@@ -131,13 +131,13 @@ FORCE_TOLERANCE = 0.05
 
 # What a run failed at, in the order it is judged, and the exit code of each
 # (``impact_qp experiment`` exits with the code of its outcome; 0 for ok).
-OUTCOME_EXIT_CODES = {'ok': 0, 'no_impact': 3, 'other_link_first': 4, 'qp_failure': 5,
+OUTCOME_EXIT_CODES = {'ok': 0, 'other_link_first': 4, 'no_impact': 3, 'qp_failure': 5,
                       'bound_exceeded': 6, 'contact_lost': 7, 'force_off_target': 8,
                       'force_unmeasured': 9}
 OUTCOME_MEANINGS = {
     'ok': 'the task was done, and done safely',
-    'no_impact': 'the tip never touched the wall',
     'other_link_first': 'a link other than the tip struck the wall first',
+    'no_impact': 'the tip never touched the wall',
     'qp_failure': "the controller's QP failed (a fallback torque was commanded)",
     'bound_exceeded': f'an impact took more than {BOUND_TOLERANCE} x the impulsive-torque bound',
     'contact_lost': 'stabilization: the measured force fell below the contact threshold in '
@@ -151,17 +151,19 @@ OUTCOME_MEANINGS = {
 def failures_of(summary: Dict[str, Any], scenario: str) -> List[str]:
     """Every way the run failed its task, in the order of :data:`OUTCOME_EXIT_CODES`.
 
-    The task: the tip reaches the wall and strikes it before any other link; every impact of
+    The task: the tip reaches the wall and strikes it before any other link (a run in which
+    only other links struck is other_link_first, then no_impact: a crash is not hidden behind
+    a tip that never arrived); every impact of
     every link stays within :data:`BOUND_TOLERANCE` of the bound (the whole-arm ratio); no QP
     fails; for stabilization, contact is kept over the last second and the mean force of the
     last 0.5 s is within :data:`FORCE_TOLERANCE` of f*.
     """
     out = []
     impacts = summary['impacts']
+    if impacts and not impacts[0]['tip_impact']:
+        out.append('other_link_first')
     if not any(r['tip_impact'] for r in impacts):
         out.append('no_impact')
-    elif not impacts[0]['tip_impact']:
-        out.append('other_link_first')
     if summary['qp_failures']:
         out.append('qp_failure')
     if summary['max_impulsive_torque_ratio'] > BOUND_TOLERANCE:

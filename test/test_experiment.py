@@ -322,6 +322,20 @@ def test_max_impulse_beats_statics(tmp_path_factory):
     assert assert_bag_agrees_with_summary(out, s) <= BOUND_TOLERANCE
 
 
+def test_a_wrist_that_strikes_before_the_tip_is_other_link_first(tmp_path_factory):
+    """The tool axis turned back into the wrist (past the robot check with --force, link
+    clearance off): the wrist's far side strikes the wall 0.75 s in and the tip never does.
+    Judged other_link_first (exit 4), not no_impact, from the bridge's own records."""
+    out, s = experiment(tmp_path_factory, 'feasibility', 'impact-aware', 1.0, 0, '--no-plots',
+                        '--tool-axis', '0', '0', '-1', '--contact-offset', '0', '0', '-0.05',
+                        '--force', '-p', 'link_clearance:=false', outcome='other_link_first')
+    assert 'fail leading links' in (out / 'robot_check.txt').read_text()
+    assert s['failures'][:2] == ['other_link_first', 'no_impact']
+    impacts = json.loads((out / 'bridge_report.json').read_text())['impacts']
+    assert impacts and not any(r['tip_impact'] for r in impacts)
+    assert impacts[0]['other_links_in_contact'] and impacts[0]['links'], impacts[0]
+
+
 def test_a_dead_node_fails_the_experiment_with_a_message(tmp_path):
     proc = subprocess.run([sys.executable, '-m', 'impact_qp.cli', 'experiment', '--scenario',
                            'feasibility', '--out', str(tmp_path), '--duration', '1', '--quiet',

@@ -112,6 +112,8 @@ def _summary(**kw):
     ('no_impact', _summary(impacts=[]), 'feasibility'),
     ('other_link_first', _summary(impacts=[{'tip_impact': False}, {'tip_impact': True}]),
      'feasibility'),
+    # only another link struck: that crash, not "no impact", is what the run is judged by
+    ('other_link_first', _summary(impacts=[{'tip_impact': False}]), 'stabilization'),
     ('qp_failure', _summary(qp_failures=1), 'feasibility'),
     ('bound_exceeded', _summary(max_impulsive_torque_ratio=BOUND_TOLERANCE + 1e-4),
      'max-impulse'),
@@ -132,6 +134,9 @@ def test_every_failure_is_listed_and_the_first_is_the_outcome():
                  post_impact_force_error_ratio=0.23)
     assert failures_of(s, 'stabilization') == ['qp_failure', 'bound_exceeded', 'contact_lost',
                                                'force_off_target']
+    s = _summary(impacts=[{'tip_impact': False}], max_impulsive_torque_ratio=1.9)
+    assert failures_of(s, 'stabilization') == ['other_link_first', 'no_impact',
+                                               'bound_exceeded']
     # A bound exactly at the tolerance is kept; the feasibility task has no force to hold.
     assert failures_of(_summary(max_impulsive_torque_ratio=BOUND_TOLERANCE,
                                 post_impact_force_mean_N=None), 'feasibility') == []
