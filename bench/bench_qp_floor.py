@@ -90,13 +90,7 @@ class Variant:
         n, n_in = problems[0][0].shape[0], problems[0][4].shape[0]
         n_eq = 0 if problems[0][2] is None else problems[0][2].shape[0]
         solver = Q.ProxQPSolver(n, n_eq, n_in)
-        qp = solver._new_qp() if backend is Q._PRIMAL_DUAL else \
-            DENSE.QP(n, n_eq, n_in, False, Q._DENSE_HESSIAN, backend)
-        if backend is not Q._PRIMAL_DUAL:
-            s = qp.settings
-            s.eps_abs, s.eps_rel, s.max_iter = solver.eps_abs, 0.0, solver.max_iter
-            s.max_iter_in, s.verbose = solver.max_iter_in, False
-            s.eps_primal_inf = Q.NO_INFEASIBILITY_CERTIFICATE
+        qp = solver._new_qp(backend)
         qp.init(*problems[0])
         qp.settings.initial_guess = Q._COLD_START
         qp.solve()

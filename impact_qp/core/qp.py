@@ -471,13 +471,15 @@ class ProxQPSolver:
         self.retries = 0          # failed warm solves retried cold
         self.last_complementarity = math.inf   # of the last solve (see complementarity)
 
-    def _new_qp(self):
+    def _new_qp(self, backend=None):
         # The primal-dual factorisation, named: proxsuite's automatic choice switches to its
         # primal one (H + ρI + CᵀC/μ) once the rows outnumber the variables enough (for the
         # UR5's 16 variables and 6 equalities at 48 inequality rows, the count with link
         # clearance; 47 keep the primal-dual one), and on these QPs the primal one takes 6
-        # iterations where the primal-dual one takes 2-3, whether the added rows bind or not.
-        qp = proxsuite.proxqp.dense.QP(*self.dims, False, _DENSE_HESSIAN, _PRIMAL_DUAL)
+        # iterations where the primal-dual one takes 2-3, whether the added rows bind or not
+        # (bench/bench_qp_floor.py passes another ``backend`` to compare).
+        qp = proxsuite.proxqp.dense.QP(*self.dims, False, _DENSE_HESSIAN,
+                                       _PRIMAL_DUAL if backend is None else backend)
         qp.settings.eps_abs = self.eps_abs
         qp.settings.eps_rel = 0.0
         qp.settings.max_iter = self.max_iter          # outer (proximal) iterations
